@@ -1,0 +1,119 @@
+"""Distance-leg robots: q_i = |R·B_i + t − A_i| (Gough–Stewart hexapod, planar cable robots, any leg count).
+
+Paper 000 (eqs 3–9, 22–27): with the unit leg vector u_i (from A_i to the platform joint), the
+differential IKM in the mobile frame has rows [u_iᵀ, (B_i × u_i)ᵀ] where u_i is expressed in the mobile
+frame. The planar variant keeps the columns (vx, vy, ωz).
+
+Geometry (config ``[geometry]``): ``base_joints`` A_i (n, 3) in the fixed frame, ``platform_joints`` B_i
+(n, 3) in the mobile frame, ``leg_length_limits`` [qmin, qmax], ``leg_radius``, all in metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from jointfree.config import Section
+from jointfree.control.kinematics.base import ParallelRobot
+from jointfree.errors import KinematicsError
+
+SPATIAL_AXES = (0, 1, 2, 3, 4, 5)
+PLANAR_AXES = (0, 1, 5)
+
+
+@dataclass(kw_only=True)
+class DistanceLegRobot(ParallelRobot):
+    """A robot whose joint coordinates are distances between base and platform points.
+
+    Attributes:
+        base_joints_m: A_i, (n, 3), fixed frame.
+        platform_joints_m: B_i, (n, 3), mobile frame.
+    """
+
+    base_joints_m: np.ndarray = field(repr=False)
+    platform_joints_m: np.ndarray = field(repr=False)
+
+    @property
+    def n_legs(self) -> int:
+        return int(self.base_joints_m.shape[0])
+
+    def leg_vectors(self, T: np.ndarray) -> np.ndarray:
+        """L_i = R·B_i + t − A_i in the fixed frame, (n, 3), m."""
+        return (self.platform_joints_m @ T[:3, :3].T) + T[:3, 3] - self.base_joints_m
+
+    def ikm(self, T: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(self.leg_vectors(T), axis=1)
+
+    def dinv(self, T: np.ndarray) -> np.ndarray:
+        L = self.leg_vectors(T)
+        q = np.linalg.norm(L, axis=1, keepdims=True)
+        if np.any(q < 1e-9):
+            raise KinematicsError(f"{self.name}: a leg has zero length, D_inv undefined")
+        u_m = (L / q) @ T[:3, :3]  # rows: Rᵀ u_i, the leg directions in the mobile frame
+        full = np.hstack([u_m, np.cross(self.platform_joints_m, u_m)])
+        return full[:, list(self.twist_axes)]
+
+    def leg_segments(self, T: np.ndarray) -> np.ndarray:
+        B_fixed = (self.platform_joints_m @ T[:3, :3].T) + T[:3, 3]
+        return np.stack([self.base_joints_m, B_fixed], axis=1)
+
+    def with_joints(self, base_joints_m: np.ndarray, platform_joints_m: np.ndarray) -> DistanceLegRobot:
+        """The same robot with other joint centres (calibration results, a truth perturbation)."""
+        return replace(self, base_joints_m=np.asarray(base_joints_m, float).copy(),
+                       platform_joints_m=np.asarray(platform_joints_m, float).copy())
+
+    def workspace_half_range(self) -> np.ndarray:
+        span = float(np.mean(self.joint_limits[:, 1] - self.joint_limits[:, 0]))
+        return np.array([0.35 * span if i < 3 else 0.12 for i in self.pose_axes])
+
+
+def default_home(robot: DistanceLegRobot) -> np.ndarray:
+    """Home pose: all legs at mid-stroke, found by FK from a guess above the base centroid."""
+    mid = robot.joint_limits.mean(axis=1)
+    A_c = robot.base_joints_m.mean(axis=0)
+    B_c = robot.platform_joints_m.mean(axis=0)
+    guess = np.eye(4)
+    if robot.planar:
+        guess[:2, 3] = A_c[:2] - B_c[:2]
+    else:
+        horiz = np.linalg.norm(robot.base_joints_m[:, :2] - A_c[:2], axis=1).mean() - \
+            np.linalg.norm(robot.platform_joints_m[:, :2] - B_c[:2], axis=1).mean()
+        guess[:3, 3] = [A_c[0] - B_c[0], A_c[1] - B_c[1], np.sqrt(max(mid.mean() ** 2 - horiz**2, 1e-6))]
+    robot.home_T = guess
+    return robot.fkm(mid, guess)
+
+
+def from_config(root: Section, name: str, kind: str) -> DistanceLegRobot:
+    """Build from a validated config section tree (``root`` is the file's top level)."""
+    planar = root.boolean("planar", False)
+    geo = root.section("geometry", required=True)
+    A = geo.matrix("base_joints", None, 3, min_rows=3 if planar else 6)
+    n = A.shape[0]
+    B = geo.matrix("platform_joints", n, 3)
+    limits = geo.vector("leg_length_limits", 2)
+    if not 0 < limits[0] < limits[1]:
+        raise geo.error("leg_length_limits", f"expected 0 < qmin < qmax, got {limits.tolist()}")
+    radius = geo.number("leg_radius", 0.015, positive=True)
+    geo.finish()
+    home_components = None
+    if root.has("home"):
+        home = root.section("home")
+        home_components = home.vector("pose", 3 if planar else 6)
+        home.finish()
+    robot = DistanceLegRobot(
+        name=name, kind=kind, joint_limits=np.tile(limits, (n, 1)), leg_radius_m=radius,
+        home_T=np.eye(4), twist_axes=PLANAR_AXES if planar else SPATIAL_AXES, source=root.source,
+        base_joints_m=A, platform_joints_m=B)
+    if home_components is not None:
+        robot.home_T = robot.pose(home_components)
+    else:
+        try:
+            robot.home_T = default_home(robot)
+        except KinematicsError as exc:
+            raise root.error("geometry", f"no pose has every leg at mid-stroke ({exc}); give [home] pose") from None
+    q_home = robot.ikm(robot.home_T)
+    if not np.all(robot.within_limits(q_home)):
+        raise root.error("home.pose" if home_components is not None else "geometry",
+                         f"home pose puts legs outside leg_length_limits: {np.round(q_home, 4).tolist()}")
+    return robot

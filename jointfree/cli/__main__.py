@@ -1,0 +1,5 @@
+import sys
+
+from jointfree.cli import main
+
+sys.exit(main())
