@@ -41,7 +41,9 @@ def resolve_config(name_or_path: str | Path, kind: str) -> Path:
     shipped = configs_dir() / kind / f"{name_or_path}.toml"
     if not shipped.is_file():
         names = sorted(q.stem for q in (configs_dir() / kind).glob("*.toml"))
-        raise ConfigError(str(name_or_path), "", f"not a file and not a shipped {kind} config (known: {', '.join(names)})")
+        raise ConfigError(
+            str(name_or_path), "", f"not a file and not a shipped {kind} config (known: {', '.join(names)})"
+        )
     return shipped
 
 
@@ -136,8 +138,14 @@ class Section:
             raise self.error(name, f"expected a number <= {max_value}, got {value}")
         return float(value)
 
-    def integer(self, name: str, default: int | None = None, *, min_value: int | None = None,
-                max_value: int | None = None) -> int:
+    def integer(
+        self,
+        name: str,
+        default: int | None = None,
+        *,
+        min_value: int | None = None,
+        max_value: int | None = None,
+    ) -> int:
         value = self._take(name, default, default is None)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(name, f"expected an integer, got {_type_name(value)}")
@@ -157,8 +165,15 @@ class Section:
             raise self.error(name, f"expected {what}, got {len(value)}")
         return np.asarray(value, dtype=float)
 
-    def matrix(self, name: str, rows: int | None, cols: int, default: list[list[float]] | None = None,
-               *, min_rows: int = 1) -> np.ndarray:
+    def matrix(
+        self,
+        name: str,
+        rows: int | None,
+        cols: int,
+        default: list[list[float]] | None = None,
+        *,
+        min_rows: int = 1,
+    ) -> np.ndarray:
         """A list of rows of ``cols`` finite numbers, shape (rows, cols). ``rows=None``: any count >= min_rows."""
         value = self._take(name, default, default is None)
         row_word = f"{rows} rows" if rows is not None else f"at least {min_rows} rows"
@@ -169,9 +184,17 @@ class Section:
             raise self.error(name, f"{expected}, got {len(value)}")
         for i, row in enumerate(value):
             if not isinstance(row, list) or len(row) != cols or not all(_is_finite_number(v) for v in row):
-                raise self.error(name, f"{expected}, row {i} is {_type_name(row)}"
-                                 + ("" if not isinstance(row, list) else " (not all finite numbers)"
-                                    if len(row) == cols else ""))
+                raise self.error(
+                    name,
+                    f"{expected}, row {i} is {_type_name(row)}"
+                    + (
+                        ""
+                        if not isinstance(row, list)
+                        else " (not all finite numbers)"
+                        if len(row) == cols
+                        else ""
+                    ),
+                )
         return np.asarray(value, dtype=float).reshape(len(value), cols)
 
     def section(self, name: str, *, required: bool = False) -> Section:
@@ -195,7 +218,9 @@ class Section:
         """Reject every key no getter took."""
         unknown = sorted(set(self.data) - self._used)
         if unknown:
-            raise self.error(unknown[0], f"unknown key (known here: {', '.join(sorted(self._used)) or 'none'})")
+            raise self.error(
+                unknown[0], f"unknown key (known here: {', '.join(sorted(self._used)) or 'none'})"
+            )
 
 
 def _is_finite_number(v: Any) -> bool:

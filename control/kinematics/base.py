@@ -56,8 +56,7 @@ def se3_exp(twist: np.ndarray) -> np.ndarray:
     if theta < 1e-12:
         V = np.eye(3) + 0.5 * W
     else:
-        V = (np.eye(3) + (1 - np.cos(theta)) / theta**2 * W
-             + (theta - np.sin(theta)) / theta**3 * (W @ W))
+        V = np.eye(3) + (1 - np.cos(theta)) / theta**2 * W + (theta - np.sin(theta)) / theta**3 * (W @ W)
     T[:3, 3] = V @ v
     return T
 
@@ -70,8 +69,11 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     if theta < 1e-12:
         V_inv = np.eye(3) - 0.5 * W
     else:
-        V_inv = (np.eye(3) - 0.5 * W
-                 + (1 / theta**2) * (1 - (theta * np.sin(theta)) / (2 * (1 - np.cos(theta)))) * (W @ W))
+        V_inv = (
+            np.eye(3)
+            - 0.5 * W
+            + (1 / theta**2) * (1 - (theta * np.sin(theta)) / (2 * (1 - np.cos(theta)))) * (W @ W)
+        )
     return np.concatenate([V_inv @ T[:3, 3], w])
 
 
@@ -155,7 +157,8 @@ class ParallelRobot(ABC):
         c = np.asarray(components, dtype=float).reshape(-1)
         if c.shape != (self.dof,):
             raise KinematicsError(
-                f"{self.name}: a pose has {self.dof} components ({','.join(self.pose_names)}), got {c.size}")
+                f"{self.name}: a pose has {self.dof} components ({','.join(self.pose_names)}), got {c.size}"
+            )
         full = np.zeros(6)
         full[list(self.pose_axes)] = c
         return pose_from_rotvec(full[:3], full[3:])
@@ -187,11 +190,14 @@ class ParallelRobot(ABC):
         """Forward kinematics by Newton from a guess (least squares when n_legs > dof). Raises on failure."""
         res = self.fkm_solve(q, T_guess)
         if not res.converged:
-            raise KinematicsError(f"{self.name}: FK did not converge ({res.reason}; residual {res.residual:.3g})")
+            raise KinematicsError(
+                f"{self.name}: FK did not converge ({res.reason}; residual {res.residual:.3g})"
+            )
         return res.T
 
-    def fkm_solve(self, q: np.ndarray, T_guess: np.ndarray | None = None, *, tol: float = 1e-12,
-                  max_iter: int = 50) -> FkResult:
+    def fkm_solve(
+        self, q: np.ndarray, T_guess: np.ndarray | None = None, *, tol: float = 1e-12, max_iter: int = 50
+    ) -> FkResult:
         """Newton–Gauss iterations T ← T·exp(D_inv⁺ (q − IKM(T))). Reports non-convergence."""
         q = np.asarray(q, dtype=float).reshape(-1)
         if q.shape != (self.n_legs,):
@@ -219,8 +225,9 @@ class ParallelRobot(ABC):
             return FkResult(T, True, max_iter, residual)
         return FkResult(T, False, max_iter, residual, f"no convergence in {max_iter} iterations")
 
-    def sample_poses(self, rng: np.random.Generator, n: int, *, spread: float = 1.0,
-                     margin: float = 0.0) -> np.ndarray:
+    def sample_poses(
+        self, rng: np.random.Generator, n: int, *, spread: float = 1.0, margin: float = 0.0
+    ) -> np.ndarray:
         """``n`` random poses (n, 4, 4) around home whose joints lie within limits (minus ``margin``)."""
         half = self.workspace_half_range() * spread
         home = self.components(self.home_T)

@@ -60,8 +60,11 @@ class DistanceLegRobot(ParallelRobot):
 
     def with_joints(self, base_joints_m: np.ndarray, platform_joints_m: np.ndarray) -> DistanceLegRobot:
         """The same robot with other joint centres (calibration results, a truth perturbation)."""
-        return replace(self, base_joints_m=np.asarray(base_joints_m, float).copy(),
-                       platform_joints_m=np.asarray(platform_joints_m, float).copy())
+        return replace(
+            self,
+            base_joints_m=np.asarray(base_joints_m, float).copy(),
+            platform_joints_m=np.asarray(platform_joints_m, float).copy(),
+        )
 
     def workspace_half_range(self) -> np.ndarray:
         span = float(np.mean(self.joint_limits[:, 1] - self.joint_limits[:, 0]))
@@ -77,8 +80,10 @@ def default_home(robot: DistanceLegRobot) -> np.ndarray:
     if robot.planar:
         guess[:2, 3] = A_c[:2] - B_c[:2]
     else:
-        horiz = np.linalg.norm(robot.base_joints_m[:, :2] - A_c[:2], axis=1).mean() - \
-            np.linalg.norm(robot.platform_joints_m[:, :2] - B_c[:2], axis=1).mean()
+        horiz = (
+            np.linalg.norm(robot.base_joints_m[:, :2] - A_c[:2], axis=1).mean()
+            - np.linalg.norm(robot.platform_joints_m[:, :2] - B_c[:2], axis=1).mean()
+        )
         guess[:3, 3] = [A_c[0] - B_c[0], A_c[1] - B_c[1], np.sqrt(max(mid.mean() ** 2 - horiz**2, 1e-6))]
     robot.home_T = guess
     return robot.fkm(mid, guess)
@@ -102,18 +107,29 @@ def from_config(root: Section, name: str, kind: str) -> DistanceLegRobot:
         home_components = home.vector("pose", 3 if planar else 6)
         home.finish()
     robot = DistanceLegRobot(
-        name=name, kind=kind, joint_limits=np.tile(limits, (n, 1)), leg_radius_m=radius,
-        home_T=np.eye(4), twist_axes=PLANAR_AXES if planar else SPATIAL_AXES, source=root.source,
-        base_joints_m=A, platform_joints_m=B)
+        name=name,
+        kind=kind,
+        joint_limits=np.tile(limits, (n, 1)),
+        leg_radius_m=radius,
+        home_T=np.eye(4),
+        twist_axes=PLANAR_AXES if planar else SPATIAL_AXES,
+        source=root.source,
+        base_joints_m=A,
+        platform_joints_m=B,
+    )
     if home_components is not None:
         robot.home_T = robot.pose(home_components)
     else:
         try:
             robot.home_T = default_home(robot)
         except KinematicsError as exc:
-            raise root.error("geometry", f"no pose has every leg at mid-stroke ({exc}); give [home] pose") from None
+            raise root.error(
+                "geometry", f"no pose has every leg at mid-stroke ({exc}); give [home] pose"
+            ) from None
     q_home = robot.ikm(robot.home_T)
     if not np.all(robot.within_limits(q_home)):
-        raise root.error("home.pose" if home_components is not None else "geometry",
-                         f"home pose puts legs outside leg_length_limits: {np.round(q_home, 4).tolist()}")
+        raise root.error(
+            "home.pose" if home_components is not None else "geometry",
+            f"home pose puts legs outside leg_length_limits: {np.round(q_home, 4).tolist()}",
+        )
     return robot

@@ -13,15 +13,21 @@ from jointfree.robots import load_robot
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    kin = sub.add_parser("kin", help="inverse and forward kinematics of a robot",
-                         description="Closed-form IKM (pose → joints) and numerical FK (joints → pose).")
+    kin = sub.add_parser(
+        "kin",
+        help="inverse and forward kinematics of a robot",
+        description="Closed-form IKM (pose → joints) and numerical FK (joints → pose).",
+    )
     ksub = kin.add_subparsers(dest="kin_command", metavar="ik|fk", required=True)
 
     ik = ksub.add_parser("ik", help="pose → joint coordinates, and D_inv at that pose")
     ik.add_argument("--robot", default="gough_stewart", help="shipped robot name or TOML path")
-    ik.add_argument("--pose", required=True,
-                    help="pose components in the fixed frame, m and rad (hexapod x,y,z,rx,ry,rz; "
-                         "Par4 x,y,z,rz; five-bar x,y; planar cable x,y,rz)")
+    ik.add_argument(
+        "--pose",
+        required=True,
+        help="pose components in the fixed frame, m and rad (hexapod x,y,z,rx,ry,rz; "
+        "Par4 x,y,z,rz; five-bar x,y; planar cable x,y,rz)",
+    )
     ik.add_argument("--json", action="store_true", help="print JSON")
     ik.set_defaults(func=_ik)
 
@@ -39,12 +45,21 @@ def _ik(args: argparse.Namespace) -> int:
     q = robot.ikm(T)
     D = robot.dinv(T)
     inside = robot.within_limits(q)
-    out = {"robot": robot.name, "pose": robot.components(T), "pose_components": list(robot.pose_names),
-           "q": q, "within_limits": inside, "dinv": D, "dinv_condition": float(np.linalg.cond(D))}
+    out = {
+        "robot": robot.name,
+        "pose": robot.components(T),
+        "pose_components": list(robot.pose_names),
+        "q": q,
+        "within_limits": inside,
+        "dinv": D,
+        "dinv_condition": float(np.linalg.cond(D)),
+    }
     if args.json:
         print_json(out)
         return 0
-    table = Table(title=f"{robot.name}: IKM at ({', '.join(f'{n}={v:g}' for n, v in zip(robot.pose_names, robot.components(T)))})")
+    table = Table(
+        title=f"{robot.name}: IKM at ({', '.join(f'{n}={v:g}' for n, v in zip(robot.pose_names, robot.components(T)))})"
+    )
     table.add_column("joint")
     table.add_column("q")
     table.add_column("limits")
@@ -62,12 +77,21 @@ def _fk(args: argparse.Namespace) -> int:
     q = parse_floats(args.q, "--q", robot.n_legs)
     guess = robot.pose(parse_floats(args.guess, "--guess", robot.dof)) if args.guess else None
     T = robot.fkm(q, guess)
-    out = {"robot": robot.name, "q": q, "pose": robot.components(T), "pose_components": list(robot.pose_names),
-           "T": T, "ikm_residual": float(np.linalg.norm(robot.ikm(T) - q))}
+    out = {
+        "robot": robot.name,
+        "q": q,
+        "pose": robot.components(T),
+        "pose_components": list(robot.pose_names),
+        "T": T,
+        "ikm_residual": float(np.linalg.norm(robot.ikm(T) - q)),
+    }
     if args.json:
         print_json(out)
         return 0
     console = Console()
-    console.print(f"{robot.name}: FK pose " + ", ".join(f"{n}={v:.6f}" for n, v in zip(robot.pose_names, robot.components(T))))
+    console.print(
+        f"{robot.name}: FK pose "
+        + ", ".join(f"{n}={v:.6f}" for n, v in zip(robot.pose_names, robot.components(T)))
+    )
     console.print(f"|IKM(T) − q| = {out['ikm_residual']:.2e}")
     return 0
