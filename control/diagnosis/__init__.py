@@ -1,0 +1,1 @@
+"""Diagnosis (see docs/ARCHITECTURE.md)."""

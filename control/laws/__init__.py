@@ -1,0 +1,1 @@
+"""Laws (see docs/ARCHITECTURE.md)."""
