@@ -47,7 +47,7 @@ def robot_from_section(root: Section) -> ParallelRobot:
         if root.has(sec):
             sections[sec] = root.section(sec).data
     root.finish()
-    robot.sections = sections  # type: ignore[attr-defined]
+    robot.sections = sections
     return robot
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -117,6 +118,8 @@ class ParallelRobot(ABC):
     home_T: np.ndarray = field(repr=False)
     twist_axes: tuple[int, ...]
     source: str = ""
+    # Raw tables of optional robot-file sections owned by other parts (camera, control, drives).
+    sections: dict[str, dict[str, Any]] = field(default_factory=dict, repr=False)
 
     # -- what each family provides ------------------------------------------------------------
     @property
@@ -196,9 +199,21 @@ class ParallelRobot(ABC):
         return res.T
 
     def fkm_solve(
-        self, q: np.ndarray, T_guess: np.ndarray | None = None, *, tol: float = 1e-12, max_iter: int = 50
+        self,
+        q: np.ndarray,
+        T_guess: np.ndarray | None = None,
+        *,
+        tol: float = 1e-12,
+        max_iter: int = 50,
+        lsq_residual_max: float = 1e-4,
     ) -> FkResult:
-        """Newton–Gauss iterations T ← T·exp(D_inv⁺ (q − IKM(T))). Reports non-convergence."""
+        """Newton–Gauss iterations T ← T·exp(D_inv⁺ (q − IKM(T))). Reports non-convergence.
+
+        With more legs than DOF (a redundant robot, e.g. 4 cables for 3 DOF) measured joint values are
+        never exactly consistent: the least-squares pose is accepted once the Gauss–Newton step vanishes,
+        if the remaining joint residual is at most ``lsq_residual_max`` (m or rad); otherwise the values
+        do not belong to one pose and the result says so.
+        """
         q = np.asarray(q, dtype=float).reshape(-1)
         if q.shape != (self.n_legs,):
             raise KinematicsError(f"{self.name}: expected {self.n_legs} joint values, got {q.size}")
@@ -216,6 +231,12 @@ class ParallelRobot(ABC):
             if residual < tol:
                 return FkResult(T, True, it, residual)
             step, *_ = np.linalg.lstsq(J, err, rcond=None)
+            if self.n_legs > self.dof and float(np.linalg.norm(step)) < 1e-13:
+                if residual <= lsq_residual_max:
+                    return FkResult(T, True, it, residual)
+                return FkResult(
+                    T, False, it, residual, "joint values are inconsistent (least-squares residual too large)"
+                )
             # A damped step keeps Newton from jumping to another assembly mode on a bad guess.
             n = float(np.linalg.norm(step))
             if n > 0.2:

@@ -86,14 +86,26 @@ def default_home(robot: DistanceLegRobot) -> np.ndarray:
         )
         guess[:3, 3] = [A_c[0] - B_c[0], A_c[1] - B_c[1], np.sqrt(max(mid.mean() ** 2 - horiz**2, 1e-6))]
     robot.home_T = guess
-    return robot.fkm(mid, guess)
+    res = robot.fkm_solve(mid, guess, lsq_residual_max=np.inf)
+    if res.converged:
+        # With more legs than DOF this is the least-squares mid-stroke pose; from_config checks its limits.
+        return res.T
+    raise KinematicsError(f"{robot.name}: FK did not converge ({res.reason}; residual {res.residual:.3g})")
 
 
 def from_config(root: Section, name: str, kind: str) -> DistanceLegRobot:
     """Build from a validated config section tree (``root`` is the file's top level)."""
     planar = root.boolean("planar", False)
     geo = root.section("geometry", required=True)
-    A = geo.matrix("base_joints", None, 3, min_rows=3 if planar else 6)
+    min_legs = 3 if planar else 6
+    raw_A = geo.data.get("base_joints")
+    if isinstance(raw_A, list) and len(raw_A) < min_legs:
+        raise geo.error(
+            "base_joints",
+            f"expected {min_legs} rows of 3 numbers, got {len(raw_A)} "
+            f"(a {'planar' if planar else 'spatial'} distance-leg robot needs at least {min_legs} legs)",
+        )
+    A = geo.matrix("base_joints", None, 3, min_rows=min_legs)
     n = A.shape[0]
     B = geo.matrix("platform_joints", n, 3)
     limits = geo.vector("leg_length_limits", 2)

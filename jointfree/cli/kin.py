@@ -26,14 +26,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--pose",
         required=True,
         help="pose components in the fixed frame, m and rad (hexapod x,y,z,rx,ry,rz; "
-        "Par4 x,y,z,rz; five-bar x,y; planar cable x,y,rz)",
+        "Par4 x,y,z,rz; five-bar and PRRRP x,y; planar cable x,y,rz); write --pose=-0.1,… "
+        "when the list starts with a minus sign",
     )
     ik.add_argument("--json", action="store_true", help="print JSON")
     ik.set_defaults(func=_ik)
 
     fk = ksub.add_parser("fk", help="joint coordinates → pose (Newton from home or --guess)")
     fk.add_argument("--robot", default="gough_stewart", help="shipped robot name or TOML path")
-    fk.add_argument("--q", required=True, help="joint coordinates, comma-separated, m or rad")
+    fk.add_argument(
+        "--q",
+        required=True,
+        help="joint coordinates, comma-separated, m or rad (write --q=-0.2,… when the list starts with a minus sign)",
+    )
     fk.add_argument("--guess", help="initial pose components (default: home)")
     fk.add_argument("--json", action="store_true", help="print JSON")
     fk.set_defaults(func=_fk)
@@ -54,6 +59,9 @@ def _ik(args: argparse.Namespace) -> int:
         "dinv": D,
         "dinv_condition": float(np.linalg.cond(D)),
     }
+    for measure in ("type1_measure", "type2_measure"):  # planar two-leg robots (five-bar, PRRRP)
+        if hasattr(robot, measure):
+            out[measure] = float(getattr(robot, measure)(T))
     if args.json:
         print_json(out)
         return 0

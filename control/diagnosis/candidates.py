@@ -1,0 +1,226 @@
+"""Candidate extensions of the nominal model and their fits (scipy least squares).
+
+A candidate is a list of effect types acting on a set of actuators: one column (a per-actuator effect)
+or all of them with one shared value (a common effect). Its parameters are fitted by
+:func:`scipy.optimize.least_squares` on the windowed joint residual of :mod:`.replay`, the effects
+simulated by the simulator's own :func:`jointfree.sim_backends.effects.simulate_effects` — one
+definition of each effect in the project.
+
+Besides the simulator's vocabulary there is a **geometric** candidate: the nominal IKM is wrong by a
+joint error that varies with the pose. To first order over the recorded workspace that is linear in
+the pose components, ``q_true_i ≈ IKM_i(T) + g_iᵀ (p − p̄)`` (dof parameters per actuator), fitted in
+closed form by linear least squares (variable projection when combined with effects). It is what a
+wrong joint centre or leg offset looks like to the replay; it is reported, not written to a simulator
+effects file (geometry is the calibration's job: ``jointfree calibrate``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import uniform_filter1d
+from scipy.optimize import least_squares
+
+from jointfree.control.diagnosis.replay import Replay
+from jointfree.sim_backends.effects import EffectSpec
+
+EFFECT_CANDIDATES = ("delay", "lag", "gain", "deadband", "saturation", "backlash")
+GEOMETRIC = "geometric"
+
+UNITS = {
+    "delay": "s",
+    "lag": "s",
+    "gain": "1",
+    "deadband": "m/s",
+    "saturation": "m/s",
+    "backlash": "m",
+    GEOMETRIC: "m",
+}
+
+
+@dataclass(frozen=True)
+class Scale:
+    """How one effect's value maps to the solver's variable x (value = offset + unit·x) and its bounds."""
+
+    offset: float
+    unit: float
+    lo: float
+    hi: float
+    grid: tuple[float, ...]  # starting points tried before the local solve, in values
+
+
+def scale_for(etype: str, replay: Replay, cols: Sequence[int]) -> Scale:
+    """Solver scaling, bounds and start grid of ``etype`` on the actuators ``cols``, from the data."""
+    c = replay.c_sim[:, list(cols)]
+    cmax = float(np.max(np.abs(c))) or 1.0
+    qspan = float(np.max(np.ptp(replay.q_meas[:, list(cols)], axis=0))) or 1.0
+    if etype in ("delay", "lag"):
+        return Scale(0.0, 0.01, 0.0, 0.3, (0.005, 0.02, 0.05, 0.1, 0.2))
+    if etype == "gain":
+        return Scale(1.0, 0.01, 0.5, 1.5, (0.9, 0.97, 1.03, 1.1))
+    if etype == "deadband":
+        return Scale(0.0, 0.01 * cmax, 0.0, 0.8 * cmax, tuple(f * cmax for f in (0.01, 0.04, 0.1, 0.25)))
+    if etype == "saturation":
+        return Scale(0.0, 0.01 * cmax, 0.05 * cmax, cmax, tuple(f * cmax for f in (0.3, 0.6, 0.85, 0.99)))
+    if etype == "backlash":
+        return Scale(0.0, 0.01 * qspan, 0.0, 0.3 * qspan, tuple(f * qspan for f in (0.005, 0.02, 0.06, 0.15)))
+    raise ValueError(f"no scaling for effect type {etype!r}")
+
+
+def geometric_regressors(replay: Replay, smooth_s: float = 0.25) -> np.ndarray:
+    """Pose components (k, dof), smoothed over ``smooth_s`` and window-demeaned: the geometric regressors.
+
+    Smoothed because the measured pose carries the camera noise that is also in q_meas = IKM(pose):
+    regressing on the raw pose would "explain" that noise (errors in variables) and the geometric
+    candidate would win on clean data.
+    """
+    dt = float(np.median(np.diff(replay.t_pose_s)))
+    size = max(1, int(round(smooth_s / dt)) | 1)
+    comps = uniform_filter1d(replay.components, size=size, axis=0, mode="nearest")
+    return replay.demean(comps - comps.mean(axis=0))
+
+
+def specs_for(types: Sequence[str], values: Sequence[float], actuator: int | None = None) -> list[EffectSpec]:
+    """EffectSpecs of ``types`` with ``values`` on one 1-based ``actuator`` or all (None)."""
+    return [EffectSpec(t, actuator, float(v)) for t, v in zip(types, values)]
+
+
+@dataclass
+class Fit:
+    """A fitted candidate on the columns ``cols``: values per type, the geometric slopes, the SSE."""
+
+    cols: tuple[int, ...]
+    types: tuple[str, ...]
+    values: np.ndarray
+    geometric: bool
+    g: np.ndarray | None  # (dof, len(cols)) slopes of the geometric correction, or None
+    sse: float
+    nfev: int
+
+
+class CandidateModel:
+    """Residual of a candidate on the columns ``cols``, given effects already fixed elsewhere.
+
+    ``fixed`` are specs (1-based actuators, or None for all) held at their values while this
+    candidate's parameters are fitted: e.g. per-actuator effects when a common one is tried.
+    """
+
+    def __init__(
+        self,
+        replay: Replay,
+        cols: Sequence[int],
+        types: Sequence[str],
+        *,
+        geometric: bool = False,
+        fixed: Sequence[EffectSpec] = (),
+    ) -> None:
+        self.replay = replay
+        self.cols = tuple(int(c) for c in cols)
+        self.types = tuple(types)
+        self.geometric = geometric
+        self.fixed = list(fixed)
+        self.scales = [scale_for(t, replay, self.cols) for t in self.types]
+        if geometric:
+            self.X = geometric_regressors(replay)
+        self._cache: dict[tuple[float, ...], np.ndarray] = {}
+
+    # -- value ↔ solver variable ------------------------------------------------------------------
+    def to_x(self, values: Sequence[float]) -> np.ndarray:
+        return np.array([(v - s.offset) / s.unit for v, s in zip(values, self.scales)])
+
+    def to_values(self, x: np.ndarray) -> np.ndarray:
+        return np.array([s.offset + s.unit * xi for xi, s in zip(x, self.scales)])
+
+    def specs(self, values: Sequence[float]) -> list[EffectSpec]:
+        """All specs this candidate simulates (fixed ones first), actuators 1-based on the full robot."""
+        mine: list[EffectSpec] = []
+        if len(self.cols) == 1:
+            mine = specs_for(self.types, values, self.cols[0] + 1)
+        else:
+            mine = specs_for(self.types, values, None)
+        return [*self.fixed, *mine]
+
+    # -- residuals --------------------------------------------------------------------------------
+    def raw_residual(self, values: Sequence[float]) -> np.ndarray:
+        """Windowed residual (k, len(cols)) of the effects alone (no geometric correction)."""
+        key = tuple(float(v) for v in values)
+        hit = self._cache.get(key)
+        if hit is not None:
+            return hit
+        q = self.replay.simulate(self.specs(values), self.cols)
+        r = self.replay.residual(q, self.cols)
+        if len(self._cache) > 256:
+            self._cache.clear()
+        self._cache[key] = r
+        return r
+
+    def geometric_slopes(self, r: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Slopes g (dof, len(cols)) minimising |r + X g| over the samples in ``mask``."""
+        g, *_ = np.linalg.lstsq(self.X[mask], -r[mask], rcond=None)
+        return np.asarray(g)
+
+    def residual(self, values: Sequence[float], mask: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
+        """Residual (k, len(cols)) with the geometric correction fitted on ``mask`` (or the given g)."""
+        r = self.raw_residual(values)
+        if self.geometric:
+            if g is None:
+                g = self.geometric_slopes(r, mask)
+            r = r + self.X @ g
+        return r
+
+    # -- fitting ----------------------------------------------------------------------------------
+    def fit(self, mask: np.ndarray, start: Sequence[float | None] | None = None) -> Fit:
+        """Least-squares fit on the samples in ``mask`` (bool (k,)).
+
+        ``start`` gives a starting value per type; a None (or no ``start``) is found by a coarse grid
+        first, since delay and backlash objectives have local minima far from the answer.
+        """
+        nfev = 0
+        if not self.types:
+            r = self.raw_residual([])
+            g = self.geometric_slopes(r, mask) if self.geometric else None
+            rr = self.residual([], mask, g)
+            return Fit(self.cols, self.types, np.zeros(0), self.geometric, g, float(np.sum(rr[mask] ** 2)), 0)
+        given = list(start) if start is not None else [None] * len(self.types)
+        if any(v is None for v in given):
+            given, n_grid = self._grid_start(mask, given)
+            nfev += n_grid
+        lo = np.array([(s.lo - s.offset) / s.unit for s in self.scales])
+        hi = np.array([(s.hi - s.offset) / s.unit for s in self.scales])
+        x0 = np.clip(self.to_x([float(v) for v in given]), lo + 1e-6 * (hi - lo), hi - 1e-6 * (hi - lo))
+
+        def fun(x: np.ndarray) -> np.ndarray:
+            return self.residual(self.to_values(x), mask)[mask].ravel()
+
+        sol = least_squares(fun, x0, bounds=(lo, hi), diff_step=1e-3, xtol=1e-4, ftol=1e-6)
+        values = self.to_values(sol.x)
+        r = self.raw_residual(values)
+        g = self.geometric_slopes(r, mask) if self.geometric else None
+        rr = self.residual(values, mask, g)
+        return Fit(
+            self.cols,
+            self.types,
+            values,
+            self.geometric,
+            g,
+            float(np.sum(rr[mask] ** 2)),
+            nfev + int(sol.nfev),
+        )
+
+    def _grid_start(self, mask: np.ndarray, given: list[float | None]) -> tuple[list[float], int]:
+        """Fill the None entries of ``given`` from each type's grid, one type at a time."""
+        best = [s.grid[0] if v is None else float(v) for v, s in zip(given, self.scales)]
+        n = 0
+        for i, s in enumerate(self.scales):
+            if given[i] is not None:
+                continue
+            scores = []
+            for v in s.grid:
+                trial = list(best)
+                trial[i] = v
+                scores.append(float(np.sum(self.residual(trial, mask)[mask] ** 2)))
+                n += 1
+            best[i] = s.grid[int(np.argmin(scores))]
+        return best, n

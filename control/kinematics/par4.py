@@ -1,0 +1,213 @@
+"""Par4 (3T1R, four revolute actuators, articulated nacelle), paper 001 §2.3.3, §3, §5 and §7.3.
+
+Generic-chain instance (paper 001 Table V): λ_i = 1 (revolute actuator at A_0i, q_0i = α_0i),
+ρ = 0 (the nacelle parts S_0i only translate), l(r_0i) = l constant, L(r_1i) = L constant.
+
+Geometry, fixed (base) frame, z up, the nacelle hangs below the motors:
+
+- Motor i at A_0i = R_b (cos ψ_i, sin ψ_i, 0) with its axis along the tangent z_p0i = (−sin ψ_i, cos ψ_i, 0).
+  The arm direction x_p0i(q) = cos q·r̂_i − sin q·ẑ (q > 0 lowers the arm) and y_p0i = z_p0i × x_p0i =
+  dx_p0i/dq (eq 41).
+- Observed forearm bar of the parallelogram (width H along z_p0i): A¹_1i = A_0i + l·x_p0i − (H/2)·z_p0i,
+  A¹_2i = N_i − (H/2)·z_p0i, where N_i is the mid-point of the parallelogram's nacelle side.
+- Nacelle (Table III): E = D_24 is the end-effector point on the part S_03 = S_04 that carries chains 3
+  and 4; the rod [D_24 D_21] turns by θ about z and carries the part of chains 1 and 2. Forearm
+  attachments: N_i = E + c_i (i = 3, 4), N_i = E + R_z(θ)·e + c_i (i = 1, 2), with e = D_24D_21 at θ = 0.
+- Amplification (paper 001 §2.3.3): the tool turns by φ = κ·θ (paper: β = −κθ, κ = 3, |θ| ≤ π/4). The
+  mobile frame is the tool frame at E with rotation R_z(φ); its pose components are (x, y, z, rz = φ).
+
+Models:
+
+- IKM, eq 40: |A¹_2i − A¹_1i| = L ⇔ |N_i − A_0i − l·x_p0i(q)| = L, solved in closed form per arm:
+  p_r cos q − p_z sin q = (|p|² + l² − L²)/(2l), p = N_i − A_0i; ``elbow`` chooses the root (outward elbows
+  are the usual delta/Par4 mode).
+- D_inv, eq 25 with Table V: q̇_i = −u_iᵀ G¹_2i τ / (u_iᵀ G_1i), G_1i = −l·y_p0i, G¹_2i = (I₃, −[E D_0i]×)
+  acting on τ = (V_E, Ω_rod) in the fixed frame; the mobile-frame twist (v, ω_z) maps to it by V_E = R·v,
+  Ω_rod = (ω_z/κ)·ẑ.
+- FK: numerical (base class Newton); leg segments: the observed bars [A¹_1i, A¹_2i].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from jointfree.config import Section
+from jointfree.control.kinematics.base import ParallelRobot, rotvec_from_pose
+from jointfree.control.kinematics.config_helpers import check_home, read_joint_limits
+from jointfree.errors import KinematicsError
+
+PAR4_AXES = (0, 1, 2, 5)
+ROD_CHAINS = (0, 1)  # chains 1 and 2 hang on the rod's far end D_21 (0-based indices)
+
+
+@dataclass(kw_only=True)
+class Par4Robot(ParallelRobot):
+    """Par4. Joint coordinates q_i: arm angles in rad (0 = horizontal, positive = down).
+
+    Attributes:
+        motor_points_m: (4, 3) A_0i, fixed frame.
+        motor_angles_rad: (4,) ψ_i, azimuth of each motor.
+        arm_length_m: l; forearm_length_m: L; forearm_width_m: H (parallelogram width).
+        rod_m: (3,) e = D_24D_21 at θ = 0, fixed-frame axes (the nacelle only translates).
+        attachments_m: (4, 3) c_i, forearm mid-points relative to their nacelle joint (D_24 or D_21).
+        amplification: κ, tool angle φ = κ·θ of the nacelle rod angle θ.
+        nacelle_angle_limit_rad: |θ| above this is outside the workspace.
+        elbow: −1 outward elbows (config "out", the default), +1 the other root of the IKM.
+    """
+
+    motor_points_m: np.ndarray = field(repr=False)
+    motor_angles_rad: np.ndarray = field(repr=False)
+    arm_length_m: float
+    forearm_length_m: float
+    forearm_width_m: float
+    rod_m: np.ndarray = field(repr=False)
+    attachments_m: np.ndarray = field(repr=False)
+    amplification: float
+    nacelle_angle_limit_rad: float = np.pi / 4
+    elbow: int = -1
+
+    @property
+    def n_legs(self) -> int:
+        return 4
+
+    # -- frames of each chain ---------------------------------------------------------------------
+    def radial(self) -> np.ndarray:
+        """r̂_i (4, 3)."""
+        c, s = np.cos(self.motor_angles_rad), np.sin(self.motor_angles_rad)
+        return np.stack([c, s, np.zeros(4)], axis=1)
+
+    def motor_axes(self) -> np.ndarray:
+        """z_p0i (4, 3), the motor axes (tangent to the motor circle)."""
+        c, s = np.cos(self.motor_angles_rad), np.sin(self.motor_angles_rad)
+        return np.stack([-s, c, np.zeros(4)], axis=1)
+
+    def arm_directions(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x_p0i, y_p0i), each (4, 3): arm directions and their derivatives d x_p0i / dq_i."""
+        q = np.asarray(q, dtype=float)[:, None]
+        r, z = self.radial(), np.array([0.0, 0.0, 1.0])
+        return np.cos(q) * r - np.sin(q) * z, -np.sin(q) * r - np.cos(q) * z
+
+    def nacelle_angle(self, T: np.ndarray) -> float:
+        """θ, the rod angle (rad) of a pose; raises if the pose is not a rotation about z or beyond the limit."""
+        rv = rotvec_from_pose(T)
+        if abs(rv[0]) > 1e-9 or abs(rv[1]) > 1e-9:
+            raise KinematicsError(f"{self.name}: the tool only turns about z, got rotation vector {rv}")
+        theta = float(rv[2]) / self.amplification
+        if abs(theta) > self.nacelle_angle_limit_rad:
+            raise KinematicsError(
+                f"{self.name}: tool angle {rv[2]:.4g} rad needs nacelle angle {theta:.4g} rad, beyond "
+                f"±{self.nacelle_angle_limit_rad:.4g}"
+            )
+        return theta
+
+    def rod_vectors(self, theta: float) -> np.ndarray:
+        """E D_0i (4, 3) in the fixed frame: R_z(θ)·e for chains 1, 2 and 0 for chains 3, 4."""
+        out = np.zeros((4, 3))
+        out[list(ROD_CHAINS)] = Rotation.from_rotvec([0.0, 0.0, theta]).apply(self.rod_m)
+        return out
+
+    def nacelle_points(self, T: np.ndarray) -> np.ndarray:
+        """N_i (4, 3): forearm mid-points on the nacelle, fixed frame."""
+        theta = self.nacelle_angle(T)
+        return T[:3, 3] + self.rod_vectors(theta) + self.attachments_m
+
+    # -- models -----------------------------------------------------------------------------------
+    def ikm(self, T: np.ndarray) -> np.ndarray:
+        p = self.nacelle_points(T) - self.motor_points_m
+        r = self.radial()
+        p_r = np.einsum("ij,ij->i", p, r)
+        p_z = p[:, 2]
+        l, L = self.arm_length_m, self.forearm_length_m
+        K = (np.einsum("ij,ij->i", p, p) + l**2 - L**2) / (2 * l)
+        rho = np.hypot(p_r, p_z)
+        ratio = K / np.maximum(rho, 1e-300)
+        if np.any(np.abs(ratio) > 1):
+            leg = int(np.argmax(np.abs(ratio))) + 1
+            raise KinematicsError(
+                f"{self.name}: pose out of reach of chain {leg} (arm cannot meet its forearm)"
+            )
+        gamma = np.arctan2(p_z, p_r)
+        # p_r cos q − p_z sin q = ρ cos(q + γ) = K.
+        return -gamma + self.elbow * np.arccos(ratio)
+
+    def observed_bars(self, T: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+        """(4, 2, 3): [A¹_1i, A¹_2i], the observed forearm bars, fixed frame."""
+        q = self.ikm(T) if q is None else q
+        x, _ = self.arm_directions(q)
+        half = 0.5 * self.forearm_width_m * self.motor_axes()
+        lower = self.motor_points_m + self.arm_length_m * x - half
+        upper = self.nacelle_points(T) - half
+        return np.stack([lower, upper], axis=1)
+
+    def dinv(self, T: np.ndarray) -> np.ndarray:
+        q = self.ikm(T)
+        bars = self.observed_bars(T, q)
+        u = (bars[:, 1] - bars[:, 0]) / self.forearm_length_m
+        _, y = self.arm_directions(q)
+        G1 = -self.arm_length_m * y  # Table V: G_1i = −l y_p0i
+        denom = np.einsum("ij,ij->i", u, G1)
+        if np.any(np.abs(denom) < 1e-12):
+            raise KinematicsError(f"{self.name}: serial singularity (a forearm is aligned with its arm)")
+        ED = self.rod_vectors(self.nacelle_angle(T))
+        # u_iᵀ G¹_2i τ = u_iᵀ V_E + u_iᵀ(Ω × ED_i) = u_iᵀ V_E + (ED_i × u_i)ᵀ Ω.
+        R = T[:3, :3]
+        row_v = -(u @ R) / denom[:, None]  # per unit of mobile-frame v
+        row_w = -np.cross(ED, u)[:, 2] / self.amplification / denom  # per unit of ω_z
+        return np.hstack([row_v, row_w[:, None]])
+
+    def leg_segments(self, T: np.ndarray) -> np.ndarray:
+        return self.observed_bars(T)
+
+    def workspace_half_range(self) -> np.ndarray:
+        span = 0.25 * (self.arm_length_m + self.forearm_length_m)
+        return np.array(
+            [span, span, 0.5 * span, 0.8 * self.nacelle_angle_limit_rad * abs(self.amplification)]
+        )
+
+
+def from_config(root: Section, name: str, kind: str) -> Par4Robot:
+    geo = root.section("geometry", required=True)
+    base_radius = geo.number("base_radius", positive=True)
+    angles_deg = geo.vector("motor_angles_deg", 4, [135.0, 225.0, 315.0, 45.0])
+    l = geo.number("arm_length", positive=True)
+    L = geo.number("forearm_length", positive=True)
+    H = geo.number("forearm_width", positive=True)
+    rod = geo.vector("nacelle_rod", 3)
+    att = geo.matrix("nacelle_attachments", 4, 3)
+    kappa = geo.number("amplification")
+    if abs(kappa) < 1e-6:
+        raise geo.error("amplification", f"expected a non-zero number, got {kappa}")
+    theta_max = geo.number("nacelle_angle_limit_deg", 45.0, positive=True, max_value=89.0)
+    elbow = geo.string("elbow", "out", choices=("out", "in"))
+    limits = read_joint_limits(geo, "joint_limits", 4)
+    radius = geo.number("leg_radius", 0.01, positive=True)
+    geo.finish()
+    home = root.section("home", required=True)
+    home_pose = home.vector("pose", 4)
+    home.finish()
+    psi = np.radians(angles_deg)
+    robot = Par4Robot(
+        name=name,
+        kind=kind,
+        joint_limits=limits,
+        leg_radius_m=radius,
+        home_T=np.eye(4),
+        twist_axes=PAR4_AXES,
+        source=root.source,
+        motor_points_m=base_radius * np.stack([np.cos(psi), np.sin(psi), np.zeros(4)], axis=1),
+        motor_angles_rad=psi,
+        arm_length_m=l,
+        forearm_length_m=L,
+        forearm_width_m=H,
+        rod_m=rod,
+        attachments_m=att,
+        amplification=kappa,
+        nacelle_angle_limit_rad=float(np.radians(theta_max)),
+        elbow=-1 if elbow == "out" else 1,
+    )
+    robot.home_T = robot.pose(home_pose)
+    check_home(root, robot, True)
+    return robot

@@ -1,0 +1,248 @@
+"""A minimal, fast closed loop for sweeps, tests and the papers' reproductions — no bus, no images.
+
+camera (geometric features of the TRUE pose, with noise) → law → q̇ → actuator effects → TRUE joints
+→ TRUE pose by FK of the TRUE geometry. The law only ever sees the :class:`Measurement`; the truth
+stays here, for the trace. The full loop through the virtual CAN bus and rendered images is
+``jointfree.control.loop``; this one exists because a 3 s run takes milliseconds.
+
+Noise models of the geometric camera:
+- pose noise (σ_t m, σ_r rad): Gaussian on the pattern translation and rotation vector (paper 000
+  §5.3: "in the order of 0.5 mm and 0.001 rad");
+- pixel noise σ px and pixel rounding of each edge (paper 003 §5.1): each limb edge is cut by the image
+  border at two points, which are (noised and) rounded to whole pixels, and the edge is recomputed
+  through them; leg directions and Plücker moments are then rebuilt from the measured edges (paper
+  003 eqs 8, 12–13), as a real camera would give them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, pose_from_rotvec, rotvec_from_pose
+from jointfree.control.laws.base import CameraExtrinsics, Law, LawOutput
+from jointfree.control.laws.interaction import LineModel, edges_from_lines, lines_from_edges, transform_lines
+from jointfree.errors import KinematicsError
+from jointfree.sim_backends.effects import ActuatorEffects, EffectSpec
+from jointfree.vision.camera_model import CameraModel
+from jointfree.vision.features import Measurement
+
+
+class GeometricFeatureCamera:
+    """Features of the true robot at the true pose, in the camera frame, with the noise models above.
+
+    Args:
+        robot_true: the TRUE geometry (may differ from the model the law uses).
+        camera: a ``CameraSetup`` or :class:`CameraExtrinsics`.
+        model: intrinsics for pixel noise / rounding (default: ``camera.model`` if it has one).
+        pose_noise: (σ_t m, σ_r rad) on the pattern pose.
+        pixel_noise_px: σ of the Gaussian noise on each edge's two border points, px.
+        round_px: round those points to whole pixels (paper 003 §5.1).
+        rng: ``np.random.default_rng(seed)``.
+    """
+
+    def __init__(
+        self,
+        robot_true: ParallelRobot,
+        camera: Any,
+        *,
+        model: CameraModel | None = None,
+        pose_noise: tuple[float, float] = (0.0, 0.0),
+        pixel_noise_px: float = 0.0,
+        round_px: bool = False,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        self.robot = robot_true
+        self.extrinsics = CameraExtrinsics.from_setup(camera)
+        self.model = model if model is not None else getattr(camera, "model", None)
+        self.pose_noise = (float(pose_noise[0]), float(pose_noise[1]))
+        self.pixel_noise_px = float(pixel_noise_px)
+        self.round_px = bool(round_px)
+        if (self.round_px or self.pixel_noise_px > 0) and self.model is None:
+            raise ValueError("pixel noise or rounding needs camera intrinsics (model=CameraModel)")
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.lines = LineModel(robot_true)
+
+    def measure(self, base_T_platform: np.ndarray, timestamp_s: float) -> Measurement:
+        ext = self.extrinsics
+        cTp = ext.cam_T_pattern_from_platform(base_T_platform)
+        st, sr = self.pose_noise
+        if st > 0 or sr > 0:
+            noise = pose_from_rotvec(self.rng.normal(0.0, st, 3), self.rng.normal(0.0, sr, 3))
+            cTp = cTp @ noise
+        u_b, h_b = self.lines.lines(base_T_platform)
+        edges = directions = moments = None
+        valid = None
+        if ext.mount == "eye_to_hand":
+            u_c, h_c = transform_lines(ext.cam_T_base, u_b, h_b)  # type: ignore[attr-defined]
+            edges = edges_from_lines(u_c, h_c, self.robot.leg_radius_m)
+            valid = np.ones(edges.shape[:2], dtype=bool)
+            if self.round_px or self.pixel_noise_px > 0:
+                edges, valid = self._pixelate(edges)
+                # a lost edge is never silently wrong: flagged invalid, its leg's lines zeroed
+                bad = ~np.all(valid, axis=1)
+                dummy = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+                directions, moments = lines_from_edges(np.where(bad[:, None, None], dummy, edges), self.robot.leg_radius_m)
+                directions[bad] = 0.0
+                moments[bad] = 0.0
+            else:
+                directions, moments = u_c, h_c
+        return Measurement(
+            timestamp_s=float(timestamp_s),
+            cam_T_pattern=cTp,
+            edges=edges,
+            edge_valid=valid,
+            directions=directions,
+            moments=moments,
+        )
+
+    def _pixelate(self, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        assert self.model is not None
+        pts = self.model.normal_to_border_points(edges)  # (n, 2, 2 points, 2)
+        valid = np.all(np.isfinite(pts), axis=(-1, -2))
+        if self.pixel_noise_px > 0:
+            pts = pts + self.rng.normal(0.0, self.pixel_noise_px, pts.shape)
+        if self.round_px:
+            pts = np.round(pts)
+        safe = np.where(valid[..., None, None], pts, 0.0)
+        n = self.model.border_points_to_normal(safe)
+        # keep the orientation of each edge normal (eqs 6–7 fix it; two points only fix the line)
+        sign = np.sign(np.einsum("...i,...i->...", n, edges))
+        n = n * np.where(sign == 0, 1.0, sign)[..., None]
+        degenerate = ~np.all(np.isfinite(n), axis=-1) | np.all(safe[..., 0, :] == safe[..., 1, :], axis=-1)
+        valid = valid & ~degenerate
+        return np.where(valid[..., None], n, 0.0), valid
+
+
+class KinematicPlant:
+    """True joints integrated from the actual joint velocities; true pose by FK of the true geometry.
+
+    Args:
+        robot_true: the TRUE geometry.
+        base_T_start: (4, 4) initial true pose.
+        effects: actuator effects (``EffectSpec`` list or an ``ActuatorEffects``), applied at ``dt_s``.
+        dt_s: plant step, s (1 kHz default, as the simulator's plant).
+    """
+
+    def __init__(
+        self,
+        robot_true: ParallelRobot,
+        base_T_start: np.ndarray,
+        *,
+        effects: Sequence[EffectSpec] | ActuatorEffects | None = None,
+        dt_s: float = 1e-3,
+    ) -> None:
+        self.robot = robot_true
+        self.T = np.array(base_T_start, dtype=float)
+        self.q = robot_true.ikm(self.T)
+        self.dt_s = float(dt_s)
+        if effects is None or isinstance(effects, ActuatorEffects):
+            self.effects = effects
+        else:
+            self.effects = ActuatorEffects(list(effects), robot_true.n_legs, self.dt_s) if effects else None
+        self.lo, self.hi = robot_true.joint_limits[:, 0], robot_true.joint_limits[:, 1]
+
+    def advance(self, qdot_cmd: np.ndarray, duration_s: float) -> None:
+        """Hold ``qdot_cmd`` (n,) for ``duration_s``, then update the true pose."""
+        steps = max(1, round(duration_s / self.dt_s))
+        if self.effects is None:
+            self.q = np.clip(self.q + qdot_cmd * steps * self.dt_s, self.lo, self.hi)
+        else:
+            origin = self.q - self.effects.joint_m  # joint displacement counted from here
+            for _ in range(steps):
+                v = self.effects.step(qdot_cmd)
+                q = self.q + v * self.dt_s
+                stopped = (q < self.lo) | (q > self.hi)
+                if np.any(stopped):
+                    q = np.clip(q, self.lo, self.hi)
+                    self.effects.hold_joint(stopped, q - origin)
+                self.q = q
+        self.T = self.robot.fkm(self.q, self.T)
+
+
+@dataclass
+class Trace:
+    """What a closed-loop run did (TRUE poses, for evaluation only)."""
+
+    t_s: np.ndarray
+    base_T_platform: np.ndarray  # (k, 4, 4) true poses at each frame
+    error_norm: np.ndarray
+    gain: np.ndarray
+    cond_interaction: np.ndarray
+    cond_dinv: np.ndarray
+    qdot: np.ndarray  # (k, n) commands
+    twist: np.ndarray  # (k, dof)
+    stop_reason: str | None = None
+    stop_message: str = ""
+    stop_time_s: float | None = None
+    outputs: list[LawOutput] = field(default_factory=list, repr=False)
+
+    def errors_to(self, base_T_target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(position error m (k,), orientation error rad (k,)) of the true platform to a target."""
+        inv_target = inverse_pose(base_T_target)
+        d = np.einsum("ij,kjl->kil", inv_target, self.base_T_platform)
+        pos = np.linalg.norm(d[:, :3, 3], axis=1)
+        cos = np.clip((np.trace(d[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+        return pos, np.arccos(cos)
+
+    def overshoot_m(self, base_T_start: np.ndarray, base_T_target: np.ndarray) -> float:
+        """Largest excursion past the target along the start→target translation, m (0 = none)."""
+        d = base_T_target[:3, 3] - base_T_start[:3, 3]
+        nd = float(np.linalg.norm(d))
+        if nd == 0:
+            return 0.0
+        along = (self.base_T_platform[:, :3, 3] - base_T_target[:3, 3]) @ (d / nd)
+        return float(max(0.0, along.max()))
+
+
+def run_closed_loop(
+    law: Law,
+    plant: KinematicPlant,
+    camera: GeometricFeatureCamera,
+    *,
+    duration_s: float,
+    rate_hz: float = 100.0,
+    keep_outputs: bool = False,
+) -> Trace:
+    """Run camera → law → plant at ``rate_hz`` for ``duration_s``; stops (holds) on a law stop."""
+    n_frames = int(math.floor(duration_s * rate_hz + 1e-9)) + 1
+    period = 1.0 / rate_hz
+    n, dof = plant.robot.n_legs, law.robot.dof
+    t = np.zeros(n_frames)
+    Ts = np.zeros((n_frames, 4, 4))
+    en, gain, cn, cd = (np.full(n_frames, np.nan) for _ in range(4))
+    qd = np.zeros((n_frames, n))
+    tw = np.zeros((n_frames, dof))
+    outputs: list[LawOutput] = []
+    stop_reason, stop_msg, stop_t = None, "", None
+    for k in range(n_frames):
+        tk = k * period
+        t[k] = tk
+        Ts[k] = plant.T
+        out = law.compute(camera.measure(plant.T, tk))
+        if keep_outputs:
+            outputs.append(out)
+        en[k], gain[k], cn[k], cd[k] = out.error_norm, out.gain, out.cond_interaction, out.cond_dinv
+        qd[k], tw[k] = out.qdot, out.twist
+        if out.stop_reason is not None:
+            stop_reason, stop_msg, stop_t = out.stop_reason, out.stop_message, tk
+            t, Ts, en, gain, cn, cd, qd, tw = (a[: k + 1] for a in (t, Ts, en, gain, cn, cd, qd, tw))
+            break
+        if k < n_frames - 1:
+            try:
+                plant.advance(out.qdot, period)
+            except KinematicsError as exc:  # the TRUE robot left its workspace: end the run, say why
+                stop_reason, stop_msg, stop_t = "plant", str(exc), tk
+                t, Ts, en, gain, cn, cd, qd, tw = (a[: k + 1] for a in (t, Ts, en, gain, cn, cd, qd, tw))
+                break
+    return Trace(t, Ts, en, gain, cn, cd, qd, tw, stop_reason, stop_msg, stop_t, outputs)
+
+
+def pose_distance(a_T: np.ndarray, b_T: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation rad) between two poses."""
+    d = inverse_pose(a_T) @ b_T
+    return float(np.linalg.norm(d[:3, 3])), float(np.linalg.norm(rotvec_from_pose(d)))

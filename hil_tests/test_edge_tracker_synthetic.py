@@ -1,0 +1,214 @@
+"""The moving-edge tracker on synthetic images with exact truth: anti-aliased shaded cylinders rendered
+by ray casting at sub-pixel precision (4×4 supersampling) over a textured background.
+
+Proves: limb edges within 0.3 px of the truth at 1024×768 (with and without lens distortion), leg
+directions (eq 8) and moments (eqs 12–13) close to the truth, survival of partial occlusion, a lost
+flag (never a wrong line) under full occlusion or a far-off prediction, and LSD re-acquisition."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jointfree.errors import CameraError
+from jointfree.vision.camera_model import CameraModel
+from jointfree.vision.edge_tracker import EdgeTracker, EdgeTrackerParams, LegEdgeTracker
+from jointfree.vision.lines import angle_between_normals, limb_normals, line_distance_px, plucker_from_points
+
+SS = 4  # supersampling per axis
+SHADE = 60.0  # grey levels of shading across a leg (55 at the limbs, 115 on the axis)
+
+
+def render(
+    cam: CameraModel,
+    segments: np.ndarray,
+    radius_m: float,
+    rng: np.random.Generator,
+    *,
+    noise: float = 1.0,
+    occluders_px: list[tuple[int, int, int, int]] | None = None,
+) -> np.ndarray:
+    """Grey uint8 image of cylinders (axis segments (n, 2, 3), camera frame) — each pixel the mean of
+    SS×SS ray casts through the (distorted) camera; the nearest cylinder hides the ones behind it."""
+    H, W = cam.height, cam.width
+    vv, uu = np.mgrid[0:H, 0:W].astype(float)
+    img = 170.0 + 35.0 * np.sin(uu / 41.0) * np.cos(vv / 29.0) + 0.04 * (uu - W / 2)
+    for seg in segments:
+        # Bounding box of the leg's projection (plus the radius), in pixels.
+        px = cam.project(seg)
+        r_px = radius_m * cam.fx / seg[:, 2].min() + 4
+        u0, v0 = np.floor(np.maximum(px.min(0) - r_px, 0)).astype(int)
+        u1, v1 = np.ceil(np.minimum(px.max(0) + r_px, [W - 1, H - 1])).astype(int)
+        sub = (np.arange(SS) + 0.5) / SS - 0.5
+        us = (np.arange(u0, u1 + 1)[:, None] + sub[None, :]).reshape(-1)
+        vs = (np.arange(v0, v1 + 1)[:, None] + sub[None, :]).reshape(-1)
+        U, V = np.meshgrid(us, vs)
+        xy = cam.normalize(np.column_stack([U.ravel(), V.ravel()]))
+        r = np.column_stack([xy, np.ones(len(xy))])  # rays (not unit)
+        A, B = seg
+        L = np.linalg.norm(B - A)
+        u = (B - A) / L
+        # Closest approach between the ray t·r and the axis A + s·u.
+        w0 = -A
+        a, b, c = np.sum(r * r, 1), r @ u, 1.0
+        d, e = r @ w0, u @ w0
+        den = a * c - b * b
+        t = (b * e - c * d) / den
+        s = (a * e - b * d) / den
+        dist = np.linalg.norm(t[:, None] * r - (A + s[:, None] * u), axis=1)
+        inside = (dist < radius_m) & (s >= 0) & (s <= L)
+        shade = 55.0 + SHADE * np.sqrt(np.clip(1.0 - (dist / radius_m) ** 2, 0.0, 1.0))
+        patch = img[v0 : v1 + 1, u0 : u1 + 1]
+        hi = np.repeat(np.repeat(patch, SS, 0), SS, 1).ravel()
+        hi = np.where(inside, shade, hi).reshape(len(vs), len(us))
+        img[v0 : v1 + 1, u0 : u1 + 1] = hi.reshape(v1 - v0 + 1, SS, u1 - u0 + 1, SS).mean(axis=(1, 3))
+    for uo0, vo0, uo1, vo1 in occluders_px or []:
+        img[vo0:vo1, uo0:uo1] = 120.0 + 30.0 * np.sin(uu[vo0:vo1, uo0:uo1] / 7.0)
+    img += rng.normal(0.0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def _legs() -> np.ndarray:
+    """Four leg axes (n, 2, 3) in the camera frame, ~1 m away, spread over the image, one nearly
+    horizontal, one oblique, like hexapod legs."""
+    return np.array(
+        [
+            [[-0.35, -0.25, 1.1], [-0.25, 0.25, 0.95]],
+            [[0.05, -0.3, 1.2], [0.12, 0.28, 1.0]],
+            [[0.3, 0.2, 0.9], [0.42, -0.25, 1.05]],
+            [[-0.3, 0.3, 1.05], [0.25, 0.33, 1.15]],
+        ]
+    )
+
+
+RADIUS = 0.02
+
+
+def _truth(segments: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    u, h = plucker_from_points(segments[:, 0], segments[:, 1])
+    return limb_normals(u, h, RADIUS), u, h
+
+
+def _check_accuracy(cam: CameraModel, meas_edges: np.ndarray, true_edges: np.ndarray) -> float:
+    err = line_distance_px(cam, meas_edges.reshape(-1, 3), true_edges.reshape(-1, 3))
+    return float(np.max(err))
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_limb_edges_within_0_3_px_at_1024x768(distorted: bool) -> None:
+    dist = np.array([-0.12, 0.05, 0.0005, -0.0004, 0.0]) if distorted else None
+    cam = CameraModel.default(1024, 768, 60.0, dist=dist)
+    legs = _legs()
+    img = render(cam, legs, RADIUS, np.random.default_rng(1))
+    true_edges, u, h = _truth(legs)
+    tracker = LegEdgeTracker(cam, RADIUS)
+    # Start from a model that is slightly wrong (3 mm, 5 mrad), as a real first prediction is.
+    rot = np.array([[1, -0.005, 0], [0.005, 1, 0], [0, 0, 1]])
+    model = legs @ rot.T + np.array([0.003, -0.002, 0.0])
+    meas = tracker.track(img, 0.0, model)
+    assert meas.edge_valid is not None and meas.edge_valid.all(), tracker.last_result.reason  # type: ignore[union-attr]
+    assert meas.edges is not None and meas.directions is not None and meas.moments is not None
+    err_px = _check_accuracy(cam, meas.edges, true_edges)
+    assert err_px < 0.3, f"edge error {err_px:.3f} px"
+    # Orientation follows the model's (paper 003 eqs 6–7), so the law's n × n* makes sense.
+    assert (np.sum(meas.edges * true_edges, axis=-1) > 0.99).all()
+    ang = np.arccos(np.clip(np.sum(meas.directions * u, axis=1), -1, 1))
+    # Direction error is edge error / sin(angle between the two limb planes) ≈ 0.1 px / 900 px / 0.04:
+    assert ang.max() < 5e-3, f"direction error {ang.max() * 1e3:.2f} mrad"
+    rel_h = np.linalg.norm(meas.moments - h, axis=1) / np.linalg.norm(h, axis=1)
+    assert rel_h.max() < 0.03
+
+
+def test_second_frame_from_last_measurement_is_as_accurate() -> None:
+    cam = CameraModel.default()
+    legs = _legs()
+    rng = np.random.default_rng(2)
+    tracker = LegEdgeTracker(cam, RADIUS)
+    tracker.track(render(cam, legs, RADIUS, rng), 0.0, legs)
+    moved = legs + np.array([0.004, 0.002, 0.0])  # ~3 px of motion
+    meas = tracker.track(render(cam, moved, RADIUS, rng), 0.04)
+    assert meas.edge_valid is not None and meas.edge_valid.all()
+    assert meas.edges is not None
+    assert _check_accuracy(cam, meas.edges, _truth(moved)[0]) < 0.3
+
+
+def test_partial_occlusion_is_survived() -> None:
+    cam = CameraModel.default()
+    legs = _legs()[:2]
+    true_edges = _truth(legs)[0]
+    # Hide the middle third of leg 2 under a textured block.
+    px = cam.project(legs[1])
+    mid = px.mean(0)
+    occ = (int(mid[0]) - 60, int(mid[1]) - 90, int(mid[0]) + 60, int(mid[1]) + 90)
+    img = render(cam, legs, RADIUS, np.random.default_rng(3), occluders_px=[occ])
+    meas = LegEdgeTracker(cam, RADIUS).track(img, 0.0, legs)
+    assert meas.edge_valid is not None and meas.edge_valid.all()
+    assert meas.edges is not None
+    assert _check_accuracy(cam, meas.edges, true_edges) < 0.3
+
+
+def test_full_occlusion_gives_lost_not_a_wrong_line() -> None:
+    cam = CameraModel.default()
+    legs = _legs()[:2]
+    px = cam.project(legs[1])
+    lo, hi = px.min(0) - 60, px.max(0) + 60
+    occ = (int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))
+    img = render(cam, legs, RADIUS, np.random.default_rng(4), occluders_px=[occ])
+    meas = LegEdgeTracker(cam, RADIUS).track(img, 0.0, legs)
+    assert meas.edge_valid is not None and meas.edges is not None
+    assert meas.edge_valid[0].all()
+    assert not meas.edge_valid[1].any()
+    assert np.all(meas.edges[1] == 0.0)  # zeros, flagged: never a NaN, never a guess
+    assert meas.is_finite()
+
+
+def test_prediction_beyond_search_range_is_lost_then_reacquired_with_lsd() -> None:
+    cam = CameraModel.default()
+    legs = _legs()[:1]
+    img = render(cam, legs, RADIUS, np.random.default_rng(5))
+    true_edges = _truth(legs)[0]
+    # The prediction is 20 px off, beyond the ±8 px search of the moving edges.
+    far = legs + np.array([0.0225, 0.0, 0.0])  # 0.0225 m at ~1 m, f ≈ 887 px
+    params = EdgeTrackerParams()
+    plain = LegEdgeTracker(cam, RADIUS, params, reacquire=False).track(img, 0.0, far)
+    assert plain.edge_valid is not None and not plain.edge_valid.any()
+    meas = LegEdgeTracker(cam, RADIUS, params, reacquire=True).track(img, 0.0, far)
+    assert meas.edge_valid is not None and meas.edge_valid.all()
+    assert meas.edges is not None
+    assert _check_accuracy(cam, meas.edges, true_edges) < 0.3
+
+
+def test_jump_is_refused() -> None:
+    """A line fitted far from its prediction is not accepted, even when it is well supported."""
+    cam = CameraModel.default()
+    legs = _legs()[:1]
+    img = render(cam, legs, RADIUS, np.random.default_rng(6))
+    true_edges = _truth(legs)[0, 0]
+    pts = cam.normal_to_border_points(true_edges)
+    shifted = cam.border_points_to_normal(pts + np.array([5.0, 0.0]))
+    strict = EdgeTracker(cam, EdgeTrackerParams(max_jump_px=2.0))
+    res = strict.track(img, shifted[None])
+    assert not res.valid[0] and "jumped" in res.reason[0]
+    ok = EdgeTracker(cam).track(img, shifted[None])
+    assert ok.valid[0]
+    assert line_distance_px(cam, ok.normals[0], true_edges) < 0.3
+    assert angle_between_normals(ok.normals[0], true_edges) < 1e-3
+
+
+def test_bad_image_is_a_clear_error() -> None:
+    cam = CameraModel.default()
+    tracker = EdgeTracker(cam)
+    with pytest.raises(CameraError, match="image is 10×10"):
+        tracker.track(np.zeros((10, 10), np.uint8), np.array([[1.0, 0.0, 0.0]]))
+    with pytest.raises(CameraError, match="no prediction yet"):
+        LegEdgeTracker(cam, RADIUS).track(np.zeros((768, 1024), np.uint8), 0.0)
+
+
+def test_same_seed_same_result() -> None:
+    cam = CameraModel.default()
+    legs = _legs()
+    img = render(cam, legs, RADIUS, np.random.default_rng(7))
+    a = LegEdgeTracker(cam, RADIUS).track(img, 0.0, legs)
+    b = LegEdgeTracker(cam, RADIUS).track(img, 0.0, legs)
+    assert a.edges is not None and b.edges is not None
+    np.testing.assert_array_equal(a.edges, b.edges)

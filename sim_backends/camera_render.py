@@ -1,0 +1,490 @@
+"""The rendering camera: grey images of the robot's cylindrical legs and its patterned plate.
+
+Per-pixel ray casting, vectorized with numpy over the pixels that an object can cover (a conservative
+mask drawn with OpenCV from its distorted projection), with a z-buffer so that a leg in front hides the
+one behind (paper 001 §8). Frames: the camera frame (OpenCV axes), metres; pixel centres at integers.
+
+* Rays: every pixel's undistorted normalized coordinates (x, y) are computed once per camera
+  (``cv2.undistortPoints``, iterated), so OpenCV's lens distortion is rendered exactly — a straight leg
+  is curved in the image as it is in a real one.
+* Legs: finite cylinders of radius R. Their silhouette is bounded by the two limb edges of paper 003
+  eqs 6–7 (interpretation-plane normals n¹, n²); each pixel's coverage of each limb is the exact area
+  of the pixel square on the inner side of the limb line (box filter), so a rendered edge sits where the
+  analytic projection puts it, to a small fraction of a pixel. Shading: Lambert + ambient.
+* Plate and pattern: a convex plate in the pattern plane, its outline anti-aliased the same way; the
+  print (chessboard or AprilTag 36h11 cells from ``cv2.aruco.generateImageMarker``) is box-filtered
+  analytically over each pixel's footprint in the plane (exact for the separable box filter).
+* Background: plain or a smooth random texture; optional occluders (a card in front of a leg).
+* Sensor: exposure gain, Gaussian read noise (drawn from a seeded bank of noise fields shifted at random
+  — a full-frame normal draw per frame would cost more than the whole render), rounding to uint8.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from jointfree.control.kinematics.base import inverse_pose
+from jointfree.vision.camera_setup import CameraSetup
+from jointfree.vision.lines import limb_normals
+
+_NOISE_BANK = 4
+_NOISE_PAD = 64
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Appearance of the scene and of the sensor (grey levels in DN of the 8-bit output).
+
+    Attributes:
+        background: ``plain`` or ``textured``.
+        background_dn: mean background level.
+        leg_albedo_dn: level of a leg surface facing the light.
+        plate_albedo_dn: level of the bare plate; white and black of the print are ``print_white_dn``
+            and ``print_black_dn``.
+        ambient: fraction of light that does not depend on the surface orientation.
+        sensor_noise_dn: σ of the Gaussian read noise (0: none).
+        occluder_dn: level of an occluding card.
+    """
+
+    background: str = "textured"
+    background_dn: float = 55.0
+    leg_albedo_dn: float = 215.0
+    plate_albedo_dn: float = 120.0
+    print_white_dn: float = 235.0
+    print_black_dn: float = 20.0
+    ambient: float = 0.5
+    sensor_noise_dn: float = 1.0
+    occluder_dn: float = 90.0
+
+    def __post_init__(self) -> None:
+        if self.background not in ("plain", "textured"):
+            raise ValueError(f"RenderOptions: background must be plain or textured, got {self.background!r}")
+        if not 0.0 <= self.ambient <= 1.0:
+            raise ValueError(f"RenderOptions: ambient must be in [0, 1], got {self.ambient}")
+        if self.sensor_noise_dn < 0:
+            raise ValueError(f"RenderOptions: sensor_noise_dn must be >= 0, got {self.sensor_noise_dn}")
+
+
+def _edge_coverage(d: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
+    """Area of a unit pixel square on the inner side of a line at signed distance ``d`` (px, > 0 inside)
+    from its centre, for a line normal with |components| (ca, cb) (unit vector). Exact box filter;
+    the formula runs only on the band of pixels the line crosses (|d| < 1/√2)."""
+    cov = (d > 0).astype(np.float32)
+    band = np.flatnonzero(np.abs(d) < 0.7072)
+    if band.size == 0:
+        return cov
+    db = d[band]
+    ca_b = ca[band] if np.ndim(ca) else ca
+    cb_b = cb[band] if np.ndim(cb) else cb
+    a = np.maximum(ca_b, cb_b)
+    b = np.minimum(ca_b, cb_b)
+    lin = (a - b) * 0.5
+    full = (a + b) * 0.5
+    ad = np.abs(db)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corner = np.where(b > 1e-6, (full - ad) ** 2 / (2.0 * a * b), 0.0)
+    inner = np.where(ad <= lin, 0.5 + ad / np.maximum(a, 1e-6), 1.0 - corner)
+    inner = np.where(ad >= full, 1.0, inner)
+    # inner is the coverage for d >= 0; by symmetry 1 - inner for d < 0.
+    cov[band] = np.where(db >= 0, inner, 1.0 - inner)
+    return cov
+
+
+class Renderer:
+    """Renders the robot seen by ``setup``'s camera (see module docstring).
+
+    Args:
+        setup: the camera setup (intrinsics with distortion, mount, pattern).
+        radius_m: leg radius (TRUE geometry), m.
+        plate_outline_pattern: (m, 2) convex outline of the plate in the pattern plane (pattern-frame x,
+            y, m); default: the printed area with its white margin plus 10 %.
+        options: appearance and sensor noise.
+        seed: seed of the static background texture and of the noise bank.
+    """
+
+    def __init__(
+        self,
+        setup: CameraSetup,
+        radius_m: float,
+        plate_outline_pattern: np.ndarray | None = None,
+        options: RenderOptions | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.setup = setup
+        self.model = setup.model
+        self.radius_m = float(radius_m)
+        self.options = options or RenderOptions()
+        W, H = self.model.width, self.model.height
+        self.shape = (H, W)
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        px = np.column_stack([u.ravel(), v.ravel()])
+        xy = self.model.normalize(px)
+        self._x = xy[:, 0].astype(np.float32)
+        self._y = xy[:, 1].astype(np.float32)
+        # Jacobian of the normalized coordinates with respect to the pixel (per pixel with distortion).
+        if self.model.has_distortion:
+            X = xy[:, 0].reshape(H, W)
+            Y = xy[:, 1].reshape(H, W)
+            self._jxu = np.gradient(X, axis=1).ravel().astype(np.float32)
+            self._jxv = np.gradient(X, axis=0).ravel().astype(np.float32)
+            self._jyu = np.gradient(Y, axis=1).ravel().astype(np.float32)
+            self._jyv = np.gradient(Y, axis=0).ravel().astype(np.float32)
+        else:
+            Ki = self.model.K_inv
+            self._jxu = np.float32(Ki[0, 0])  # type: ignore[assignment]
+            self._jxv = np.float32(Ki[0, 1])  # type: ignore[assignment]
+            self._jyu = np.float32(0.0)  # type: ignore[assignment]
+            self._jyv = np.float32(Ki[1, 1])  # type: ignore[assignment]
+        self._light = np.array([-0.35, -0.6, -0.72]) / np.linalg.norm([-0.35, -0.6, -0.72])
+        rng = np.random.default_rng(seed)
+        self._background = self._make_background(rng)
+        self._noise_bank = rng.standard_normal((_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32)
+        pat = setup.pattern
+        hx, hy = pat.half_extent_m()
+        if plate_outline_pattern is None:
+            s = 1.1 if pat.kind != "none" else 1.0
+            hx, hy = (max(hx, 0.02) * s, max(hy, 0.02) * s)
+            plate_outline_pattern = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+        hull = cv2.convexHull(np.asarray(plate_outline_pattern, dtype=np.float32)).reshape(-1, 2)
+        self.plate_outline = hull.astype(np.float64)
+        self._grid, self._cell_m, self._grid_origin = self._make_print_grid()
+
+    # -- static parts ---------------------------------------------------------------------------
+    def _make_background(self, rng: np.random.Generator) -> np.ndarray:
+        H, W = self.shape
+        o = self.options
+        if o.background == "plain":
+            return np.full(self.shape, o.background_dn, dtype=np.float32)
+        img = np.zeros(self.shape, dtype=np.float32)
+        # A few octaves of blurred noise: a wall / floor texture with edges weaker than the legs'.
+        for scale, amp in ((64, 14.0), (16, 6.0), (4, 3.0)):
+            small = rng.standard_normal((H // scale + 2, W // scale + 2)).astype(np.float32)
+            img += amp * cv2.resize(small, (W, H), interpolation=cv2.INTER_CUBIC)
+        return np.asarray(o.background_dn + img, dtype=np.float32)
+
+    def _make_print_grid(self) -> tuple[np.ndarray, float, np.ndarray]:
+        """The print as a grid of cells with reflectance levels (DN), padded with plate cells; cell size,
+        and the pattern-frame (x, y) of the grid's top-left corner."""
+        pat = self.setup.pattern
+        o = self.options
+        if pat.kind == "chessboard":
+            nx, ny = pat.cols + 1, pat.rows + 1  # squares
+            j, i = np.meshgrid(np.arange(nx), np.arange(ny))
+            board = np.where((i + j) % 2 == 0, o.print_black_dn, o.print_white_dn)
+            cell = pat.square_m
+        elif pat.kind == "apriltag":
+            d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+            marker = cv2.aruco.generateImageMarker(d, pat.tag_id, pat.tag_cells, borderBits=1)
+            board = np.where(marker > 127, o.print_white_dn, o.print_black_dn)
+            cell = pat.tag_size_m / pat.tag_cells
+        else:
+            board = np.zeros((0, 0))
+            cell = 0.01
+        ny, nx = board.shape
+        # One ring of white margin (part of the print), then rings of bare plate (index clipping).
+        g = np.full((ny + 6, nx + 6), o.plate_albedo_dn, dtype=np.float32)
+        if board.size:
+            g[2:-2, 2:-2] = o.print_white_dn
+            g[3:-3, 3:-3] = board
+        origin = np.array([-(nx + 6) * cell / 2.0, -(ny + 6) * cell / 2.0])
+        return g, float(cell), origin
+
+    # -- per-frame ------------------------------------------------------------------------------
+    def _mask_indices(self, pts_cam: np.ndarray, halfwidth_px: float, closed: bool) -> np.ndarray:
+        """Flat indices of the pixels within ``halfwidth_px`` of the distorted image of the polyline
+        (closed: the filled polygon) through ``pts_cam`` (m, 3) camera-frame points (all z > 0)."""
+        H, W = self.shape
+        px = self.model.project(pts_cam)
+        if not np.all(np.isfinite(px)):
+            return np.zeros(0, dtype=np.intp)
+        hw = int(np.ceil(halfwidth_px)) + 2
+        x0 = max(int(np.floor(px[:, 0].min())) - hw, 0)
+        x1 = min(int(np.ceil(px[:, 0].max())) + hw, W - 1)
+        y0 = max(int(np.floor(px[:, 1].min())) - hw, 0)
+        y1 = min(int(np.ceil(px[:, 1].max())) + hw, H - 1)
+        if x1 < x0 or y1 < y0:
+            return np.zeros(0, dtype=np.intp)
+        mask = np.zeros((y1 - y0 + 1, x1 - x0 + 1), dtype=np.uint8)
+        shift = 4
+        pts = np.round((px - [x0, y0]) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
+        if closed:
+            cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
+        cv2.polylines(mask, [pts], closed, 1, thickness=2 * hw + 1, lineType=cv2.LINE_8, shift=shift)
+        rr, cc = np.nonzero(mask)
+        return np.asarray((rr + y0) * W + (cc + x0), dtype=np.intp)
+
+    def _line_distance(self, n: np.ndarray, idx: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Signed pixel distance (> 0 on the side where n·(x, y, 1) < 0) of the pixels to the image of
+        the plane with normal ``n`` (3,), and the |components| of its pixel-space normal."""
+        n = n.astype(np.float32)
+        f = n[0] * x + n[1] * y + n[2]
+        if self.model.has_distortion:
+            gu = n[0] * self._jxu[idx] + n[1] * self._jyu[idx]
+            gv = n[0] * self._jxv[idx] + n[1] * self._jyv[idx]
+        else:
+            gu = np.float32(n[0] * self._jxu + n[1] * self._jyu)
+            gv = np.float32(n[0] * self._jxv + n[1] * self._jyv)
+        g = np.sqrt(gu * gu + gv * gv) + np.float32(1e-20)
+        return -f / g, np.abs(gu) / g, np.abs(gv) / g
+
+    def _shade(self, normal_dot_light: np.ndarray, albedo: float | np.ndarray) -> np.ndarray:
+        a = self.options.ambient
+        return np.asarray(albedo * (a + (1.0 - a) * np.clip(normal_dot_light, 0.0, 1.0)), dtype=np.float32)
+
+    def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
+        R = self.radius_m
+        near = 1e-3
+        if P0[2] <= near and P1[2] <= near:
+            return
+        # Clip the axis to the half-space in front of the camera (a leg may pass beside the camera).
+        if P0[2] <= near or P1[2] <= near:
+            tc = (near - P0[2]) / (P1[2] - P0[2])
+            Pc = P0 + tc * (P1 - P0)
+            P0, P1 = (Pc, P1) if P0[2] <= near else (P0, Pc)
+        d = P1 - P0
+        L = float(np.linalg.norm(d))
+        if L < 1e-9:
+            return
+        u = d / L
+        h = np.cross(P0, u)
+        if np.linalg.norm(h) <= R * 1.0001:
+            return  # the camera is inside the cylinder: no limbs, nothing sensible to draw
+        n = limb_normals(u, h, R)  # (2, 3)
+        samples = P0 + np.linspace(0.0, 1.0, 9)[:, None] * d
+        zmin = max(float(samples[:, 2].min()), near)
+        hw = 1.25 * self.model.fx * R / zmin + 2.0
+        idx = self._mask_indices(samples, hw, closed=False)
+        if idx.size == 0:
+            return
+        x, y = self._x[idx], self._y[idx]
+        cov = np.ones(idx.size, dtype=np.float32)
+        for j in range(2):
+            dj, ca, cb = self._line_distance(n[j], idx, x, y)
+            cov *= _edge_coverage(dj, ca, cb)
+        keep = cov > 1e-4
+        if not np.any(keep):
+            return
+        idx, x, y, cov = idx[keep], x[keep], y[keep], cov[keep]
+        # Ray r = (x, y, 1) (parameter t = depth z): |t r × u − h| = R, nearest root (clamped at the limb).
+        uf = u.astype(np.float32)
+        hf = h.astype(np.float32)
+        a0 = y * uf[2] - uf[1]
+        a1 = uf[0] - x * uf[2]
+        a2 = x * uf[1] - y * uf[0]
+        A = a0 * a0 + a1 * a1 + a2 * a2
+        B = a0 * hf[0] + a1 * hf[1] + a2 * hf[2]
+        C = np.float32(h @ h - R * R)
+        disc = np.maximum(B * B - A * C, 0.0)
+        t = (B - np.sqrt(disc)) / np.maximum(A, np.float32(1e-20))
+        P0f = P0.astype(np.float32)
+        Xx, Xy, Xz = t * x - P0f[0], t * y - P0f[1], t - P0f[2]
+        s = Xx * uf[0] + Xy * uf[1] + Xz * uf[2]
+        # End caps: coverage along the axis with about a pixel of ramp.
+        ds = t / np.float32(self.model.fx) / np.maximum(np.sqrt(A / (x * x + y * y + 1.0)), np.float32(0.2))
+        cov *= np.clip(s / ds + 0.5, 0.0, 1.0) * np.clip((np.float32(L) - s) / ds + 0.5, 0.0, 1.0)
+        Nx, Ny, Nz = (Xx - s * uf[0]) / R, (Xy - s * uf[1]) / R, (Xz - s * uf[2]) / R
+        lt = self._light
+        shade = self._shade(Nx * lt[0] + Ny * lt[1] + Nz * lt[2], self.options.leg_albedo_dn)
+        self._composite(idx, cov, shade, t, color, depth)
+
+    @staticmethod
+    def _composite(
+        idx: np.ndarray, cov: np.ndarray, value: np.ndarray, t: np.ndarray, color: np.ndarray, depth: np.ndarray
+    ) -> None:
+        """Over-composite ``value`` with coverage ``cov`` where the surface (depth ``t``) is in front."""
+        front = (t > 0) & (t < depth[idx]) & (cov > 0)
+        if not np.any(front):
+            return
+        i = idx[front]
+        c = cov[front]
+        color[i] = c * value[front] + (1.0 - c) * color[i]
+        solid = c >= 0.5
+        depth[i[solid]] = t[front][solid]
+
+    def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
+        Rm, O = cam_T_pattern[:3, :3], cam_T_pattern[:3, 3]
+        N = Rm[:, 2]  # plate normal (into the plate, away from the printed face)
+        if float(N @ O) <= 0:
+            return  # seen from behind or edge-on
+        outline = np.column_stack([self.plate_outline, np.zeros(len(self.plate_outline))])
+        V = outline @ Rm.T + O  # (m, 3) camera frame
+        if np.any(V[:, 2] <= 1e-3):
+            return
+        m = len(V)
+        dense = np.concatenate([V[i] + np.linspace(0, 1, 8, endpoint=False)[:, None] * (V[(i + 1) % m] - V[i]) for i in range(m)])
+        idx = self._mask_indices(dense, 2.0, closed=True)
+        if idx.size == 0:
+            return
+        x, y = self._x[idx], self._y[idx]
+        cov = np.ones(idx.size, dtype=np.float32)
+        # The outline's edges: planes through the camera centre; orient so that the plate's centre
+        # (inside) lies on the negative side.
+        centre = V.mean(axis=0)
+        for i in range(m):
+            ne = np.cross(V[i], V[(i + 1) % m])
+            ne /= np.linalg.norm(ne)
+            if ne @ centre > 0:
+                ne = -ne
+            di, ca, cb = self._line_distance(ne, idx, x, y)
+            cov *= _edge_coverage(di, ca, cb)
+        keep = cov > 1e-4
+        idx, x, y, cov = idx[keep], x[keep], y[keep], cov[keep]
+        if idx.size == 0:
+            return
+        Nf = N.astype(np.float32)
+        den = Nf[0] * x + Nf[1] * y + Nf[2]
+        t = np.float32(N @ O) / den  # depth z of the plane along each ray
+        # Plane coordinates (pattern frame x, y) of the hit points and their footprint per pixel.
+        Xx, Xy, Xz = t * x - np.float32(O[0]), t * y - np.float32(O[1]), t - np.float32(O[2])
+        r0, r1 = Rm[:, 0].astype(np.float32), Rm[:, 1].astype(np.float32)
+        qx = Xx * r0[0] + Xy * r0[1] + Xz * r0[2]
+        qy = Xx * r1[0] + Xy * r1[1] + Xz * r1[2]
+        # d(t r)/dx = t (e_x − r N_x / (N·r)); chain with the pixel→normalized Jacobian (≈ diag(1/fx, 1/fy)).
+        fx, fy = np.float32(self.model.fx), np.float32(self.model.fy)
+        kx, ky = Nf[0] / den, Nf[1] / den
+        # Columns of ∂X/∂x and ∂X/∂y in the camera frame.
+        dXx = (t * (1.0 - x * kx), t * (-y * kx), t * (-kx))
+        dXy = (t * (-x * ky), t * (1.0 - y * ky), t * (-ky))
+        qx_x = dXx[0] * r0[0] + dXx[1] * r0[1] + dXx[2] * r0[2]
+        qx_y = dXy[0] * r0[0] + dXy[1] * r0[1] + dXy[2] * r0[2]
+        qy_x = dXx[0] * r1[0] + dXx[1] * r1[1] + dXx[2] * r1[2]
+        qy_y = dXy[0] * r1[0] + dXy[1] * r1[1] + dXy[2] * r1[2]
+        wx = np.abs(qx_x) / fx + np.abs(qx_y) / fy  # footprint extent along the plane's x, m
+        wy = np.abs(qy_x) / fx + np.abs(qy_y) / fy
+        albedo = self._box_filtered_print(qx, qy, wx, wy)
+        shade = self._shade(np.full(idx.size, float(-N @ self._light), np.float32), 1.0) * albedo
+        self._composite(idx, cov, shade, t, color, depth)
+
+    def _box_filtered_print(self, qx: np.ndarray, qy: np.ndarray, wx: np.ndarray, wy: np.ndarray) -> np.ndarray:
+        """Print reflectance (DN) averaged over a box footprint (wx × wy, m) centred at (qx, qy) (m).
+
+        The grid is padded with plate cells, so clipped indices land on plate outside the print."""
+        g = self._grid
+        ny, nx = g.shape
+        c = np.float32(self._cell_m)
+        gx = (qx - np.float32(self._grid_origin[0])) / c  # in cells
+        gy = (qy - np.float32(self._grid_origin[1])) / c
+        hx = np.clip(wx / c, 1e-3, 1.0) * 0.5  # half footprints, at most one cell (3 cells per axis)
+        hy = np.clip(wy / c, 1e-3, 1.0) * 0.5
+        out = np.full(qx.shape, self.options.plate_albedo_dn, dtype=np.float32)
+        # Only pixels whose footprint can touch the print (the rest see bare plate).
+        sel = np.flatnonzero((gx + hx > 0) & (gx - hx < nx) & (gy + hy > 0) & (gy - hy < ny))
+        if sel.size == 0:
+            return out
+        gx, gy, hx, hy = gx[sel], gy[sel], hx[sel], hy[sel]
+        ix0 = np.floor(gx - hx).astype(np.int32)
+        iy0 = np.floor(gy - hy).astype(np.int32)
+        wxs, wys, ixs, iys = [], [], [], []
+        for k in range(3):
+            lo = ix0 + k
+            wxs.append(np.clip(np.minimum(gx + hx, lo + 1) - np.maximum(gx - hx, lo), 0.0, None))
+            ixs.append(np.clip(lo, 0, nx - 1))
+            lo = iy0 + k
+            wys.append(np.clip(np.minimum(gy + hy, lo + 1) - np.maximum(gy - hy, lo), 0.0, None))
+            iys.append(np.clip(lo, 0, ny - 1) * nx)
+        flat = g.ravel()
+        acc = np.zeros(sel.size, dtype=np.float32)
+        for ky in range(3):
+            row = np.zeros(sel.size, dtype=np.float32)
+            for kx in range(3):
+                row += wxs[kx] * flat[iys[ky] + ixs[kx]]
+            acc += wys[ky] * row
+        out[sel] = acc / (4.0 * hx * hy)
+        return out
+
+    def _draw_occluder(self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, depth: np.ndarray) -> None:
+        """A flat card in front of the middle ``fraction`` of the leg P0→P1 (camera frame), facing the camera."""
+        a = P0 + (0.5 - fraction / 2) * (P1 - P0)
+        b = P0 + (0.5 + fraction / 2) * (P1 - P0)
+        if a[2] <= 0.05 or b[2] <= 0.05:
+            return
+        # The card sits at 80 % of the leg's distance; it spans the leg's width three times over.
+        a, b = 0.8 * a, 0.8 * b
+        dirn = b - a
+        side = np.cross(dirn, (a + b) / 2)
+        side *= 3.0 * 0.8 * self.radius_m / max(float(np.linalg.norm(side)), 1e-12)
+        V = np.array([a - side, b - side, b + side, a + side])
+        px = self.model.project(V)
+        if not np.all(np.isfinite(px)):
+            return
+        H, W = self.shape
+        mask = np.zeros(self.shape, dtype=np.uint8)
+        cv2.fillConvexPoly(mask, np.round(px * 16).astype(np.int32), 255, lineType=cv2.LINE_AA, shift=4)
+        idx = np.flatnonzero(mask)
+        cov = mask.ravel()[idx].astype(np.float32) / 255.0
+        t = np.full(idx.size, float(np.mean(V[:, 2])), np.float32)
+        self._composite(idx, cov, np.full(idx.size, self.options.occluder_dn, np.float32), t, color, depth)
+
+    def render_radiance(
+        self,
+        base_T_platform: np.ndarray,
+        segments_base: np.ndarray,
+        occluded_legs: dict[int, float] | None = None,
+    ) -> np.ndarray:
+        """Noise-free image (H, W) float32 in DN at the TRUE pose, legs ``segments_base`` (n, 2, 3) in the
+        base frame (TRUE geometry). ``occluded_legs``: 0-based leg → fraction of its length hidden by a card."""
+        H, W = self.shape
+        color = self._background.ravel().copy()
+        depth = np.full(H * W, np.inf, dtype=np.float32)
+        cam_T_base = self.setup.cam_T_base(base_T_platform)
+        seg = segments_base @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+        cam_T_pattern = cam_T_base @ self.setup.base_T_pattern_at(base_T_platform)
+        # Far to near, so that partially covered edge pixels composite in the right order; the
+        # z-buffer settles the rest (legs that cross in depth).
+        items: list[tuple[float, int]] = [(float(np.mean(seg[i, :, 2])), i) for i in range(len(seg))]
+        items.append((float(cam_T_pattern[2, 3]), -1))
+        for _, i in sorted(items, reverse=True):
+            if i < 0:
+                self._draw_plate(cam_T_pattern, color, depth)
+            else:
+                self._draw_leg(seg[i, 0], seg[i, 1], color, depth)
+        for i, frac in (occluded_legs or {}).items():
+            if 0 <= i < len(seg) and frac > 0:
+                self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, depth)
+        return color.reshape(H, W)
+
+    def expose(self, radiance: np.ndarray, rng: np.random.Generator, gain: float = 1.0) -> np.ndarray:
+        """Sensor: exposure ``gain``, read noise (σ = ``options.sensor_noise_dn``), rounding → (H, W) uint8."""
+        H, W = self.shape
+        img = radiance * np.float32(gain) if gain != 1.0 else radiance.copy()
+        s = self.options.sensor_noise_dn
+        if s > 0:
+            k = int(rng.integers(_NOISE_BANK))
+            oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
+            img += np.float32(s) * self._noise_bank[k, oy : oy + H, ox : ox + W]
+        np.maximum(img, 0.0, out=img)
+        return cv2.convertScaleAbs(img)
+
+    def render(
+        self,
+        base_T_platform: np.ndarray,
+        segments_base: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        gain: float = 1.0,
+        occluded_legs: dict[int, float] | None = None,
+    ) -> np.ndarray:
+        """One grey uint8 frame (H, W): :meth:`render_radiance` then :meth:`expose`."""
+        return self.expose(self.render_radiance(base_T_platform, segments_base, occluded_legs), rng, gain)
+
+
+def plate_outline_for(setup: CameraSetup, robot_platform_points: np.ndarray, margin_m: float) -> np.ndarray:
+    """A plate outline in the pattern plane: the convex hull of the platform's leg attachment points
+    ``robot_platform_points`` (k, 3, platform frame) and of the printed area, grown by ``margin_m``.
+    Eye-in-hand setups (pattern on the base) get the printed area only."""
+    hx, hy = setup.pattern.half_extent_m()
+    hx, hy = max(hx, 0.01) + margin_m, max(hy, 0.01) + margin_m
+    pts = [np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])]
+    if setup.mount == "eye_to_hand" and setup.platform_T_pattern is not None and len(robot_platform_points):
+        pattern_T_platform = inverse_pose(setup.platform_T_pattern)
+        q = robot_platform_points @ pattern_T_platform[:3, :3].T + pattern_T_platform[:3, 3]
+        c = q[:, :2]
+        centre = c.mean(axis=0)
+        grow = c - centre
+        norms = np.linalg.norm(grow, axis=1, keepdims=True)
+        c = c + np.where(norms > 1e-9, grow / np.maximum(norms, 1e-9) * margin_m, 0.0)
+        pts.append(c)
+    return np.concatenate(pts)

@@ -1,0 +1,658 @@
+"""Moving-edge tracking of straight edges (the limbs of cylindrical legs) in grey images.
+
+In the spirit of ViSP's ``vpMe`` moving edges: from a *predicted* line (the model, or the last
+measurement), sites are sampled along the predicted edge inside the image; at each site the image is
+read along the edge normal over ±``search_px`` (bilinear, averaged over three parallel profiles to
+smooth along the edge), the derivative of the profile is taken, and its strongest local extrema of the
+expected polarity become candidate edge points (sub-pixel by a parabola through the peak). Each edge is
+then fitted robustly: RANSAC over the candidates (at most one point per site), then least squares on
+the inliers, iterated. Candidate points are undistorted first, so the fit is a straight line in
+normalized coordinates and its result is directly the interpretation-plane normal n (camera frame).
+
+A fit is only reported valid when it is well supported — enough inlier sites, a large enough inlier
+ratio and extent along the edge, a small residual — and when it stays near the prediction (no jump
+larger than ``max_jump_px``). Otherwise the edge is *lost*: its normal is NaN and its valid flag False;
+a lost edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's full-frame line
+segment detector (LSD) to find a lost edge again from segments near its prediction, and re-tracks it.
+
+Polarity (dark→bright or bright→dark across the edge) is learned per site from the last valid fit,
+like ViSP: along a leg the background can change, so the sign is kept per site, not per edge.
+Orientation: a fitted line has no sign; each normal is flipped to agree with its prediction, because
+the control laws use oriented normals (paper 003 eqs 6–7).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from jointfree.errors import CameraError
+from jointfree.vision.camera_model import CameraModel
+from jointfree.vision.features import Measurement
+from jointfree.vision.lines import limb_normals, limb_segments, lines_from_edges, plucker_from_points
+
+# Three parallel profiles, px along the edge tangent: smoothing along the edge, as ViSP's 2-D masks do.
+_OFFS32 = np.array([-1.0, 0.0, 1.0], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class EdgeTrackerParams:
+    """Tuning of :class:`EdgeTracker` (pixels, grey levels of an 8-bit image).
+
+    Attributes:
+        sites_per_edge: sample sites along each predicted edge.
+        search_px: half-length of the search along the normal, px (the largest motion between frames).
+        min_contrast: smallest accepted |derivative| of the smoothed profile, grey levels per px.
+        candidates_per_site: local extrema kept per site (the strongest is not always the leg's).
+        ransac_hypotheses: random point pairs tried per edge.
+        inlier_px: distance to the line of an inlier point, px.
+        min_inliers: fewest inlier sites for a valid edge.
+        min_inlier_ratio: fewest inlier sites / sites inside the image.
+        min_extent_ratio: smallest span of the inliers along the edge / span of the sites.
+        max_residual_px: largest RMS residual of the inliers, px.
+        max_jump_px: largest distance between the predicted and the fitted line over the edge, px.
+        margin_px: sites closer than this to the border are not used.
+        learn_polarity: keep each site's contrast sign from the last valid fit and demand it next time.
+        seed: RANSAC randomness (same seed → same result).
+    """
+
+    sites_per_edge: int = 32
+    search_px: int = 8
+    min_contrast: float = 6.0
+    candidates_per_site: int = 1
+    ransac_hypotheses: int = 32
+    inlier_px: float = 1.0
+    min_inliers: int = 8
+    min_inlier_ratio: float = 0.4
+    min_extent_ratio: float = 0.4
+    max_residual_px: float = 1.0
+    max_jump_px: float = 8.0
+    margin_px: float = 3.0
+    learn_polarity: bool = True
+    smooth_across: bool = False
+    seed: int = 0
+
+
+@dataclass
+class EdgeTrackResult:
+    """One frame's tracking of m edges.
+
+    Attributes:
+        normals: (m, 3) unit interpretation-plane normals in the camera frame (oriented like the
+            prediction); NaN rows for lost edges.
+        valid: (m,) bool.
+        n_sites: (m,) sites inside the image.
+        n_inliers: (m,) inlier sites of the fit.
+        inlier_ratio: (m,) n_inliers / n_sites.
+        residual_px: (m,) RMS distance of the inliers to the fitted line, px.
+        jump_px: (m,) largest distance between predicted and fitted line over the edge's extent, px.
+        reason: per edge, "" when valid, else why it was lost.
+        inlier_mask: (m, K, C) which candidate points (K sites, C candidates each) are inliers.
+        candidates_px: (m, K, C, 2) the candidate edge points in the (distorted) image.
+    """
+
+    normals: np.ndarray
+    valid: np.ndarray
+    n_sites: np.ndarray
+    n_inliers: np.ndarray
+    inlier_ratio: np.ndarray
+    residual_px: np.ndarray
+    jump_px: np.ndarray
+    reason: list[str]
+    inlier_mask: np.ndarray
+    candidates_px: np.ndarray
+
+    def inlier_px(self, i: int) -> np.ndarray:
+        """(k, 2) the inlier points of edge ``i`` in the (distorted) image, for display and logs."""
+        return self.candidates_px[i][self.inlier_mask[i]]
+
+    def quality(self, prefix: str = "edge") -> dict[str, float]:
+        """Named scalars for :attr:`Measurement.quality`."""
+        ok = self.valid
+        return {
+            f"{prefix}_valid": float(np.count_nonzero(ok)),
+            f"{prefix}_lost": float(np.count_nonzero(~ok)),
+            f"{prefix}_inlier_ratio_min": float(np.min(self.inlier_ratio[ok])) if ok.any() else 0.0,
+            f"{prefix}_residual_px_max": float(np.max(self.residual_px[ok])) if ok.any() else float("nan"),
+        }
+
+
+def _unit2(v: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _check_image(image: Any, camera: CameraModel) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim != 2:
+        raise CameraError(f"edge tracker: expected a grey H×W image, got shape {img.shape}")
+    if img.shape != (camera.height, camera.width):
+        raise CameraError(
+            f"edge tracker: image is {img.shape[1]}×{img.shape[0]}, the camera model is {camera.width}×{camera.height}"
+        )
+    if img.dtype != np.uint8 and img.dtype != np.float32:
+        img = img.astype(np.float32)
+    return img
+
+
+class EdgeTracker:
+    """Tracks m straight edges frame after frame from predictions (see the module docstring).
+
+    Args:
+        camera: intrinsics of the images (their size must match).
+        params: tuning.
+    """
+
+    def __init__(self, camera: CameraModel, params: EdgeTrackerParams | None = None) -> None:
+        self.camera = camera
+        self.params = params or EdgeTrackerParams()
+        self._rng = np.random.default_rng(self.params.seed)
+        self._polarity: np.ndarray | None = None  # (m, K) in {-1, 0, +1}
+        s = self.params.search_px
+        self._set_steps(s)
+        self._lsd: Any = None
+
+    def _set_steps(self, search_px: int) -> None:
+        self._steps = np.arange(-search_px - 2, search_px + 3, dtype=float)  # profile positions, px
+        self._steps32 = self._steps.astype(np.float32)
+
+    def reset(self) -> None:
+        """Forget the learned polarities (e.g. after re-initializing from the model)."""
+        self._polarity = None
+
+    # -- sampling -----------------------------------------------------------------------------
+    def _sites(self, normals: np.ndarray, extents_xy: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        """Sites along each predicted line: normalized points, pixels, pixel normal and tangent.
+
+        Returns xy (m, K, 2), px (m, K, 2), nrm (m, K, 2), tan (m, K, 2), ok (m, K) bool.
+        """
+        cam, p = self.camera, self.params
+        m, K = normals.shape[0], p.sites_per_edge
+        if extents_xy is None:
+            ends_px = cam.normal_to_border_points(normals)  # (m, 2, 2) undistorted pixels
+            h = np.concatenate([ends_px, np.ones((m, 2, 1))], axis=-1) @ cam.K_inv.T
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ends = h[..., :2] / h[..., 2:3]
+        else:
+            ends = np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
+            # Snap the given extent onto the predicted line (its endpoints may come from the axis).
+            nn = normals / np.linalg.norm(normals[:, :2], axis=1, keepdims=True)
+            d = np.einsum("mek,mk->me", ends, nn[:, :2]) + nn[:, None, 2]
+            ends = ends - d[..., None] * nn[:, None, :2]
+        t = (np.arange(K) + 0.5) / K
+        xy = ends[:, None, 0] + t[None, :, None] * (ends[:, None, 1] - ends[:, None, 0])  # (m, K, 2)
+        flat = xy.reshape(-1, 2)
+        px = cam.denormalize(flat)
+        if not cam.has_distortion:
+            # Straight image line: its pixel normal is (a, b) of l = K⁻ᵀ n, pointing to n·(x, y, 1) > 0.
+            l2 = (normals @ cam.K_inv)[:, :2]
+            nrm_e = _unit2(l2)
+            nrm = np.repeat(nrm_e, K, axis=0)
+            tan = np.stack([-nrm[:, 1], nrm[:, 0]], axis=1)
+        else:
+            # Local pixel tangent and normal of the curved image of the line.
+            line_dir = _unit2(ends[:, 1] - ends[:, 0])  # (m, 2) normalized coordinates
+            eps = 1e-4
+            tdir = np.repeat(line_dir, K, axis=0)
+            tan = _unit2(cam.denormalize(flat + eps * tdir) - px)
+            nrm = np.stack([-tan[:, 1], tan[:, 0]], axis=1)
+            # Orient the pixel normal towards the positive side of the plane (n · (x, y, 1) > 0).
+            n2 = np.repeat(normals[:, :2], K, axis=0)
+            flip = np.sum(nrm * (cam.denormalize(flat + eps * _unit2(n2)) - px), axis=1) < 0
+            nrm[flip] *= -1.0
+        # Sites whose whole search window lies inside the image.
+        reach = self._steps[-1] + 1.5
+        lo = p.margin_px - 0.5 + reach
+        ok = (
+            (px[:, 0] >= lo)
+            & (px[:, 1] >= lo)
+            & (px[:, 0] <= cam.width - 0.5 - lo)
+            & (px[:, 1] <= cam.height - 0.5 - lo)
+        )
+        ok &= np.all(np.isfinite(px), axis=1)
+        return (
+            xy,
+            px.reshape(m, K, 2),
+            nrm.reshape(m, K, 2),
+            tan.reshape(m, K, 2),
+            ok.reshape(m, K),
+        )
+
+    def _search(
+        self, img: np.ndarray, px: np.ndarray, nrm: np.ndarray, tan: np.ndarray, ok: np.ndarray, pol: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Candidate edge points along each site's normal.
+
+        Returns cand_px (m, K, C, 2), cand_ok (m, K, C) bool, cand_sign (m, K, C) contrast signs.
+        """
+        p = self.params
+        m, K = ok.shape
+        M = m * K
+        steps = self._steps32
+        S = len(steps)
+        okf = ok.reshape(-1)
+        b = px.reshape(M, 2).astype(np.float32)
+        b[~okf] = 0.0
+        nv = nrm.reshape(M, 2).astype(np.float32)
+        tv = tan.reshape(M, 2).astype(np.float32)
+        # Sample positions (M, 3 parallel profiles, S steps): site + step·normal + offset·tangent.
+        mapx = (b[:, 0, None, None] + _OFFS32[None, :, None] * tv[:, 0, None, None]) + steps * nv[:, 0, None, None]
+        mapy = (b[:, 1, None, None] + _OFFS32[None, :, None] * tv[:, 1, None, None]) + steps * nv[:, 1, None, None]
+        prof = cv2.remap(
+            img, mapx.reshape(-1, S), mapy.reshape(-1, S), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        prof = prof.reshape(M, 3, S).sum(axis=1, dtype=np.float32)  # 3× the mean profile
+        # Derivative of the [1 2 1]-smoothed profile, per px: (2 (I₊₁ − I₋₁) + (I₊₂ − I₋₂)) / 8, /3 for the sum.
+        if self.params.smooth_across:
+            g = (2.0 * (prof[:, 3:-1] - prof[:, 1:-3]) + (prof[:, 4:] - prof[:, :-4])) * np.float32(1.0 / 24.0)
+        else:
+            g = (prof[:, 3:-1] - prof[:, 1:-3]) * np.float32(1.0 / 6.0)
+        polf = pol.reshape(M, 1).astype(np.float32)
+        score = g * polf + np.abs(g) * (polf == 0)
+        # Local maxima above the contrast threshold (not at the window ends).
+        inner = score[:, 1:-1]
+        is_peak = (inner >= score[:, :-2]) & (inner > score[:, 2:]) & (inner >= p.min_contrast)
+        masked = np.where(is_peak, inner, -np.inf)
+        C = p.candidates_per_site
+        rows = np.arange(M)[:, None]
+        if C == 1:
+            idx = np.argmax(masked, axis=1)[:, None]
+        else:
+            idx = np.argpartition(-masked, C - 1, axis=1)[:, :C]
+        val = masked[rows, idx]
+        cand_ok = (val > -np.inf) & okf[:, None]
+        # Parabola through the peak and its neighbours (score index idx + 1).
+        gi = idx + 1
+        g0, gm, gp = score[rows, gi], score[rows, gi - 1], score[rows, gi + 1]
+        den = gm - 2.0 * g0 + gp
+        with np.errstate(invalid="ignore", divide="ignore"):
+            delta = np.clip(np.where(den < 0, 0.5 * (gm - gp) / den, 0.0), -0.5, 0.5)
+        s_pos = self._steps[2:-2][gi] + delta  # px along the normal, float64
+        cand = px.reshape(M, 1, 2) + s_pos[..., None] * nrm.reshape(M, 1, 2)
+        sign = np.sign(g[rows, gi])
+        return cand.reshape(m, K, C, 2), cand_ok.reshape(m, K, C), sign.reshape(m, K, C)
+
+    # -- fitting ------------------------------------------------------------------------------
+    def _fit(self, xy: np.ndarray, ok: np.ndarray, K: int, C: int) -> tuple[np.ndarray, np.ndarray]:
+        """Robust line fits, vectorized over edges.
+
+        Args: xy (m, K*C, 2) normalized candidate points, ok (m, K*C).
+        Returns lines (m, 3) (a, b, c) with (a, b) unit in normalized coordinates (NaN where no fit) and
+        inlier (m, K*C) bool (at most one candidate per site).
+        """
+        p = self.params
+        m, N, _ = xy.shape
+        thr = p.inlier_px / self.camera.pixel_scale
+        H = p.ransac_hypotheses
+        x, y = xy[..., 0], xy[..., 1]
+        rows = np.arange(m)[:, None]
+        count = ok.sum(axis=1)
+        order = np.argsort(~ok, axis=1, kind="stable")  # valid candidates first
+        pick = (self._rng.random((m, 2 * H)) * count[:, None]).astype(int)
+        pick = np.minimum(pick, np.maximum(count - 1, 0)[:, None])
+        ids = order[rows, pick]
+        ia, ib = ids[:, :H], ids[:, H:]
+        xa, ya, xb, yb = x[rows, ia], y[rows, ia], x[rows, ib], y[rows, ib]
+        a, b = ya - yb, xb - xa  # normal of the line through the pair
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv = 1.0 / np.sqrt(a * a + b * b)  # a repeated point gives NaN: that hypothesis never wins
+            a, b = a * inv, b * inv
+            c = -(a * xa + b * ya)
+        dist = np.abs(a[..., None] * x[:, None, :] + b[..., None] * y[:, None, :] + c[..., None])  # (m, H, N)
+        inl = (dist < thr) & ok[:, None, :]
+        if C == 1:
+            support = inl.sum(axis=-1)
+        else:
+            support = inl.reshape(m, H, K, C).any(axis=-1).sum(axis=-1)
+        # Ties broken by the summed inlier distance (a better-centred hypothesis wins).
+        score = support - np.where(inl, dist, 0.0).sum(axis=-1) / (thr * (N + 1))
+        score = np.where(np.isfinite(score), score, -np.inf)
+        best = np.argmax(score, axis=1)
+        r1 = np.arange(m)
+        la, lb, lc = a[r1, best], b[r1, best], c[r1, best]
+        inlier = np.zeros((m, N), bool)
+        line = np.full((m, 3), np.nan)
+        for _ in range(2):  # select inliers, least-squares refit; twice is enough once RANSAC is close
+            dist1 = np.abs(la[:, None] * x + lb[:, None] * y + lc[:, None])
+            dist1 = np.where(ok, dist1, np.inf)
+            if C == 1:
+                inlier = dist1 < thr
+            else:
+                d3 = dist1.reshape(m, K, C)
+                inlier = (d3 == d3.min(axis=-1, keepdims=True)) & (d3 < thr)
+                inlier = inlier.reshape(m, N)
+            w = inlier.astype(float)
+            sw = w.sum(axis=1)
+            enough = sw >= 2
+            sw1 = np.maximum(sw, 1.0)
+            mx, my = (w * x).sum(axis=1) / sw1, (w * y).sum(axis=1) / sw1
+            qx, qy = (x - mx[:, None]) * w, (y - my[:, None]) * w
+            sxx, syy, sxy = (qx * qx).sum(axis=1), (qy * qy).sum(axis=1), (qx * qy).sum(axis=1)
+            # Normal = eigenvector of the smaller eigenvalue of [[sxx, sxy], [sxy, syy]] (closed form).
+            phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of the larger eigenvalue
+            la, lb = -np.sin(phi), np.cos(phi)
+            lc = -(la * mx + lb * my)
+            la, lb, lc = (np.where(enough, v, np.nan) for v in (la, lb, lc))
+        line = np.stack([la, lb, lc], axis=1)
+        return line, inlier
+
+    # -- public -------------------------------------------------------------------------------
+    def track(
+        self,
+        image: Any,
+        predicted: Any,
+        extents_xy: Any = None,
+        *,
+        search_px: int | None = None,
+    ) -> EdgeTrackResult:
+        """Track m edges in ``image`` (grey H×W) from their predicted normals ``predicted`` (m, 3)
+        (camera frame, oriented). ``extents_xy`` (m, 2, 2): optional normalized endpoints of the visible
+        part of each edge (a leg is a segment, not an infinite line); default: the line's chord inside
+        the image. Prediction rows that are NaN are reported lost ("no prediction")."""
+        img = _check_image(image, self.camera)
+        pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
+        m = pred.shape[0]
+        p = self.params
+        K, C = p.sites_per_edge, p.candidates_per_site
+        ext = None if extents_xy is None else np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
+        have = np.all(np.isfinite(pred), axis=1)
+        if ext is not None:
+            have &= np.all(np.isfinite(ext), axis=(1, 2))
+        pred_safe = np.where(have[:, None], pred, np.array([1.0, 0.0, 0.0]))
+        ext_safe = None if ext is None else np.where(have[:, None, None], ext, 0.0)
+        if ext_safe is not None:
+            ext_safe[~have, 1, 1] = 1e-3
+        if self._polarity is None or self._polarity.shape != (m, K) or not p.learn_polarity:
+            self._polarity = np.zeros((m, K))
+        if search_px is not None and search_px != p.search_px:
+            self._set_steps(search_px)
+        try:
+            xy_sites, px, nrm, tan, ok = self._sites(pred_safe, ext_safe)
+            ok &= have[:, None]
+            cand_px, cand_ok, cand_sign = self._search(img, px, nrm, tan, ok, self._polarity)
+        finally:
+            if search_px is not None and search_px != p.search_px:
+                self._set_steps(p.search_px)
+        flat_px = cand_px.reshape(-1, 2)
+        flat_ok = cand_ok.reshape(-1)
+        xy = np.full_like(flat_px, np.nan)
+        if flat_ok.any():
+            xy[flat_ok] = self.camera.normalize(flat_px[flat_ok])
+        xy = xy.reshape(m, K * C, 2)
+        cand_ok_f = cand_ok.reshape(m, K * C) & np.all(np.isfinite(xy), axis=-1)
+        xy = np.where(cand_ok_f[..., None], xy, 0.0)
+        lines, inlier = self._fit(xy, cand_ok_f, K, C)
+        return self._judge(pred, have, lines, inlier, xy, xy_sites, ok, cand_px, cand_sign)
+
+    def _judge(
+        self,
+        pred: np.ndarray,
+        have: np.ndarray,
+        lines: np.ndarray,
+        inlier: np.ndarray,
+        xy: np.ndarray,
+        xy_sites: np.ndarray,
+        ok: np.ndarray,
+        cand_px: np.ndarray,
+        cand_sign: np.ndarray,
+    ) -> EdgeTrackResult:
+        p = self.params
+        m, K = ok.shape
+        C = p.candidates_per_site
+        scale = self.camera.pixel_scale
+        n_sites = ok.sum(axis=1)
+        n_in = inlier.sum(axis=1)
+        ratio = n_in / np.maximum(n_sites, 1)
+        fitted = np.isfinite(lines[:, 0])
+        L = np.where(fitted[:, None], lines, np.array([1.0, 0.0, 0.0]))
+        x, y = xy[..., 0], xy[..., 1]
+        dist = L[:, 0, None] * x + L[:, 1, None] * y + L[:, 2, None]
+        resid = np.sqrt((np.where(inlier, dist * dist, 0.0)).sum(axis=1) / np.maximum(n_in, 1)) * scale
+        # Extent of the inliers along the line vs the extent of the sites.
+        t_in = -L[:, 1, None] * x + L[:, 0, None] * y
+        span_in = np.where(inlier, t_in, -np.inf).max(axis=1) - np.where(inlier, t_in, np.inf).min(axis=1)
+        t_s = -L[:, 1, None] * xy_sites[..., 0] + L[:, 0, None] * xy_sites[..., 1]
+        span_s = np.where(ok, t_s, -np.inf).max(axis=1) - np.where(ok, t_s, np.inf).min(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            extent_ratio = np.where((n_in >= 2) & (span_s > 0), span_in / span_s, 0.0)
+        # Jump: distance of the fitted line, at the two ends of the sites' extent, to the prediction.
+        ends = xy_sites[:, [0, -1]]  # (m, 2, 2) points of the predicted line
+        d_end = np.abs(L[:, 0, None] * ends[..., 0] + L[:, 1, None] * ends[..., 1] + L[:, 2, None])
+        jump = np.where(fitted, d_end.max(axis=1) * scale, np.inf)
+        normals = L / np.linalg.norm(L, axis=1, keepdims=True)
+        normals *= np.where(np.sum(normals * np.nan_to_num(pred), axis=1, keepdims=True) < 0, -1.0, 1.0)
+        valid = (
+            have
+            & fitted
+            & (n_in >= p.min_inliers)
+            & (ratio >= p.min_inlier_ratio)
+            & (extent_ratio >= p.min_extent_ratio)
+            & (resid <= p.max_residual_px)
+            & (jump <= p.max_jump_px)
+        )
+        reasons = [""] * m
+        for i in np.flatnonzero(~valid):
+            if not have[i]:
+                why = "no prediction"
+            elif n_sites[i] < p.min_inliers:
+                why = f"only {n_sites[i]} sites inside the image"
+            elif not fitted[i] or n_in[i] < p.min_inliers:
+                why = f"too few inliers ({n_in[i]} < {p.min_inliers})"
+            elif ratio[i] < p.min_inlier_ratio:
+                why = f"inlier ratio {ratio[i]:.2f} < {p.min_inlier_ratio}"
+            elif extent_ratio[i] < p.min_extent_ratio:
+                why = f"inliers span {extent_ratio[i]:.2f} of the edge < {p.min_extent_ratio}"
+            elif resid[i] > p.max_residual_px:
+                why = f"residual {resid[i]:.2f} px > {p.max_residual_px}"
+            else:
+                why = f"jumped {jump[i]:.1f} px > {p.max_jump_px}"
+            reasons[i] = why
+        normals[~valid] = np.nan
+        inl3 = inlier.reshape(m, K, C)
+        if p.learn_polarity:
+            # Each inlier site remembers its contrast sign; sites without an inlier become "either".
+            site_sign = (cand_sign * inl3).sum(axis=-1)
+            self._polarity = np.where(valid[:, None], np.sign(site_sign), 0.0)
+        return EdgeTrackResult(
+            normals=normals,
+            valid=valid,
+            n_sites=n_sites,
+            n_inliers=n_in,
+            inlier_ratio=ratio,
+            residual_px=np.where(valid, resid, np.nan),
+            jump_px=jump,
+            reason=reasons,
+            inlier_mask=inl3,
+            candidates_px=cand_px,
+        )
+
+    # -- re-acquisition -----------------------------------------------------------------------
+    def detect_segments(self, image: Any) -> np.ndarray:
+        """Full-frame line segments (k, 2, 2) in pixels (OpenCV's LSD), for re-acquisition."""
+        img = _check_image(image, self.camera)
+        if img.dtype != np.uint8:
+            img = np.clip(img, 0, 255).astype(np.uint8)
+        if self._lsd is None:
+            self._lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
+        lines = self._lsd.detect(img)[0]
+        if lines is None:
+            return np.zeros((0, 2, 2))
+        return np.asarray(lines, dtype=float).reshape(-1, 2, 2)
+
+    def reacquire(
+        self,
+        image: Any,
+        predicted: Any,
+        extents_xy: Any = None,
+        lost: Any = None,
+        *,
+        window_px: float = 40.0,
+        max_angle_rad: float = 0.15,
+        min_length_px: float = 15.0,
+    ) -> EdgeTrackResult:
+        """Find lost edges again: LSD segments within ``window_px`` and ``max_angle_rad`` of each lost
+        edge's prediction vote for a corrected line (length-weighted, the segment nearest the prediction
+        wins), which is then tracked with the normal moving-edge search and judged as usual — so a
+        re-acquired edge passes the same checks as a tracked one. Edges not in ``lost`` (default: all)
+        are tracked from their prediction.
+        """
+        img = _check_image(image, self.camera)
+        pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
+        m = pred.shape[0]
+        lost_mask = np.ones(m, bool) if lost is None else np.asarray(lost, dtype=bool).reshape(m)
+        segs = self.detect_segments(img)
+        cam = self.camera
+        new_pred = pred.copy()
+        found = np.zeros(m, bool)
+        if len(segs):
+            seg_len = np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1)
+            segs = segs[seg_len >= min_length_px]
+            seg_len = seg_len[seg_len >= min_length_px]
+        if len(segs):
+            seg_xy = cam.normalize(segs.reshape(-1, 2)).reshape(-1, 2, 2)
+            seg_n = cam.normal_through(seg_xy[:, 0], seg_xy[:, 1])  # (k, 3)
+            for i in np.flatnonzero(lost_mask & np.all(np.isfinite(pred), axis=1)):
+                line = pred[i] / np.linalg.norm(pred[i, :2])
+                d = np.abs(seg_xy @ line[:2] + line[2]) * cam.pixel_scale  # (k, 2) px
+                seg_dir = _unit2(seg_xy[:, 1] - seg_xy[:, 0])
+                ang = np.arcsin(np.clip(np.abs(seg_dir @ line[:2]), 0.0, 1.0))
+                near = (d.max(axis=1) <= window_px) & (ang <= max_angle_rad)
+                if extents_xy is not None:
+                    ext = np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)[i]
+                    tdir = _unit2(ext[1] - ext[0])
+                    t0, t1 = sorted((float(ext[0] @ tdir), float(ext[1] @ tdir)))
+                    tm = seg_xy.mean(axis=1) @ tdir
+                    near &= (tm >= t0) & (tm <= t1)
+                if not near.any():
+                    continue
+                # The segment set nearest the prediction: cluster by offset, keep the best-supported.
+                cand = np.flatnonzero(near)
+                off = np.sum(seg_xy[cand].mean(axis=1) * line[:2], axis=1) + line[2]
+                best = cand[np.argmin(np.abs(off) * cam.pixel_scale - 0.05 * seg_len[cand])]
+                n_new = seg_n[best]
+                new_pred[i] = n_new * (1.0 if n_new @ pred[i] >= 0 else -1.0)
+                found[i] = True
+        self.reset()  # the polarity learned on the lost line is meaningless now
+        # The jump check now applies against the LSD line, itself within window_px of the prediction.
+        res = self.track(img, np.where(found[:, None] | ~lost_mask[:, None], new_pred, np.nan), extents_xy)
+        for i in np.flatnonzero(lost_mask & ~found):
+            res.reason[i] = "not re-acquired: no LSD segment near the prediction"
+        return res
+
+
+
+class LegEdgeTracker:
+    """Tracks the two limb edges of each of n cylindrical legs and turns them into a :class:`Measurement`.
+
+    Predictions come from the robot model (leg axis segments in the camera frame, e.g.
+    ``cam_T_base`` applied to ``robot.leg_segments(T)``) at start-up or re-initialization, and from the
+    last measurement otherwise. A lost edge is first searched again with the full-frame detector
+    (:meth:`EdgeTracker.reacquire`) from its last prediction; if that fails it stays lost: flagged in
+    ``edge_valid`` with zeros in the Measurement (as the simulator's geometric camera does).
+
+    Args:
+        camera: intrinsics.
+        radius_m: leg radius, m (scalar or (n,)).
+        params: moving-edge tuning.
+        trim: fraction of each leg's length left out at both ends (joints and end caps are not limbs).
+        reacquire: use the LSD fallback for lost edges.
+    """
+
+    def __init__(
+        self,
+        camera: CameraModel,
+        radius_m: Any,
+        params: EdgeTrackerParams | None = None,
+        *,
+        trim: float = 0.08,
+        reacquire: bool = True,
+    ) -> None:
+        if not 0.0 <= trim < 0.5:
+            raise ValueError(f"LegEdgeTracker: trim must be in [0, 0.5), got {trim}")
+        self.camera = camera
+        self.radius_m = np.asarray(radius_m, dtype=float)
+        if np.any(self.radius_m <= 0):
+            raise ValueError("LegEdgeTracker: leg radius must be positive")
+        self.tracker = EdgeTracker(camera, params)
+        self.trim = trim
+        self.use_reacquire = reacquire
+        self._edges: np.ndarray | None = None  # (n, 2, 3) last good (or model) edges
+        self._extents: np.ndarray | None = None  # (n, 2, 2, 2) normalized extents of each edge
+        self.last_result: EdgeTrackResult | None = None
+
+    def predict_from_segments(self, segments_cam: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Model prediction: axis segments (n, 2, 3) in the camera frame, m → edges (n, 2, 3) and the
+        normalized extents (n, 2, 2, 2) of each edge's visible part ([edge][start, end][x, y])."""
+        seg = np.asarray(segments_cam, dtype=float).reshape(-1, 2, 3)
+        a, b = seg[:, 0], seg[:, 1]
+        a_t = a + self.trim * (b - a)
+        b_t = b - self.trim * (b - a)
+        u, h = plucker_from_points(a, b)
+        edges = limb_normals(u, h, self.radius_m)
+        ls = limb_segments(a_t, b_t, self.radius_m)  # (n, 2 edges, 2 ends, 3)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ext = np.where(ls[..., 2:3] > 1e-6, ls[..., :2] / ls[..., 2:3], np.nan)
+        return edges, ext
+
+    def initialize(self, segments_cam: Any) -> None:
+        """(Re)start from the model: axis segments (n, 2, 3) in the camera frame."""
+        self._edges, self._extents = self.predict_from_segments(segments_cam)
+        self.tracker.reset()
+
+    def track(self, image: Any, timestamp_s: float, segments_cam: Any = None) -> Measurement:
+        """Measure the legs in ``image``. ``segments_cam`` (n, 2, 3): a model prediction to start from
+        (required on the first call); otherwise the last measurement is the prediction."""
+        if segments_cam is not None:
+            self.initialize(segments_cam)
+        if self._edges is None or self._extents is None:
+            raise CameraError("leg edge tracker: no prediction yet — initialize from the model first")
+        n = self._edges.shape[0]
+        pred = self._edges.reshape(-1, 3)
+        ext = self._extents.reshape(-1, 2, 2)
+        res = self.tracker.track(image, pred, ext)
+        if self.use_reacquire and not res.valid.all():
+            lost = ~res.valid & np.all(np.isfinite(pred), axis=1)
+            if lost.any():
+                again = self.tracker.reacquire(image, np.where(lost[:, None], pred, np.nan), ext, lost)
+                for i in np.flatnonzero(lost & again.valid):
+                    _copy_row(res, again, int(i))
+                for i in np.flatnonzero(lost & ~again.valid):
+                    res.reason[i] = f"{res.reason[i]}; {again.reason[i]}"
+        self.last_result = res
+        edges = res.normals.reshape(n, 2, 3)
+        valid = res.valid.reshape(n, 2)
+        # The next prediction: measured edges where valid, the previous prediction elsewhere; the
+        # extents slide onto the new lines (done inside the tracker by projection).
+        self._edges = np.where(valid[..., None], edges, self._edges)
+        both = valid.all(axis=1)
+        u = np.full((n, 3), np.nan)
+        h = np.full((n, 3), np.nan)
+        if both.any():
+            R = np.broadcast_to(self.radius_m, (n,))[both]
+            u[both], h[both] = lines_from_edges(edges[both], R)
+            # Orientation: eq 8 gives u from n¹ × n²; keep it (the edges carry the model's orientation).
+        q = res.quality("edge")
+        q["legs_lost"] = float(np.count_nonzero(~both))
+        # Lost features hold zeros (the project's convention: a NaN must never reach a law) and are
+        # flagged invalid; a zero normal is not a unit vector, so it cannot pass for a measurement.
+        return Measurement(
+            timestamp_s=float(timestamp_s),
+            edges=np.where(valid[..., None], edges, 0.0),
+            edge_valid=valid,
+            directions=np.where(both[:, None], u, 0.0),
+            moments=np.where(both[:, None], h, 0.0),
+            quality=q,
+        )
+
+
+def _copy_row(dst: EdgeTrackResult, src: EdgeTrackResult, i: int) -> None:
+    for name in ("normals", "valid", "n_sites", "n_inliers", "inlier_ratio", "residual_px", "jump_px"):
+        getattr(dst, name)[i] = getattr(src, name)[i]
+    dst.inlier_mask[i] = src.inlier_mask[i]
+    dst.candidates_px[i] = src.candidates_px[i]
+    dst.reason[i] = ""
