@@ -75,7 +75,7 @@ class WorldLike(Protocol):
 
 
 class CanTap(Protocol):
-    """Where the loop gets the cycle's CAN frames for ``can.log`` (a listener bus on the same channel)."""
+    """Where the loop gets the cycle's CAN frames for ``can.log``, stamped on the run clock."""
 
     def drain(self) -> list[can.Message]: ...
 
@@ -208,6 +208,7 @@ class LoopOptions:
             (None: never stop on convergence; run the whole duration).
         tail_s: simulation only — the world keeps running this long after a stop (log shows the rest).
         disable_at_end: power the drives off after the final halt.
+        keep_alive_s: longest wait for a frame between two calls of ``keep_alive`` (master heartbeat).
     """
 
     period_s: float
@@ -217,6 +218,7 @@ class LoopOptions:
     converge_hold_s: float | None = 0.5
     tail_s: float = 0.2
     disable_at_end: bool = True
+    keep_alive_s: float = 0.05
 
 
 @dataclass
@@ -280,8 +282,9 @@ class ServoLoop:
         can_tap: the cycle's CAN frames for ``can.log`` and for finding the first stop command on the bus.
         stop_frame: predicate on a CAN frame: is it a stop command (zero velocity / quick stop)?
         on_cycle: called after each cycle with its record (live progress line).
-        before_cycle: called with the time at the start of each cycle (fault injection).
-        fault_time: callable giving the time of the first injected fault, or None.
+        before_cycle: called with the time at the start of each cycle; returns event strings.
+        keep_alive: called every tail period after a stop (the bank's master heartbeat: the drives
+            must not see their master vanish just because the loop stopped).
     """
 
     def __init__(
@@ -304,6 +307,7 @@ class ServoLoop:
         stop_frame: Callable[[can.Message], bool] | None = None,
         on_cycle: Callable[[dict[str, Any]], None] | None = None,
         before_cycle: Callable[[float], list[str]] | None = None,
+        keep_alive: Callable[[], None] | None = None,
     ) -> None:
         self.robot = robot
         self.clock = clock
@@ -322,6 +326,7 @@ class ServoLoop:
         self.stop_frame = stop_frame
         self.on_cycle = on_cycle
         self.before_cycle = before_cycle
+        self.keep_alive = keep_alive
         self.result = RunResult()
         self._conv = _Convergence()
         self._last_seq: int | None = None
@@ -336,19 +341,17 @@ class ServoLoop:
     def _drain_can(self) -> None:
         if self.can_tap is None:
             return
-        now = self.clock.now()
-        for msg in self.can_tap.drain():
-            # The listener stamps wall time; the run's clock is what the log and latency use.
-            msg.timestamp = now
+        for msg in self.can_tap.drain():  # stamped on the run clock by the tap
             if self.session is not None:
                 self.session.log_can(msg)
             if (
                 self.result.stop_command_time_s is None
                 and self.sup.stop is not None
                 and self.stop_frame is not None
+                and msg.timestamp >= self.sup.stop.t_s - EPS_T
                 and self.stop_frame(msg)
             ):
-                self.result.stop_command_time_s = now
+                self.result.stop_command_time_s = float(msg.timestamp)
         if self.session is not None:
             self.session.flush_can()
 
@@ -432,6 +435,9 @@ class ServoLoop:
         t_stop = self.clock.now()
         while self.clock.now() < t_stop + self.opt.tail_s - EPS_T:
             self._advance(self.opt.period_s)
+            if self.keep_alive is not None:
+                with contextlib.suppress(JointfreeError):
+                    self.keep_alive()
             if self.sup.stop is not None and self.sup.stop.kind == "halt":
                 with contextlib.suppress(JointfreeError):
                     self.bank.halt()  # zero velocity, again: nothing else after a stop
@@ -448,17 +454,24 @@ class ServoLoop:
             return
         # 1. Frame, waiting at most until the frame deadline.
         deadline = (sup.last_frame_t if sup.last_frame_t is not None else now) + sup.limits.frame_timeout_s
+        wait = max(0.0, deadline - now)
+        if self.keep_alive is not None:
+            # Wait in slices so that the drives keep hearing the master's heartbeat meanwhile.
+            wait = min(wait, opt.keep_alive_s)
         try:
-            frame = self.camera.read(max(0.0, deadline - now))
+            frame = self.camera.read(wait)
         except CameraError as exc:
             sup.trip("camera-stall", f"camera error: {exc}", clock.now())
             return
         if frame is None:
-            self._advance(deadline - clock.now())  # simulation: time passes as the read would have waited
+            # Simulation: time passes as the read would have waited (the world wakes up at the
+            # camera's next frame if that comes first). Hardware: the read did wait.
+            self._advance(now + wait - clock.now())
+            if self.keep_alive is not None:
+                with contextlib.suppress(JointfreeError):
+                    self.keep_alive()
             sup.check_frame(None, clock.now())
             self._drain_can()
-            if sup.stop is None:
-                self.result.missed_cycles += 1
             return
         if self._last_seq is not None and frame.seq > self._last_seq + 1:
             self.result.frames_dropped += frame.seq - self._last_seq - 1

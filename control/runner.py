@@ -23,6 +23,7 @@ from typing import Any
 
 import can
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 
 from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.errors import ConfigError
@@ -121,54 +122,23 @@ def parse_injections(texts: Sequence[str] | None) -> list[FaultSpec]:
 # --------------------------------------------------------------------------------------------------
 # Camera-side fault injection: wrappers around any camera and any vision function
 # --------------------------------------------------------------------------------------------------
-class FaultyCamera:
-    """A camera that stops delivering frames while a ``camera-stall`` is active (reads time out)."""
-
-    def __init__(self, camera: Any, clock: Any) -> None:
-        self.camera = camera
-        self.clock = clock
-        self.stall_from: float | None = None
-        self.stall_until: float = math.inf
-
-    @property
-    def stats(self) -> Any:
-        return self.camera.stats
-
-    def stalled(self, t: float) -> bool:
-        return self.stall_from is not None and self.stall_from <= t + 1e-9 < self.stall_until
-
-    def read(self, timeout_s: float) -> Any:
-        if self.stalled(self.clock.now()):
-            self.camera.stats.timeouts += 1
-            return None
-        return self.camera.read(timeout_s)
-
-    def close(self) -> None:
-        self.camera.close()
-
-
 class FaultyVision:
-    """Vision with injected measurement faults: lost features (a leg or the pattern), NaN features."""
+    """Vision with injected measurement faults on frames captured at or after their time: the pattern
+    lost (``pattern_lost_from``), NaN in the features (``nan_from``)."""
 
     def __init__(self, measure: Callable[[Any], Any]) -> None:
         self.measure = measure
-        self.lost_legs: set[int] = set()
-        self.pattern_lost = False
-        self.nan = False
+        self.pattern_lost_from = math.inf
+        self.nan_from = math.inf
 
     def __call__(self, frame: Any) -> Any:
         m = self.measure(frame)
         if m is None:
             return m
-        if self.pattern_lost:
+        t = float(getattr(frame, "timestamp_s", 0.0))
+        if t >= self.pattern_lost_from - 1e-9:
             m.cam_T_pattern = None
-        if self.lost_legs and m.edge_valid is not None:
-            ev = np.array(m.edge_valid, dtype=bool)
-            for i in self.lost_legs:
-                if i < ev.shape[0]:
-                    ev[i] = False
-            m.edge_valid = ev
-        if self.nan:
+        if t >= self.nan_from - 1e-9:
             for name in ("cam_T_pattern", "edges", "directions", "moments"):
                 a = getattr(m, name)
                 if a is not None:
@@ -222,11 +192,21 @@ def rpdo_stop_frame(node_ids: Sequence[int]) -> Callable[[can.Message], bool]:
 def motion_frames_after(
     messages: Sequence[can.Message], node_ids: Sequence[int], t_s: float
 ) -> list[can.Message]:
-    """RPDO1 frames at or after ``t_s`` that command a non-zero velocity with operation enabled (there
-    must be none after a stop)."""
+    """RPDO1 frames commanding a non-zero velocity with operation enabled that come after the first
+    stop command at or after ``t_s``, in bus order (there must be none: after a stop, only zero or
+    quick-stop commands)."""
     is_stop = rpdo_stop_frame(node_ids)
     rpdo = {0x200 + n for n in node_ids}
-    return [m for m in messages if m.timestamp >= t_s - 1e-12 and m.arbitration_id in rpdo and not is_stop(m)]
+    stopped = False
+    bad: list[can.Message] = []
+    for m in messages:
+        if m.arbitration_id not in rpdo or m.timestamp < t_s - 1e-12:
+            continue
+        if is_stop(m):
+            stopped = True
+        elif stopped:
+            bad.append(m)
+    return bad
 
 
 # --------------------------------------------------------------------------------------------------
@@ -450,7 +430,10 @@ def load_setup(path: str, *, eds_dirs: Sequence[str] = ()) -> ServoSetup:
             "drives", "missing (required here or in the robot file): node ids and drive type per leg"
         )
     drives.string("bus", "canopen", choices=("canopen",))
-    axes = axes_from_section(drives, eds_dirs=eds_dirs)
+    # "simulator": the drive type `jointfree sim serve` simulates by default (shipped EDS, csv mode).
+    from jointfree.sim_backends.hil import default_drive_type
+
+    axes = axes_from_section(drives, eds_dirs=eds_dirs, drive_types={"simulator": default_drive_type(robot)})
     drives.finish()
     if len(axes) != robot.n_legs:
         raise drives.error("node_ids", f"{len(axes)} drives for a robot with {robot.n_legs} legs")
@@ -535,5 +518,871 @@ def _limits_for(
         frame_period_s=period_s,
         dof=robot.dof,
         needs_pattern=law_name == "pose",
-        default_max_lost_legs=leg_redundancy(law),
+        # pose servoing does not use the legs: their edges may come and go
+        default_max_lost_legs=robot.n_legs if law_name == "pose" else leg_redundancy(law),
     )
+
+
+class FaultableVirtualBus(VirtualBus):
+    """The controller's python-can virtual bus, whose interface can be made to fail (``bus-off``):
+    every send then raises ``can.CanOperationError``, as a real interface in bus-off does."""
+
+    def __init__(self, channel: str, **kwargs: Any) -> None:
+        super().__init__(channel=channel, receive_own_messages=False, **kwargs)
+        self.failed: str | None = None
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.failed:
+            raise can.CanOperationError(self.failed)
+        super().send(msg, timeout)
+
+
+BARRIER_ID = 0x7FE  # unused by CANopen (LSS is 0x7E4/0x7E5): the loop's in-process sync marker
+
+
+class NotifierBarrier:
+    """Waits until the controller's canopen notifier thread has handled every frame already on the bus.
+
+    The bank receives EMCY, heartbeats and statuswords on a notifier thread; in lock-step the loop must
+    see them at the same virtual time every run. A marker frame sent after each world step travels
+    behind everything the drives sent (the virtual bus is FIFO); when the bank's network has handled
+    it, it has handled all of them. The marker never enters the session's ``can.log``.
+    """
+
+    def __init__(self, network: Any, sender: can.BusABC, wall_timeout_s: float = 2.0) -> None:
+        import threading
+
+        self._event = threading.Event()
+        self._sender = sender
+        self._seq = 0
+        self.timeout = wall_timeout_s
+        network.subscribe(BARRIER_ID, self._on_marker)
+
+    def _on_marker(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if len(data) >= 4 and int.from_bytes(data[:4], "little") == self._seq:
+            self._event.set()
+
+    def wait(self) -> None:
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self._event.clear()
+        self._sender.send(
+            can.Message(arbitration_id=BARRIER_ID, data=self._seq.to_bytes(4, "little"), is_extended_id=False)
+        )
+        self._event.wait(self.timeout)
+
+
+class ControllerClock:
+    """The controller's view of the virtual clock in lock-step: it moves only when the world hands
+    over (:meth:`sync`), never while the world steps.
+
+    The bank's notifier thread stamps heartbeats and EMCYs with ``now()``; with this clock every frame
+    that arrived during a world step is stamped with the same cycle time whichever wall-clock moment the
+    thread handled it at — the run is deterministic, like a controller that reads its inbox once a
+    cycle.
+    """
+
+    def __init__(self, world_clock: Any) -> None:
+        self.world_clock = world_clock
+        self._t = float(world_clock.now())
+
+    def now(self) -> float:
+        return self._t
+
+    def sync(self) -> None:
+        self._t = float(self.world_clock.now())
+
+    def sleep_until(self, t_s: float) -> None:  # the loop never sleeps in lock-step
+        self._t = max(self._t, float(t_s))
+
+
+class LockstepWorld:
+    """What the loop steps in simulation: the HIL world with its faults applied at their exact times,
+    the session's CAN tap drained every plant step (frames stamped with their simulation time), then
+    the camera polled, the controller's notifier synchronized (:class:`NotifierBarrier`) and the
+    controller's clock moved to the new time.
+
+    It is also the loop's CAN tap (:meth:`drain`).
+    """
+
+    def __init__(
+        self,
+        world: Any,
+        camera: Any,
+        barrier: NotifierBarrier | None,
+        apply_fault: Callable[[FaultSpec], None],
+        faults: Sequence[FaultSpec] = (),
+        *,
+        tap: VirtualCanTap | None = None,
+        controller_clock: ControllerClock | None = None,
+    ) -> None:
+        self.world = world
+        self.camera = camera
+        self.barrier = barrier
+        self.apply_fault = apply_fault
+        self.tap = tap
+        self.controller_clock = controller_clock
+        self.pending = sorted((f for f in faults if f.kind in WORLD_FAULTS), key=lambda f: f.t_s)
+        self.applied: list[tuple[float, FaultSpec]] = []
+        self._buffer: list[can.Message] = []
+
+    def step(self, dt_s: float) -> None:
+        w = self.world
+        # Plant steps are whole (1 ms): the world ends at or just past the target, so a frame due at
+        # the target (1/fps need not be a whole number of plant steps) has been captured.
+        target = w.t_s + max(dt_s, w.dt_s)
+        next_frame = getattr(self.camera, "next_frame_time", None)
+        if next_frame is not None:
+            # Snap to the camera's next frame so the loop runs exactly at the camera rate (no slow
+            # drift of the plant-step rounding that would skip a frame now and then).
+            nf = float(next_frame())
+            if w.t_s + 1e-9 < nf <= target + 1e-9:
+                target = nf
+        while self.pending and self.pending[0].t_s < target - 1e-9:
+            f = self.pending.pop(0)
+            self._run_until(f.t_s)
+            self.apply_fault(f)
+            self.applied.append((w.t_s, f))
+            self._collect(w.t_s)
+        self._run_until(target)
+        self.camera.poll()
+        if self.barrier is not None:
+            self.barrier.wait()
+        if self.controller_clock is not None:
+            self.controller_clock.sync()
+
+    def _run_until(self, t_s: float) -> None:
+        w = self.world
+        # Hold the simulator's bus lock across the steps (it is re-entrant): the background pump would
+        # otherwise grab it between every two plant steps, for nothing.
+        with w.simbus.lock:
+            while w.t_s < t_s - 1e-9:
+                t_before = w.t_s
+                w.step_until(t_before + w.dt_s)
+                self._collect(t_before)
+
+    def _collect(self, t_s: float) -> None:
+        if self.tap is None:
+            return
+        for m in self.tap.drain():
+            if m.arbitration_id != BARRIER_ID:
+                m.timestamp = t_s
+                m.channel = None  # logged under the writer's channel name, as on hardware
+                self._buffer.append(m)
+
+    def drain(self) -> list[can.Message]:
+        """Frames since the last drain, stamped on the simulation clock (CanTap protocol)."""
+        now = self.controller_clock.now() if self.controller_clock is not None else self.world.t_s
+        self._collect(now)
+        out, self._buffer = self._buffer, []
+        return out
+
+
+#: faults applied to the world (drives, bus) at their time; the others act on the camera or vision
+WORLD_FAULTS = ("drive-fault", "emcy", "heartbeat-loss", "can-loss", "can-delay", "bus-off")
+#: drive fault → EMCY error code injected (CiA 402): generic fault, and overcurrent for "emcy"
+EMCY_CODES = {"drive-fault": 0x1000, "emcy": 0x2310}
+
+
+def _components(text_or_values: Any, option: str, robot: ParallelRobot) -> np.ndarray:
+    from jointfree.cli.common import parse_floats
+
+    if isinstance(text_or_values, str):
+        return parse_floats(text_or_values, option, robot.dof)
+    v = np.asarray(text_or_values, dtype=float).reshape(-1)
+    if v.shape != (robot.dof,) or not np.all(np.isfinite(v)):
+        raise ConfigError(
+            "options", option, f"expected {robot.dof} finite numbers ({','.join(robot.pose_names)})"
+        )
+    return v
+
+
+def _pose_inside(robot: ParallelRobot, comps: np.ndarray, option: str) -> np.ndarray:
+    from jointfree.errors import KinematicsError
+
+    T = robot.pose(comps)
+    try:
+        q = robot.ikm(T)
+    except KinematicsError as exc:
+        raise ConfigError("command line", option, f"outside the workspace of {robot.name}: {exc}") from None
+    inside = robot.within_limits(q)
+    if not np.all(inside):
+        bad = int(np.flatnonzero(~inside)[0])
+        lo, hi = robot.joint_limits[bad]
+        raise ConfigError(
+            "command line", option, f"puts leg {bad + 1} at {q[bad]:.4f}, outside its limits [{lo:g}, {hi:g}]"
+        )
+    return T
+
+
+def _default_gain(law: str) -> float:
+    """λ when none is given: paper 000's λ = 3 for pose servoing; leg laws converge at λ = 2."""
+    return 3.0 if law == "pose" else 2.0
+
+
+def build_law(
+    cfg: SimConfig, robot: ParallelRobot, setup: Any, target_T: np.ndarray, initial_T: np.ndarray | None
+) -> Any:
+    """The law of ``cfg`` (refused at once when it cannot control the robot)."""
+    from jointfree.control.laws import make_law, parse_gain
+
+    if cfg.law not in LAW_NAMES:
+        raise ConfigError("command line", "--law", f"unknown law {cfg.law!r} (known: {', '.join(LAW_NAMES)})")
+    gain = parse_gain(
+        cfg.gain if (cfg.gain is not None or cfg.adaptive) else _default_gain(cfg.law), cfg.adaptive
+    )
+    # Velocity and acceleration limits are the supervisor's (one factor on the whole command, so the
+    # twist's direction is kept exactly as the law's own Limits would): qdot_law in the log is then
+    # the law's raw command, and the scaling is visible.
+    options: dict[str, Any] = {"gain": gain}
+    if cfg.law != "pose" and initial_T is not None:
+        options["initial_guess_T"] = initial_T
+    return make_law(cfg.law, robot, setup, target_T, **options)
+
+
+def _geometric_measure(frame: Any) -> Any:
+    from jointfree.errors import CameraError
+
+    if frame.measurement is None:
+        raise CameraError("the geometric camera delivered a frame without features")
+    return frame.measurement
+
+
+class RenderedLegVision:
+    """Leg edges measured on rendered (or real) grey images with the moving-edge tracker.
+
+    Prediction of each edge: its last valid measurement; for an edge lost or never seen, the model's
+    edge at the law's current pose estimate (the initial guess before the first estimate), and the
+    tracker's full-frame re-acquisition (LSD) for it. Directions and moments follow from the edges
+    (paper 003 eqs 8, 12–13); a leg with a lost edge is flagged in ``edge_valid`` and its features
+    zeroed (never NaN, never a guess).
+    """
+
+    def __init__(self, robot: ParallelRobot, setup: Any, law_ref: list[Any], initial_T: np.ndarray) -> None:
+        from jointfree.vision.edge_tracker import EdgeTracker
+
+        self.robot = robot
+        self.setup = setup
+        self.law_ref = law_ref
+        self.T_guess = np.array(initial_T, dtype=float)
+        self.tracker = EdgeTracker(setup.model)
+        self.last: np.ndarray | None = None  # (n, 2, 3) last valid normals
+        self.last_valid: np.ndarray | None = None
+
+    def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        from jointfree.control.kinematics.base import inverse_pose
+        from jointfree.vision.lines import limb_normals, limb_segments, transform_lines
+
+        cam_T_base = inverse_pose(self.setup.base_T_cam)
+        u, h = self.robot.leg_lines(T)
+        u_c, h_c = transform_lines(cam_T_base, u, h)
+        normals = limb_normals(u_c, h_c, self.robot.leg_radius_m)  # (n, 2, 3)
+        seg = self.robot.leg_segments(T)
+        P0 = seg[:, 0] @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+        P1 = seg[:, 1] @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+        limbs = limb_segments(P0, P1, self.robot.leg_radius_m)  # (n, 2, 2, 3): per edge, two 3-D end points
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = limbs[..., :2] / limbs[..., 2:3]
+        return normals, xy
+
+    def __call__(self, frame: Any) -> Any:
+        from jointfree.vision.features import Measurement
+        from jointfree.vision.lines import align_sign, lines_from_edges
+
+        if frame.image is None:
+            from jointfree.errors import CameraError
+
+            raise CameraError("the camera delivered a frame without an image")
+        law = self.law_ref[0] if self.law_ref else None
+        T_est = getattr(law, "_T_est", None)
+        T = T_est if T_est is not None else self.T_guess
+        model_n, extents = self._model_edges(T)
+        n = self.robot.n_legs
+        pred = model_n.copy()
+        fresh = np.ones((n, 2), dtype=bool)
+        if self.last is not None and self.last_valid is not None:
+            pred = np.where(self.last_valid[..., None], align_sign(self.last, model_n), model_n)
+            fresh = ~self.last_valid
+        flat_pred = pred.reshape(-1, 3)
+        flat_ext = extents.reshape(-1, 2, 2)
+        if np.any(fresh):
+            res = self.tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1))
+        else:
+            res = self.tracker.track(frame.image, flat_pred, flat_ext)
+        normals = np.asarray(res.normals, dtype=float).reshape(n, 2, 3)
+        valid = np.asarray(res.valid, dtype=bool).reshape(n, 2)
+        self.last = np.where(valid[..., None], normals, pred)
+        self.last_valid = valid
+        edges = np.where(valid[..., None], normals, 0.0)
+        both = np.all(valid, axis=1)
+        u, h = lines_from_edges(np.where(both[:, None, None], edges, model_n), self.robot.leg_radius_m)
+        u = np.where(both[:, None], np.nan_to_num(u), 0.0)
+        h = np.where(both[:, None], np.nan_to_num(h), 0.0)
+        quality = {"edges_valid": float(valid.sum()), "edges_total": float(valid.size)}
+        return Measurement(
+            timestamp_s=frame.timestamp_s,
+            edges=edges,
+            edge_valid=valid,
+            directions=u,
+            moments=h,
+            quality=quality,
+        )
+
+
+def _rendered_pattern_measure(setup: Any) -> Callable[[Any], Any]:
+    """Pattern pose on grey images (``cv2.solvePnP`` through :mod:`jointfree.vision.pattern_pose`), as a
+    Measurement with ``cam_T_pattern`` None when the pattern is not found (the supervisor halts)."""
+    from jointfree.errors import CameraError
+    from jointfree.vision import pattern_pose
+
+    try:
+        pattern = pattern_pose.pattern_from_spec(setup.pattern)
+    except CameraError as exc:
+        raise ConfigError(
+            setup.source, "pattern", f"pose servoing needs a pattern on the platform: {exc}"
+        ) from None
+
+    def measure(frame: Any) -> Any:
+        if frame.image is None:
+            raise CameraError("the camera delivered a frame without an image")
+        return pattern_pose.measure_pattern(frame.image, setup.model, pattern, frame.timestamp_s)
+
+    return measure
+
+
+def run_sim(
+    cfg: SimConfig,
+    *,
+    session_dir: str | Any | None = None,
+    on_cycle: Callable[[dict[str, Any]], None] | None = None,
+) -> RunOutcome:
+    """One simulated run of the closed loop (see the module docstring); returns summary and result.
+
+    Everything is validated before the world is built. Faults in ``cfg.inject`` are applied at their
+    exact simulation time. The session (when ``session_dir`` is given) is complete up to the end — or
+    up to the last cycle before a crash.
+    """
+    import time
+    import uuid
+    from pathlib import Path
+
+    from jointfree.clock import VirtualClock
+    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop
+    from jointfree.control.session import SessionWriter
+    from jointfree.control.supervisor import Supervisor
+    from jointfree.drivers.canopen_bank import CanopenBank
+    from jointfree.robots import load_robot
+    from jointfree.sim_backends.camera_geometric import GeometricNoise
+    from jointfree.sim_backends.effects import EffectSpec, load_effects
+    from jointfree.sim_backends.hil import HilWorld, resolve_axes
+    from jointfree.sim_backends.sim_camera import make_sim_camera
+    from jointfree.vision.camera_setup import load_camera_setup
+
+    wall0 = time.perf_counter()
+    # -- validate everything first ------------------------------------------------------------
+    robot = load_robot(cfg.robot)
+    if cfg.camera not in ("geometric", "rendered"):
+        raise ConfigError("command line", "--camera", f"expected geometric or rendered, got {cfg.camera!r}")
+    if cfg.camera == "rendered" and (cfg.noise_px or cfg.pose_noise):
+        raise ConfigError(
+            "command line",
+            "--noise-px/--pose-noise",
+            "apply to the geometric camera; rendered frames carry the renderer's own sensor noise",
+        )
+    d_start, d_target = default_start_target(robot)
+    start_c = _components(cfg.start, "--start", robot) if cfg.start is not None else d_start
+    target_c = _components(cfg.target, "--target", robot) if cfg.target is not None else d_target
+    start_T = _pose_inside(robot, start_c, "--start")
+    target_T = _pose_inside(robot, target_c, "--target")
+    for f in cfg.inject:
+        f.check_argument(n_axes=robot.n_legs, n_legs=robot.n_legs)
+        if f.kind == "controller-kill":
+            raise ConfigError(
+                "command line",
+                "--inject",
+                "controller-kill needs the controller in its own process: run `jointfree sim serve` and "
+                "`jointfree servo --config FILE`, then kill the servo process (see the README)",
+            )
+    if cfg.effects is None:
+        effects: list[Any] = [EffectSpec("deadband", None, DEFAULT_FRICTION_DEADBAND)]
+    elif str(cfg.effects) in ("none", "ideal"):
+        effects = []
+    else:
+        effects = load_effects(cfg.effects)
+    setup = load_camera_setup(robot)
+    law_ref: list[Any] = []
+    # The law is built at once (refusing an uncontrollable one before anything exists); leg laws get
+    # their initial pose guess from the pattern on the first frame (below) and are built again then.
+    law = build_law(cfg, robot, setup, target_T, None)
+    fps = cfg.fps
+    noise = GeometricNoise(
+        pose_noise_m=cfg.pose_noise[0] if cfg.pose_noise else 0.0,
+        pose_noise_rad=cfg.pose_noise[1] if cfg.pose_noise else 0.0,
+        pixel_noise_px=cfg.noise_px,
+    )
+    overrides: dict[str, Any] = {"mode": cfg.camera, "seed": int(cfg.seed) & 0x7FFFFFFF, "noise": noise}
+    if fps is not None:
+        if not (fps > 0 and math.isfinite(fps)):
+            raise ConfigError("options", "fps", f"expected a positive frame rate, got {fps}")
+        overrides["fps"] = float(fps)
+    fps_used = float(fps) if fps is not None else _setup_fps(setup)
+    period = 1.0 / fps_used
+    limits = _limits_for(robot, law, cfg.law, period, dict(cfg.limits), "sim options")
+    hb_ms = max(a.drive.producer_heartbeat_ms for a in resolve_axes(robot))
+    if "heartbeat_timeout_s" not in cfg.limits and hb_ms > 0:
+        # 3.5 producer periods: one lost heartbeat frame is tolerated, a silent drive is not.
+        limits.heartbeat_timeout_s = 3.5 * hb_ms / 1000.0
+    resolved = _sim_resolved(cfg, robot, start_c, target_c, effects, law, limits)
+    resolved["camera"]["fps"] = fps_used
+
+    # -- build the world, the drives' bus, the controller's bank ----------------------------------
+    clock = VirtualClock()
+    channel = cfg.can_channel or f"jointfree-sim-{uuid.uuid4().hex[:12]}"
+    tap = VirtualCanTap(channel)  # first on the channel: can.log holds the whole configuration too
+    world = None
+    bank = None
+    ctrl_bus = None
+    session = None
+    try:
+        world = HilWorld(
+            robot,
+            channel=channel,
+            clock=clock,
+            effects=effects,
+            seed=cfg.seed,
+            truth=cfg.truth,
+            q0=robot.ikm(start_T),
+        )
+        camera = make_sim_camera(
+            world.plant.truth,
+            lambda: (world.t_s, world.true_pose()),
+            clock,
+            setup=setup,
+            **overrides,
+        )
+        ctrl_bus = FaultableVirtualBus(channel)
+        ctrl_clock = ControllerClock(clock)
+        bank = CanopenBank(world.axes, ctrl_clock, bus=ctrl_bus)
+        barrier = NotifierBarrier(bank.network, tap.bus)
+        bank.configure()
+        bank.enable()
+        if session_dir is not None:
+            session = SessionWriter(Path(session_dir), resolved, can_channel="can0")
+        vision_faults = FaultyVision(_geometric_measure)
+        lockstep = LockstepWorld(
+            world,
+            camera,
+            barrier,
+            lambda f: _apply_world_fault(f, world, ctrl_bus),
+            cfg.inject,
+            tap=tap,
+            controller_clock=ctrl_clock,
+        )
+        if session is not None:
+            for msg in lockstep.drain():  # the configuration and enable traffic, at t = 0
+                session.log_can(msg)
+            session.flush_can()
+        # Faults of the camera and of vision act on frames captured at or after their time.
+        for f in cfg.inject:
+            if f.kind == "camera-stall":
+                dur = float(f.arg) if f.arg else math.inf
+                camera.inject_fault("stall", f.t_s, dur if dur > 0 else math.inf)
+            elif f.kind == "tracking-lost" and f.arg not in (None, "pattern"):
+                camera.inject_fault("occlude", f.t_s, leg=int(f.arg or 1))
+            elif f.kind == "tracking-lost" and (f.arg == "pattern" or (f.arg is None and cfg.law == "pose")):
+                vision_faults.pattern_lost_from = f.t_s
+            elif f.kind == "tracking-lost":
+                camera.inject_fault("occlude", f.t_s, leg=1)
+            elif f.kind == "nan-features":
+                vision_faults.nan_from = f.t_s
+        # First frame: the controller's initial pose guess from the pattern, when the pattern is seen.
+        first = camera.read(0.0)
+        initial_T = None
+        measure_fn: Callable[[Any], Any] = _geometric_measure
+        if first is not None:
+            m0 = first.measurement if cfg.camera == "geometric" else None
+            if m0 is None and cfg.camera == "rendered" and setup.pattern.kind != "none":
+                try:
+                    m0 = _rendered_pattern_measure(setup)(first)
+                except ConfigError:
+                    m0 = None
+            if m0 is not None and getattr(m0, "cam_T_pattern", None) is not None:
+                initial_T = PoseEstimator(robot, setup.base_T_cam, setup.platform_T_pattern)(m0)
+        if cfg.law != "pose":
+            law = build_law(cfg, robot, setup, target_T, initial_T)
+        law_ref.append(law)
+        if cfg.camera == "rendered":
+            if cfg.law == "pose":
+                measure_fn = _rendered_pattern_measure(setup)
+            else:
+                measure_fn = RenderedLegVision(
+                    robot, setup, law_ref, initial_T if initial_T is not None else robot.home_T
+                )
+        vision_faults.measure = measure_fn
+        lockstep.step(period)
+        options = LoopOptions(
+            period_s=period,
+            duration_s=cfg.duration_s,
+            converge_position_m=cfg.converge_position_m,
+            converge_orientation_rad=cfg.converge_orientation_rad,
+            converge_hold_s=cfg.converge_hold_s,
+            tail_s=cfg.tail_s,
+            # The simulated drives only change state while the world steps; a blocking disable would
+            # wait for a world that does not move. The session ends with them halted (or quick-stopped).
+            disable_at_end=False,
+        )
+        sup = Supervisor(limits)
+        loop = ServoLoop(
+            robot=robot,
+            clock=ctrl_clock,
+            camera=camera,
+            measure=vision_faults,
+            law=law,
+            bank=bank,
+            supervisor=sup,
+            pose_of=PoseEstimator(robot, setup.base_T_cam, setup.platform_T_pattern),
+            target_T=target_T,
+            options=options,
+            world=lockstep,
+            truth=world.true_pose,
+            session=session,
+            can_tap=lockstep,
+            stop_frame=rpdo_stop_frame(world.nodes),
+            on_cycle=on_cycle,
+            keep_alive=bank.service,
+        )
+        result = loop.run()
+        summary = _summary(
+            cfg.robot, robot, cfg.law, result, cfg.inject, lockstep, world, camera, wall0, clock
+        )
+        summary["session"] = str(session_dir) if session_dir is not None else None
+        if session is not None:
+            session.finish(summary)
+        code = 1 if (result.stop is not None and result.stop.is_fault) else 0
+        return RunOutcome(
+            summary=summary,
+            result=result,
+            session_dir=str(session_dir) if session_dir else None,
+            exit_code=code,
+        )
+    finally:
+        if session is not None:
+            session.close()
+        if bank is not None:
+            bank.close()
+        if world is not None:
+            world.close()
+        if ctrl_bus is not None:
+            ctrl_bus.shutdown()
+        tap.close()
+
+
+def _setup_fps(setup: Any) -> float:
+    from jointfree.sim_backends.sim_camera import sim_config_for
+
+    return float(sim_config_for(setup).fps)
+
+
+def _apply_world_fault(f: FaultSpec, world: Any, ctrl_bus: FaultableVirtualBus | None) -> None:
+    if f.kind in EMCY_CODES:
+        world.inject_fault(world.nodes[f.actuator], EMCY_CODES[f.kind])
+    elif f.kind == "heartbeat-loss":
+        world.set_heartbeat(world.nodes[f.actuator], False)
+    elif f.kind == "can-loss":
+        world.set_frame_loss(float(f.arg or 0.0) / 100.0)
+    elif f.kind == "can-delay":
+        world.set_frame_delay(float(f.arg or 0.0))
+    elif f.kind == "bus-off":
+        world.bus_off(math.inf)
+        if ctrl_bus is not None:
+            ctrl_bus.failed = "bus-off (error counter above 255: the CAN controller left the bus)"
+
+
+def _sim_resolved(
+    cfg: SimConfig,
+    robot: ParallelRobot,
+    start_c: np.ndarray,
+    target_c: np.ndarray,
+    effects: list[Any],
+    law: Any,
+    limits: Any,
+) -> dict[str, Any]:
+    """The resolved configuration written to the session's config.toml."""
+    return {
+        "kind": "sim",
+        "seed": cfg.seed,
+        "duration_s": cfg.duration_s,
+        "robot": {
+            "name": robot.name,
+            "source": robot.source,
+            "kind": robot.kind,
+            "n_legs": robot.n_legs,
+            "dof": robot.dof,
+            "pose_components": list(robot.pose_names),
+            "truth": cfg.truth or "nominal",
+        },
+        "law": {"name": cfg.law, "gain": law.gain.describe(), "start": start_c, "target": target_c},
+        "camera": {
+            "mode": cfg.camera,
+            "fps": cfg.fps,
+            "noise_px": cfg.noise_px,
+            "pose_noise": list(cfg.pose_noise) if cfg.pose_noise else [0.0, 0.0],
+        },
+        "effects": {
+            "source": cfg.effects or "default friction",
+            "list": [[e.type, e.actuator or 0, e.value] for e in effects],
+        },
+        "inject": [str(f) for f in cfg.inject],
+        "converge": {
+            "position_m": cfg.converge_position_m,
+            "orientation_rad": cfg.converge_orientation_rad,
+            "hold_s": cfg.converge_hold_s,
+        },
+        "limits": {
+            "frame_timeout_s": limits.frame_timeout_s,
+            "max_joint_velocity": limits.max_joint_velocity,
+            "joint_margin": limits.joint_margin,
+            "heartbeat_timeout_s": limits.heartbeat_timeout_s,
+            "max_lost_legs": limits.max_lost_legs,
+            "cond_slow": limits.cond_slow,
+            "cond_stop": limits.cond_stop,
+        },
+    }
+
+
+def _summary(
+    robot_arg: str,
+    robot: ParallelRobot,
+    law_name: str,
+    result: Any,
+    faults: Sequence[FaultSpec],
+    lockstep: LockstepWorld | None,
+    world: Any,
+    camera: Any,
+    wall0: float,
+    clock: Any,
+) -> dict[str, Any]:
+    import time
+
+    stop = result.stop
+    fault_times = [t for t, _ in lockstep.applied] if lockstep is not None else []
+    fault_times += [f.t_s for f in faults if f.kind not in WORLD_FAULTS and f.t_s <= result.end_time_s]
+    fault_t = min(fault_times) if fault_times else None
+    stop_t = result.stop_command_time_s
+    latency = None
+    if fault_t is not None and stop_t is not None and stop is not None and stop.is_fault:
+        latency = stop_t - fault_t
+    sim_s = result.end_time_s - result.start_time_s
+    wall = time.perf_counter() - wall0
+    forbidden = sum(len(v) for v in world.forbidden_reads().values()) if world is not None else None
+    return {
+        "robot": robot.name,
+        "law": law_name,
+        "converged": result.converged,
+        "final_position_error_m": result.final_true_position_error_m
+        if result.final_true_position_error_m is not None
+        else result.final_position_error_m,
+        "final_orientation_error_rad": result.final_true_orientation_error_rad
+        if result.final_true_orientation_error_rad is not None
+        else result.final_orientation_error_rad,
+        "error_source": "simulator truth"
+        if result.final_true_position_error_m is not None
+        else "measurement",
+        "final_measured_position_error_m": result.final_position_error_m,
+        "final_measured_orientation_error_rad": result.final_orientation_error_rad,
+        "time_to_converge_s": result.time_to_converge_s,
+        "cycles": result.cycles,
+        "max_condition_number": result.max_condition_number,
+        "stop_reason": stop.reason if stop is not None else None,
+        "stop_message": stop.message if stop is not None else None,
+        "stop_kind": stop.kind if stop is not None else None,
+        "stop_error": result.stop_error,
+        "stop_decision_time_s": stop.t_s if stop is not None else None,
+        "fault_time_s": fault_t,
+        "stop_time_s": stop_t,
+        "stop_latency_s": latency,
+        "faults": [str(f) for f in faults],
+        "missed_cycles": result.missed_cycles,
+        "frames_dropped": result.frames_dropped,
+        "min_command_scale": result.min_scale,
+        "events": result.events[-50:],
+        "simulated_s": sim_s,
+        "wall_s": wall,
+        "realtime_factor": sim_s / wall if wall > 0 else None,
+        "forbidden_reads": forbidden,
+        "drive_states_at_end": [d.state.name for d in world.drives] if world is not None else None,
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# Hardware runs
+# --------------------------------------------------------------------------------------------------
+class BankCanTap:
+    """The session's CAN log on a real (or cross-process) bus: every frame the bank's canopen network
+    sends (its ``send_message`` is wrapped) and every frame it receives (a listener on its notifier),
+    stamped on the run clock. Thread-safe: the notifier thread appends, the loop drains."""
+
+    def __init__(self, network: Any, clock: Any) -> None:
+        import threading
+        import time
+
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._frames: list[can.Message] = []
+        # python-can stamps received frames with the epoch; the run clock starts elsewhere.
+        self._offset = time.time() - clock.now()
+        original = network.send_message
+
+        def send_message(can_id: int, data: bytes, remote: bool = False) -> None:
+            original(can_id, data, remote)
+            msg = can.Message(
+                arbitration_id=can_id,
+                data=bytes(data),
+                is_extended_id=can_id > 0x7FF,
+                is_remote_frame=remote,
+                is_rx=False,
+            )
+            msg.timestamp = self.clock.now()
+            with self._lock:
+                self._frames.append(msg)
+
+        network.send_message = send_message
+        if network.notifier is not None:
+            network.notifier.add_listener(self)
+
+    # can.Listener protocol
+    def on_message_received(self, msg: can.Message) -> None:
+        copy = can.Message(
+            arbitration_id=msg.arbitration_id,
+            data=bytes(msg.data),
+            is_extended_id=msg.is_extended_id,
+            is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame,
+        )
+        copy.timestamp = max(0.0, float(msg.timestamp) - self._offset) if msg.timestamp else self.clock.now()
+        with self._lock:
+            self._frames.append(copy)
+
+    def on_error(self, exc: Exception) -> None:  # a notifier error: the bank's health reports the bus
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def drain(self) -> list[can.Message]:
+        with self._lock:
+            out, self._frames = self._frames, []
+        out.sort(key=lambda m: m.timestamp)
+        return out
+
+
+def run_servo(
+    setup: ServoSetup,
+    *,
+    session_dir: Any = None,
+    reset_faults: bool = False,
+    on_cycle: Callable[[dict[str, Any]], None] | None = None,
+    camera: Any = None,
+    clock: Any = None,
+) -> RunOutcome:
+    """The loop on hardware (or on ``jointfree sim serve`` in another process): wall clock, the setup's
+    CAN interface and drives, its camera. ``camera``/``clock`` may be given (tests, replays)."""
+    import time
+    from pathlib import Path
+
+    from jointfree.clock import WallClock
+    from jointfree.control.laws import make_law
+    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop
+    from jointfree.control.session import SessionWriter
+    from jointfree.control.supervisor import Supervisor
+    from jointfree.drivers.canopen_bank import CanopenBank
+
+    wall0 = time.perf_counter()
+    clock = clock or WallClock()
+    robot, cs = setup.robot, setup.camera_setup
+    law = make_law(setup.law_name, robot, cs, setup.target_T, gain=setup.gain)
+    period = 1.0 / float(setup.camera["fps"])
+    limits = _limits_for(robot, law, setup.law_name, period, dict(setup.limits), setup.source)
+    hb_ms = max(a.drive.producer_heartbeat_ms for a in setup.axes)
+    if "heartbeat_timeout_s" not in setup.limits and hb_ms > 0:
+        limits.heartbeat_timeout_s = 3.5 * hb_ms / 1000.0
+    session = None
+    bank = None
+    own_camera = camera is None
+    try:
+        if camera is None:
+            from jointfree.drivers.opencv_camera import OpenCvCamera
+
+            cam = setup.camera
+            camera = OpenCvCamera(
+                cam["device"],
+                clock,
+                width=cam.get("width"),
+                height=cam.get("height"),
+                fps=cam.get("fps"),
+                fourcc=cam.get("fourcc"),
+                exposure=cam.get("exposure"),
+            )
+        bank = CanopenBank(setup.axes, clock, **setup.bank_kwargs, **setup.can_kwargs)
+        tap = BankCanTap(bank.network, clock)
+        if session_dir is not None:
+            session = SessionWriter(
+                Path(session_dir), setup.resolved, can_channel=str(setup.can_kwargs.get("channel", "can0"))
+            )
+        bank.configure()
+        bank.enable(reset_faults=reset_faults)
+        if setup.law_name == "pose":
+            measure = _rendered_pattern_measure(cs)
+        else:
+            law_ref = [law]
+            measure = RenderedLegVision(robot, cs, law_ref, robot.home_T)
+        conv = setup.converge
+        options = LoopOptions(
+            period_s=period,
+            duration_s=setup.duration_s,
+            converge_position_m=float(conv["position_m"] or 2e-3),
+            converge_orientation_rad=float(conv["orientation_rad"] or 0.01),
+            converge_hold_s=conv["hold_s"],
+            tail_s=0.0,
+            disable_at_end=True,
+        )
+        loop = ServoLoop(
+            robot=robot,
+            clock=clock,
+            camera=camera,
+            measure=measure,
+            law=law,
+            bank=bank,
+            supervisor=Supervisor(limits),
+            pose_of=PoseEstimator(
+                robot,
+                cs.base_T_cam if cs.base_T_cam is not None else np.eye(4),
+                cs.platform_T_pattern if cs.platform_T_pattern is not None else np.eye(4),
+            ),
+            target_T=setup.target_T,
+            options=options,
+            session=session,
+            can_tap=tap,
+            stop_frame=rpdo_stop_frame([a.node_id for a in setup.axes]),
+            on_cycle=on_cycle,
+            keep_alive=bank.service,
+        )
+        result = loop.run()
+        summary = _summary(robot.name, robot, setup.law_name, result, [], None, None, camera, wall0, clock)
+        summary["setup"] = setup.source
+        summary["session"] = str(session_dir) if session_dir is not None else None
+        if session is not None:
+            session.finish(summary)
+        code = 1 if (result.stop is not None and result.stop.is_fault) else 0
+        return RunOutcome(
+            summary=summary,
+            result=result,
+            session_dir=str(session_dir) if session_dir else None,
+            exit_code=code,
+        )
+    finally:
+        if session is not None:
+            session.close()
+        if bank is not None:
+            bank.close()
+        if own_camera and camera is not None:
+            camera.close()

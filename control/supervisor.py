@@ -299,7 +299,8 @@ class Supervisor:
         dt_s: float,
         now_s: float,
     ) -> CommandCheck | StopDecision:
-        """Make a law's command safe, or stop. Order: NaN → singularity → joint limits → slow/scale."""
+        """Make a law's command safe, or stop. Order: NaN → singularity (stop, or slow) → velocity and
+        acceleration scaling → joint limits ahead of the scaled command."""
         lim = self.limits
         qdot = np.asarray(qdot, dtype=float)
         if qdot.shape != lim.max_joint_velocity.shape or not np.all(np.isfinite(qdot)):
@@ -321,21 +322,6 @@ class Supervisor:
                 s = (lim.cond_stop - cond) / (lim.cond_stop - lim.cond_slow)
                 scale *= s
                 events.append(f"slowed to {s:.2f} (condition number {cond:.3g})")
-        if q_est is not None:
-            ahead = q_est + qdot * scale * max(lim.lookahead_s, dt_s)
-            low = (ahead < lim.joint_lower + lim.joint_margin) & (qdot < 0)
-            high = (ahead > lim.joint_upper - lim.joint_margin) & (qdot > 0)
-            bad = np.flatnonzero(low | high)
-            if bad.size:
-                i = int(bad[0])
-                side = "lower" if low[i] else "upper"
-                bound = lim.joint_lower[i] if low[i] else lim.joint_upper[i]
-                return self.trip(
-                    "joint-limit",
-                    f"leg {i + 1} commanded toward its {side} limit {bound:.5f} "
-                    f"(estimated at {q_est[i]:.5f}, margin {lim.joint_margin[i]:.5f}): refused before the limit",
-                    now_s,
-                )
         cmd = qdot * scale
         peak = float(np.max(np.abs(cmd) / lim.max_joint_velocity)) if cmd.size else 0.0
         if peak > 1.0:
@@ -348,6 +334,22 @@ class Supervisor:
             if ratio > 1.0:
                 cmd = self.prev_qdot + dq / ratio
                 events.append(f"acceleration limit: change scaled by {1 / ratio:.3f}")
+        if q_est is not None:
+            # Joint limits last, on the command that would really be sent.
+            ahead = q_est + cmd * max(lim.lookahead_s, dt_s)
+            low = (ahead < lim.joint_lower + lim.joint_margin) & (cmd < 0)
+            high = (ahead > lim.joint_upper - lim.joint_margin) & (cmd > 0)
+            bad = np.flatnonzero(low | high)
+            if bad.size:
+                i = int(bad[0])
+                side = "lower" if low[i] else "upper"
+                bound = lim.joint_lower[i] if low[i] else lim.joint_upper[i]
+                return self.trip(
+                    "joint-limit",
+                    f"leg {i + 1} commanded toward its {side} limit {bound:.5f} "
+                    f"(estimated at {q_est[i]:.5f}, margin {lim.joint_margin[i]:.5f}): refused before the limit",
+                    now_s,
+                )
         self.prev_qdot = cmd
         self.max_scale_cut = min(self.max_scale_cut, scale)
         return CommandCheck(cmd, scale, events)

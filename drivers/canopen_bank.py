@@ -36,6 +36,7 @@ default SDO timeout (0.3 s, one retry) is 45× the slowest real round trip in
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 from collections.abc import Sequence
@@ -71,6 +72,7 @@ REQUIRED_OBJECTS = {
     0x1A00: "TPDO1 mapping parameter",
 }
 DEVICE_PROFILE_402 = 402
+_RPDO1 = struct.Struct("<Hi")  # controlword, target velocity
 MODES = {"pv": cia402.MODE_PROFILE_VELOCITY, "csv": cia402.MODE_CYCLIC_SYNC_VELOCITY}
 
 
@@ -123,7 +125,9 @@ def resolve_eds(
             return c
     looked = ", ".join(str(c.parent) for c in candidates)
     raise ConfigError(
-        str(relative_to or name), "eds", f"object dictionary {name!r} not found (looked in {looked})"
+        source or str(relative_to or name),
+        "eds",
+        f"object dictionary {name!r} not found (looked in {looked}; add a folder with --eds-dir)",
     )
 
 
@@ -289,6 +293,7 @@ class _AxisRuntime:
     last_emcy: EmcyRecord | None = None
     emcy_active: bool = False
     last_controlword: int = 0
+    rpdo_cob_id: int = 0
 
 
 class CanopenBank:
@@ -545,12 +550,13 @@ class CanopenBank:
         self.service()
 
     def _send_rpdo(self, rt: _AxisRuntime, controlword: int, raw_velocity: int) -> None:
-        pdo = rt.node.rpdo[1]
-        pdo[0].raw = controlword & 0xFFFF
-        pdo[1].raw = int(raw_velocity)
-        rt.last_controlword = controlword & 0xFFFF
+        # RPDO1's layout is the one _configure_axis wrote (0x6040 UNSIGNED16, then 0x60FF INTEGER32),
+        # so it is packed directly rather than through canopen's PdoVariable setters (measured on the
+        # virtual bus, 6 drives: 420 → 300 µs median per set_velocities; the loop pays it every frame).
+        cw = controlword & 0xFFFF
+        rt.last_controlword = cw
         try:
-            pdo.transmit()
+            self.network.send_message(rt.rpdo_cob_id, _RPDO1.pack(cw, int(raw_velocity)))
         except can.CanError as exc:
             raise BusError(f"{rt.axis.label}: RPDO send failed: {exc}") from None
 
@@ -683,7 +689,7 @@ class CanopenBank:
 
         # PDOs: only RPDO1 (controlword + target velocity) and TPDO1 (statusword), both synchronous.
         for pdos, com_base in ((rt.node.rpdo, 0x1400), (rt.node.tpdo, 0x1800)):
-            for num, pdo in pdos.map.items():
+            for num, pdo in (pdos.map or {}).items():
                 if num == 1:
                     continue
                 pdo.enabled = False
@@ -692,6 +698,7 @@ class CanopenBank:
                 if not current & (1 << 31):  # still valid: set bit 31 ("PDO not valid"), keep its COB-ID
                     self._sdo_download(rt, com_index, 1, (current & 0x1FFFFFFF) | (1 << 31))
         self._map_pdo(rt, rt.node.rpdo[1], 0x200 + a.node_id, [cia402.CONTROLWORD, cia402.TARGET_VELOCITY])
+        rt.rpdo_cob_id = 0x200 + a.node_id
         self._map_pdo(rt, rt.node.tpdo[1], 0x180 + a.node_id, [cia402.STATUSWORD])
         rt.node.setup_pdos(upload=False)  # BaseNode402's pointer tables, from what we just wrote
         rt.node.tpdo[1].add_callback(lambda pdo, rt=rt: self._on_status(rt, pdo))

@@ -3,6 +3,8 @@ and camera frames as paper 003 eq 5 says, and round-trips through its TOML confi
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -123,7 +125,7 @@ def test_default_camera_fov() -> None:
     assert abs(edge[0] - 1023.5) < 0.51  # the last pixel's outer border
 
 
-def test_toml_round_trip(tmp_path) -> None:
+def test_toml_round_trip(tmp_path: Path) -> None:
     cam = _cam()
     path = tmp_path / "cam.toml"
     path.write_text(cam.to_toml())
@@ -149,7 +151,7 @@ def test_config_errors_name_the_key() -> None:
         CameraModel.from_file("/nonexistent/cam.toml")
 
 
-def test_file_without_intrinsics_table_is_refused(tmp_path) -> None:
+def test_file_without_intrinsics_table_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "c.toml"
     path.write_text("width = 3\n")
     with pytest.raises(ConfigError, match=r"intrinsics: missing"):

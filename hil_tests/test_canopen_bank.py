@@ -51,6 +51,7 @@ class FakeDrive:
         self.writes: list[tuple[int, int, bytes]] = []
         self.pdo_sent: list[int] = []
         self.sdo_delay_s = sdo_delay_s
+        self.abort_writes: set[int] = set()
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
         self.network.subscribe(0x200 + node_id, self._on_rpdo)
@@ -66,6 +67,8 @@ class FakeDrive:
 
     def _on_write(self, index: int, subindex: int, od: object, data: bytes) -> None:
         self.writes.append((index, subindex, bytes(data)))
+        if index in self.abort_writes:
+            raise canopen.SdoAbortedError(0x06090030)  # value range of parameter exceeded
         if self.sdo_delay_s:
             time.sleep(self.sdo_delay_s)
 
@@ -116,7 +119,7 @@ def _drive_type(eds: Path, **kw: object) -> Cia402DriveType:
         name=eds.stem,
         eds=eds,
         scaling=AxisScaling(sign=1, gear_ratio=10.0, lead_m=0.005, unit="rpm"),
-        **kw,  # type: ignore[arg-type]
+        **kw,
     )
 
 
@@ -133,7 +136,7 @@ def rig(request: pytest.FixtureRequest):  # type: ignore[no-untyped-def]
         clock = VirtualClock()
         dt = _drive_type(eds)
         axes = [CanAxis(node_id=i + 1, drive=dt, scaling=dt.scaling) for i in range(n)]
-        bank = CanopenBank(axes, clock, interface="virtual", channel=channel, **bank_kw)  # type: ignore[arg-type]
+        bank = CanopenBank(axes, clock, interface="virtual", channel=channel, **bank_kw)
         made.append(bank)
         return bank, drives, clock
 
@@ -317,3 +320,37 @@ def test_virtual_bus_kwargs_or_given_bus() -> None:
     finally:
         bus.shutdown()
         drive.close()
+
+
+def test_sdo_abort_is_a_drive_fault_naming_node_and_object(rig) -> None:  # type: ignore[no-untyped-def]
+    bank, drives, _ = rig("ros2_canopen_cia402_slave.eds", n=1)
+    drives[0].abort_writes.add(0x6060)
+    with pytest.raises(DriveFault, match=r"node 1: SDO write of 0x6060:0 .* aborted: Code 0x06090030"):
+        bank.enable()
+    assert drives[0].state is State.SWITCH_ON_DISABLED  # refused before any state change
+
+
+def test_csv_only_where_0x6502_lists_it_and_ramps_are_written() -> None:
+    eds = _eds("ros2_canopen_cia402_slave.eds")  # 0x6502 = 0xA5: no cyclic synchronous velocity
+    for mode, expect in (("csv", None), ("auto", cia402.MODE_PROFILE_VELOCITY)):
+        channel = f"jf_canopen_bank_{next(_channels)}"
+        drive = FakeDrive(channel, 1, eds)
+        dt = _drive_type(eds, mode=mode, acceleration_si=0.01, deceleration_si=0.02)
+        bank = CanopenBank(
+            [CanAxis(node_id=1, drive=dt, scaling=dt.scaling)],
+            VirtualClock(),
+            interface="virtual",
+            channel=channel,
+        )
+        try:
+            if expect is None:
+                with pytest.raises(DriveFault, match="0x6502"):
+                    bank.configure()
+            else:
+                bank.configure()
+                assert drive.stored(0x6060, 0) == expect
+                # 0.01 m/s² on a 5 mm screw behind gear 10 = 20 rev/s² = 1200 rpm/s at the motor.
+                assert drive.stored(0x6083, 0) == 1200 and drive.stored(0x6084, 0) == 2400
+        finally:
+            bank.close()
+            drive.close()

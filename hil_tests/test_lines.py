@@ -149,7 +149,9 @@ def test_border_points_round_trip_and_px_distance() -> None:
     uz=st.floats(-1, 1),
     R=st.floats(0.001, 0.1),
 )
-def test_edges_to_line_round_trip_property(x, y, z, ux, uy, uz, R) -> None:
+def test_edges_to_line_round_trip_property(
+    x: float, y: float, z: float, ux: float, uy: float, uz: float, R: float
+) -> None:
     u = np.array([ux, uy, uz])
     A = np.array([x, y, z])
     if np.linalg.norm(u) < 1e-3:
@@ -161,4 +163,4 @@ def test_edges_to_line_round_trip_property(x, y, z, ux, uy, uz, R) -> None:
     e = limb_normals(u[None], h[None], R)
     u2, h2 = lines_from_edges(e, R)
     assert np.allclose(u2[0], u, atol=1e-8)
-    assert np.allclose(h2[0], h, atol=1e-6 * max(1.0, np.linalg.norm(h) / R))
+    assert np.allclose(h2[0], h, atol=1e-6 * max(1.0, float(np.linalg.norm(h)) / R))

@@ -47,6 +47,12 @@ class SimRig:
         for d in self.drives:
             d.boot()
 
+    def settle(self, syncs: int, timeout_s: float = 2.0) -> None:
+        """Lock-step: wait (wall time) until every drive has handled ``syncs`` SYNCs."""
+        deadline = time.monotonic() + timeout_s
+        while any(d.sync_count < syncs for d in self.drives) and time.monotonic() < deadline:
+            time.sleep(0.0005)
+
     def close(self) -> None:
         self.notifier.stop()
         self.bus.shutdown()
@@ -77,8 +83,9 @@ def test_a_whole_run_reads_no_position_or_velocity(eds: Path | str) -> None:
             clock.advance(0.01)
             for d in rig.drives:
                 d.step(0.01)
+            syncs = rig.drives[0].sync_count
             bank.set_velocities(qdot)
-        time.sleep(0.05)  # let the last SYNC reach the drives (wall time, notifier thread)
+            rig.settle(syncs + 1)
         for d, v in zip(rig.drives, qdot):
             assert d.target_velocity_drive == drive_type.scaling.joint_to_drive(v)
         assert bank.health().all_enabled
@@ -113,7 +120,9 @@ def test_the_bank_refuses_to_read_position_even_on_request() -> None:
     clock = VirtualClock()
     rig = SimRig("jointfree_cia402_velocity.eds", 1, clock)
     dt = load_drive_type("jointfree_sim")
-    bank = CanopenBank([CanAxis(node_id=1, drive=dt, scaling=dt.scaling)], clock, interface="virtual", channel=rig.channel)
+    bank = CanopenBank(
+        [CanAxis(node_id=1, drive=dt, scaling=dt.scaling)], clock, interface="virtual", channel=rig.channel
+    )
     try:
         from jointfree.errors import DriveFault
 
@@ -122,7 +131,38 @@ def test_the_bank_refuses_to_read_position_even_on_request() -> None:
                 bank.sdo_read(0, index)
         assert int(bank.sdo_read(0, 0x6041)) & 0x4F == 0x40  # the statusword is fine: switch on disabled
         assert rig.drives[0].forbidden_reads == []
-        assert not any(hasattr(bank, name) for name in ("read_positions", "read_velocities", "positions", "velocities"))
+        assert not any(
+            hasattr(bank, name) for name in ("read_positions", "read_velocities", "positions", "velocities")
+        )
     finally:
         bank.close()
         rig.close()
+
+
+def test_a_hil_world_run_moves_the_legs_without_reading_them() -> None:
+    """The hexapod HIL world (plant + six simulated drives): enable → 1 s of velocity cycles → halt →
+    disable. The legs move as commanded (plant truth, checked by the test only) and no drive saw a read."""
+    from jointfree.sim_backends.hil import HilWorld
+
+    clock = VirtualClock()
+    channel = f"jf_no_encoder_hil_{next(_channels)}"
+    world = HilWorld("gough_stewart", channel=channel, clock=clock)
+    bank = CanopenBank(world.axes, clock, **world.can_kwargs)
+    try:
+        q0 = world.true_joint_positions().copy()
+        bank.enable()
+        qdot = np.array([0.002, -0.002, 0.001, -0.001, 0.0015, -0.0005])  # m/s per leg
+        for _ in range(100):  # 1 s at 100 Hz
+            bank.set_velocities(qdot)
+            world.step(0.01)
+        bank.halt()
+        world.step(0.05)
+        moved = world.true_joint_positions() - q0
+        # 1 s at the commanded speed, minus the drives' ramps and the one-cycle SYNC latency.
+        assert np.allclose(moved, qdot * 1.0, atol=0.02 * 0.002 + 0.0001)
+        bank.disable()
+        assert all(d.state is State.SWITCH_ON_DISABLED for d in world.drives)
+        assert world.forbidden_reads() == {n: [] for n in world.nodes}
+    finally:
+        bank.close()
+        world.close()

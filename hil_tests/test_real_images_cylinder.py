@@ -47,7 +47,9 @@ def _model() -> tuple[CameraModel, np.ndarray]:
 def _frames() -> list[np.ndarray]:
     files = sorted(DATA.glob("image*.pgm"))
     assert len(files) == 30
-    return [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    frames = [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
+    assert all(f is not None for f in frames)
+    return [np.asarray(f) for f in frames]
 
 
 def test_model_puts_the_tube_in_view() -> None:

@@ -24,7 +24,9 @@ from jointfree.errors import DataError
 
 
 def _write(folder: Path, n_cycles: int = 5, finish: bool = True) -> SessionWriter:
-    w = SessionWriter(folder, {"robot": {"name": "gough_stewart", "n_legs": 2}, "law": {"name": "pose", "gain": 3.0}})
+    w = SessionWriter(
+        folder, {"robot": {"name": "gough_stewart", "n_legs": 2}, "law": {"name": "pose", "gain": 3.0}}
+    )
     for k in range(n_cycles):
         t = 0.02 * k
         w.write_cycle(
@@ -119,7 +121,7 @@ def test_toml_writer_round_trips_nested_config() -> None:
         "inject": ["drive-fault@1.0:3"],
         "flag": True,
         "skipped": None,
-        "odd key": "quote \"me\"",
+        "odd key": 'quote "me"',
     }
     back = tomllib.loads(dump_toml(cfg))
     cfg.pop("skipped")

@@ -26,9 +26,10 @@ def configs_dir() -> Path:
     """The shipped ``configs/`` folder (source tree or installed package)."""
     if CONFIG_ROOT.is_dir():
         return CONFIG_ROOT
-    from jointfree import configs as _pkg  # installed wheel: configs ship as package data
+    import importlib
 
-    return Path(_pkg.__file__).resolve().parent
+    pkg = importlib.import_module("jointfree.configs")  # installed wheel: configs ship as package data
+    return Path(str(pkg.__file__)).resolve().parent
 
 
 def resolve_config(name_or_path: str | Path, kind: str) -> Path:

@@ -101,7 +101,9 @@ def _limb_normals(u: np.ndarray, h: np.ndarray, radius_m: float) -> np.ndarray:
         sin_t = radius_m / d
         cos_t = np.sqrt(1.0 - sin_t**2)
     w = _cross(u, hn)
-    out = np.stack([-cos_t[..., None] * hn - sin_t[..., None] * w, cos_t[..., None] * hn - sin_t[..., None] * w], -2)
+    out = np.stack(
+        [-cos_t[..., None] * hn - sin_t[..., None] * w, cos_t[..., None] * hn - sin_t[..., None] * w], -2
+    )
     out[~(d > radius_m)] = np.nan
     return out
 
@@ -147,7 +149,12 @@ def _pinhole(K: np.ndarray, P: np.ndarray) -> np.ndarray:
 
 
 def _hidden_by_cylinders(
-    points: np.ndarray, axes_p0: np.ndarray, axes_u: np.ndarray, lengths: np.ndarray, radius: float, own: np.ndarray
+    points: np.ndarray,
+    axes_p0: np.ndarray,
+    axes_u: np.ndarray,
+    lengths: np.ndarray,
+    radius: float,
+    own: np.ndarray,
 ) -> np.ndarray:
     """(k, m) bool: the segment from the camera centre to each point (k, m, 3) crosses one of the finite
     cylinders (axes (k, n, 3), unit dirs (k, n, 3), lengths (k, n)) before reaching the point. ``own``
@@ -171,7 +178,13 @@ def _hidden_by_cylinders(
 
 
 def true_features_batch(
-    setup: CameraSetup, radius_m: float, segments_base: np.ndarray, base_T_platform: np.ndarray, *, occlusion: bool = True
+    setup: CameraSetup,
+    radius_m: float,
+    segments_base: np.ndarray,
+    base_T_platform: np.ndarray,
+    *,
+    occlusion: bool = True,
+    plate_outline: np.ndarray | None = None,
 ) -> TrueFeatures:
     """Exact features of k TRUE poses ``base_T_platform`` (k, 4, 4), legs ``segments_base``
     (k, n, 2, 3) (base frame, m, from the TRUE geometry) of radius ``radius_m``. ``occlusion``: test
@@ -215,6 +228,8 @@ def true_features_batch(
         pts = np.nan_to_num(a0 + lam[..., None] * (limb[..., 1, None, :] - a0))
         own = np.broadcast_to(np.arange(n)[:, None, None], (n, 2, _OCCLUSION_SAMPLES)).reshape(-1)
         hidden = _hidden_by_cylinders(pts.reshape(k, -1, 3), p0, u, L, radius_m, own)
+        if plate_outline is not None:
+            hidden |= _hidden_by_plate(pts.reshape(k, -1, 3), cam_T_pattern, plate_outline)
         frac = np.where(valid, 1.0 - hidden.reshape(k, n, 2, -1).mean(axis=-1), 0.0)
         valid &= frac >= MIN_VISIBLE_FRACTION
     return TrueFeatures(
@@ -253,9 +268,40 @@ def pattern_visible_batch(setup: CameraSetup, cam_T_pattern: np.ndarray) -> np.n
     return np.asarray(front & facing & inside)
 
 
-def true_features(setup: CameraSetup, radius_m: float, segments_base: np.ndarray, base_T_platform: np.ndarray) -> TrueFeatures:
+def true_features(
+    setup: CameraSetup,
+    radius_m: float,
+    segments_base: np.ndarray,
+    base_T_platform: np.ndarray,
+    plate_outline: np.ndarray | None = None,
+) -> TrueFeatures:
     """:func:`true_features_batch` for one pose (arrays keep their leading axis of 1)."""
-    return true_features_batch(setup, radius_m, segments_base[None], np.asarray(base_T_platform)[None])
+    return true_features_batch(
+        setup, radius_m, segments_base[None], np.asarray(base_T_platform)[None], plate_outline=plate_outline
+    )
+
+
+def _hidden_by_plate(points: np.ndarray, cam_T_pattern: np.ndarray, outline: np.ndarray) -> np.ndarray:
+    """(k, m) bool: the ray to each point (k, m, 3) crosses the plate — the convex ``outline`` (p, 2) in
+    the pattern plane (pattern-frame x, y, m) at ``cam_T_pattern`` (k, 4, 4) — before the point."""
+    R = cam_T_pattern[:, :3, :3]
+    O = cam_T_pattern[:, :3, 3]
+    N = R[:, :, 2]  # (k, 3)
+    num = np.sum(N * O, -1)[:, None]  # N·O
+    den = np.einsum("kmi,ki->km", points, N)  # N·P
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = num / den  # the plane along the ray to P at t·P (t = 1 at the point)
+    X = t[..., None] * points - O[:, None, :]
+    qx = np.einsum("kmi,ki->km", X, R[:, :, 0])
+    qy = np.einsum("kmi,ki->km", X, R[:, :, 1])
+    a = outline
+    b = np.roll(outline, -1, axis=0)
+    area = float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
+    side = np.sign(area) if area != 0 else 1.0
+    inside = np.ones(qx.shape, dtype=bool)
+    for (ax, ay), (bx, by) in zip(a, b):
+        inside &= side * ((bx - ax) * (qy - ay) - (by - ay) * (qx - ax)) >= 0
+    return np.asarray(inside & (t > 1e-6) & (t < 1.0 - 1e-6))
 
 
 def pattern_visible(setup: CameraSetup, cam_T_pattern: np.ndarray) -> bool:
@@ -335,7 +381,7 @@ def apply_noise(
     if occluded is not None:
         valid &= ~occluded[..., None]
     edges = noisy_edges(setup, feats.edges, valid, noise, rng)
-    both = valid.all(axis=-1)
+    both = np.asarray(valid.all(axis=-1))
     if noise.edges_noisy:
         u, h = _lines_from_edges(edges, radius_m)
         # A line fitted to an image has no orientation: align with the model's (the true) direction.
@@ -349,7 +395,8 @@ def apply_noise(
     if noise.pose_noise_m > 0 or noise.pose_noise_rad > 0:
         k = len(cam_T_pattern)
         tw = np.concatenate(
-            [rng.normal(0.0, noise.pose_noise_m, (k, 3)), rng.normal(0.0, noise.pose_noise_rad, (k, 3))], axis=1
+            [rng.normal(0.0, noise.pose_noise_m, (k, 3)), rng.normal(0.0, noise.pose_noise_rad, (k, 3))],
+            axis=1,
         )
         cam_T_pattern = cam_T_pattern @ _se3_exp_batch(tw)
     return MeasuredBatch(
@@ -378,7 +425,9 @@ def measure_batch(
     return apply_noise(feats, setup, radius_m, noise or GeometricNoise(), rng or np.random.default_rng(0))
 
 
-def to_measurement(batch: MeasuredBatch, index: int, timestamp_s: float, feats: TrueFeatures | None = None) -> Measurement:
+def to_measurement(
+    batch: MeasuredBatch, index: int, timestamp_s: float, feats: TrueFeatures | None = None
+) -> Measurement:
     """Frame ``index`` of a batch as a :class:`Measurement` (``cam_T_pattern`` None when not in view)."""
     valid = batch.edge_valid[index]
     quality = {
@@ -419,12 +468,19 @@ def measure(
         occ = np.zeros((1, segments_base.shape[0]), dtype=bool)
         occ[0, [i for i in occluded_legs if 0 <= i < segments_base.shape[0]]] = True
     batch = apply_noise(
-        feats, setup, radius_m, noise or GeometricNoise(), rng if rng is not None else np.random.default_rng(0), occ
+        feats,
+        setup,
+        radius_m,
+        noise or GeometricNoise(),
+        rng if rng is not None else np.random.default_rng(0),
+        occ,
     )
     return to_measurement(batch, 0, timestamp_s, feats)
 
 
-def edges_batch(setup: CameraSetup, radius_m: float, segments_base: np.ndarray, cam_T_base: np.ndarray) -> np.ndarray:
+def edges_batch(
+    setup: CameraSetup, radius_m: float, segments_base: np.ndarray, cam_T_base: np.ndarray
+) -> np.ndarray:
     """Exact limb edges for many poses at once: segments (k, n, 2, 3) base frame, ``cam_T_base`` (4, 4)
     or (k, 4, 4) → (k, n, 2, 3) unit normals via :func:`jointfree.vision.lines.limb_normals` (NaN where
     the camera is inside a leg). No visibility test (use :func:`true_features_batch` for that)."""

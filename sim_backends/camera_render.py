@@ -15,12 +15,14 @@ one behind (paper 001 §8). Frames: the camera frame (OpenCV axes), metres; pixe
   print (chessboard or AprilTag 36h11 cells from ``cv2.aruco.generateImageMarker``) is box-filtered
   analytically over each pixel's footprint in the plane (exact for the separable box filter).
 * Background: plain or a smooth random texture; optional occluders (a card in front of a leg).
+* Lens: a Gaussian point-spread function (``optics_blur_px``, default 0.7 px).
 * Sensor: exposure gain, Gaussian read noise (drawn from a seeded bank of noise fields shifted at random
   — a full-frame normal draw per frame would cost more than the whole render), rounding to uint8.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -28,7 +30,6 @@ import numpy as np
 
 from jointfree.control.kinematics.base import inverse_pose
 from jointfree.vision.camera_setup import CameraSetup
-from jointfree.vision.lines import limb_normals
 
 _NOISE_BANK = 4
 _NOISE_PAD = 64
@@ -46,6 +47,9 @@ class RenderOptions:
             and ``print_black_dn``.
         ambient: fraction of light that does not depend on the surface orientation.
         sensor_noise_dn: σ of the Gaussian read noise (0: none).
+        optics_blur_px: σ of the lens's point-spread function, a Gaussian, px (0: an ideal lens; the
+            pixel's own box filter remains). Real lenses blur by 0.5–1 px; without any, cv2.cornerSubPix
+            shows a sub-pixel-phase bias of up to 0.08 px on a perfectly box-filtered chessboard.
         occluder_dn: level of an occluding card.
     """
 
@@ -55,8 +59,9 @@ class RenderOptions:
     plate_albedo_dn: float = 120.0
     print_white_dn: float = 235.0
     print_black_dn: float = 20.0
-    ambient: float = 0.5
+    ambient: float = 0.65
     sensor_noise_dn: float = 1.0
+    optics_blur_px: float = 0.7
     occluder_dn: float = 90.0
 
     def __post_init__(self) -> None:
@@ -66,6 +71,8 @@ class RenderOptions:
             raise ValueError(f"RenderOptions: ambient must be in [0, 1], got {self.ambient}")
         if self.sensor_noise_dn < 0:
             raise ValueError(f"RenderOptions: sensor_noise_dn must be >= 0, got {self.sensor_noise_dn}")
+        if not 0.0 <= self.optics_blur_px <= 10.0:
+            raise ValueError(f"RenderOptions: optics_blur_px must be in [0, 10], got {self.optics_blur_px}")
 
 
 def _edge_coverage(d: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
@@ -91,6 +98,24 @@ def _edge_coverage(d: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
     # inner is the coverage for d >= 0; by symmetry 1 - inner for d < 0.
     cov[band] = np.where(db >= 0, inner, 1.0 - inner)
     return cov
+
+
+def _sub(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """a[idx] for a per-pixel array, a itself for a scalar (the undistorted camera's constant gradients)."""
+    return a[idx] if np.ndim(a) else a
+
+
+def _limb_pair(ux: float, uy: float, uz: float, hx: float, hy: float, hz: float, sin_t: float) -> np.ndarray:
+    """The two limb normals of paper 003 eqs 6–7 (as :func:`jointfree.vision.lines.limb_normals`) from the
+    unit axis direction u, the unit moment direction h̲ and sinθ = R/‖h‖, in plain floats → (2, 3)."""
+    cos_t = math.sqrt(1.0 - sin_t * sin_t)
+    wx, wy, wz = uy * hz - uz * hy, uz * hx - ux * hz, ux * hy - uy * hx  # u × h̲
+    return np.array(
+        [
+            [-cos_t * hx - sin_t * wx, -cos_t * hy - sin_t * wy, -cos_t * hz - sin_t * wz],
+            [cos_t * hx - sin_t * wx, cos_t * hy - sin_t * wy, cos_t * hz - sin_t * wz],
+        ]
+    )
 
 
 class Renderer:
@@ -134,14 +159,29 @@ class Renderer:
             self._jyv = np.gradient(Y, axis=0).ravel().astype(np.float32)
         else:
             Ki = self.model.K_inv
-            self._jxu = np.float32(Ki[0, 0])  # type: ignore[assignment]
-            self._jxv = np.float32(Ki[0, 1])  # type: ignore[assignment]
-            self._jyu = np.float32(0.0)  # type: ignore[assignment]
-            self._jyv = np.float32(Ki[1, 1])  # type: ignore[assignment]
-        self._light = np.array([-0.35, -0.6, -0.72]) / np.linalg.norm([-0.35, -0.6, -0.72])
+            self._jxu = np.float32(Ki[0, 0])
+            self._jxv = np.float32(Ki[0, 1])
+            self._jyu = np.float32(0.0)
+            self._jyv = np.float32(Ki[1, 1])
+        # Undistorted normalized extent of the image, grown by 10 %: the frustum legs are clipped to.
+        mx = 0.1 * (float(self._x.max()) - float(self._x.min()))
+        my = 0.1 * (float(self._y.max()) - float(self._y.min()))
+        self._frustum = (
+            float(self._x.min()) - mx,
+            float(self._x.max()) + mx,
+            float(self._y.min()) - my,
+            float(self._y.max()) + my,
+        )
+        # A light near the camera, a little to its left, and much ambient light (a lab's diffuse lighting):
+        # the legs show a gentle gradient. A hard side light makes the brightness rise steeply just
+        # inside the dark limb, which pulls a gradient-peak edge tracker inward by up to 0.4 px on thin
+        # legs (measured with the project's LegEdgeTracker); this lighting keeps it under 0.25 px.
+        self._light = np.array([-0.15, 0.05, -1.0]) / np.linalg.norm([-0.15, 0.05, -1.0])
         rng = np.random.default_rng(seed)
         self._background = self._make_background(rng)
-        self._noise_bank = rng.standard_normal((_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32)
+        self._noise_bank = rng.standard_normal(
+            (_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32
+        )
         pat = setup.pattern
         hx, hy = pat.half_extent_m()
         if plate_outline_pattern is None:
@@ -200,7 +240,7 @@ class Renderer:
         px = self.model.project(pts_cam)
         if not np.all(np.isfinite(px)):
             return np.zeros(0, dtype=np.intp)
-        hw = int(np.ceil(halfwidth_px)) + 2
+        hw = min(int(np.ceil(halfwidth_px)), max(H, W))
         x0 = max(int(np.floor(px[:, 0].min())) - hw, 0)
         x1 = min(int(np.ceil(px[:, 0].max())) + hw, W - 1)
         y0 = max(int(np.floor(px[:, 1].min())) - hw, 0)
@@ -216,7 +256,9 @@ class Renderer:
         rr, cc = np.nonzero(mask)
         return np.asarray((rr + y0) * W + (cc + x0), dtype=np.intp)
 
-    def _line_distance(self, n: np.ndarray, idx: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _line_distance(
+        self, n: np.ndarray, idx: np.ndarray, x: np.ndarray, y: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Signed pixel distance (> 0 on the side where n·(x, y, 1) < 0) of the pixels to the image of
         the plane with normal ``n`` (3,), and the |components| of its pixel-space normal."""
         n = n.astype(np.float32)
@@ -236,63 +278,136 @@ class Renderer:
 
     def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
         R = self.radius_m
-        near = 1e-3
-        if P0[2] <= near and P1[2] <= near:
+        clipped = self._clip_to_frustum(P0, P1, R)
+        if clipped is None:
             return
-        # Clip the axis to the half-space in front of the camera (a leg may pass beside the camera).
-        if P0[2] <= near or P1[2] <= near:
-            tc = (near - P0[2]) / (P1[2] - P0[2])
-            Pc = P0 + tc * (P1 - P0)
-            P0, P1 = (Pc, P1) if P0[2] <= near else (P0, Pc)
+        P0, P1 = clipped
         d = P1 - P0
-        L = float(np.linalg.norm(d))
+        # Scalar set-up in plain floats: numpy's per-call cost dominates on 3-vectors.
+        dx, dy, dz = float(d[0]), float(d[1]), float(d[2])
+        L = math.sqrt(dx * dx + dy * dy + dz * dz)
         if L < 1e-9:
             return
-        u = d / L
-        h = np.cross(P0, u)
-        if np.linalg.norm(h) <= R * 1.0001:
+        ux, uy, uz = dx / L, dy / L, dz / L
+        px_, py_, pz_ = float(P0[0]), float(P0[1]), float(P0[2])
+        hx, hy, hz = py_ * uz - pz_ * uy, pz_ * ux - px_ * uz, px_ * uy - py_ * ux
+        hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+        if hn <= R * 1.0001:
             return  # the camera is inside the cylinder: no limbs, nothing sensible to draw
-        n = limb_normals(u, h, R)  # (2, 3)
-        samples = P0 + np.linspace(0.0, 1.0, 9)[:, None] * d
-        zmin = max(float(samples[:, 2].min()), near)
-        hw = 1.25 * self.model.fx * R / zmin + 2.0
-        idx = self._mask_indices(samples, hw, closed=False)
+        u = np.array([ux, uy, uz])
+        h = np.array([hx, hy, hz])
+        n = _limb_pair(ux, uy, uz, hx / hn, hy / hn, hz / hn, R / hn)  # paper 003 eqs 6–7, (2, 3)
+        # Conservative mask: the outline of the silhouette (the two limb lines, the axis extended by R
+        # past each end for the caps), sampled so that distortion bends it, grown by 2 px.
+        lam = np.linspace(-R / L, 1.0 + R / L, 9)[:, None]
+        side0 = P0 + R * n[0] + lam * d
+        side1 = P0 + R * n[1] + lam * d
+        outline = np.concatenate([side0, side1[::-1]])
+        if np.any(outline[:, 2] <= 1e-3):
+            outline = np.concatenate([P0 + lam.clip(0, 1) * d])  # hugging the near plane: axis only
+            idx = self._mask_indices(outline, self.model.fx * R / 0.02 + 2.0, closed=False)
+        else:
+            idx = self._mask_indices(outline, 2.0, closed=True)
         if idx.size == 0:
             return
         x, y = self._x[idx], self._y[idx]
-        cov = np.ones(idx.size, dtype=np.float32)
-        for j in range(2):
-            dj, ca, cb = self._line_distance(n[j], idx, x, y)
-            cov *= _edge_coverage(dj, ca, cb)
-        keep = cov > 1e-4
-        if not np.any(keep):
+        d1, ca1, cb1 = self._line_distance(n[0], idx, x, y)
+        d2, ca2, cb2 = self._line_distance(n[1], idx, x, y)
+        cov = _edge_coverage(d1, ca1, cb1) * _edge_coverage(d2, ca2, cb2)
+        keep = np.flatnonzero(cov > 1e-4)
+        if keep.size == 0:
             return
-        idx, x, y, cov = idx[keep], x[keep], y[keep], cov[keep]
-        # Ray r = (x, y, 1) (parameter t = depth z): |t r × u − h| = R, nearest root (clamped at the limb).
+        idx, x, y, cov, d1, d2 = idx[keep], x[keep], y[keep], cov[keep], d1[keep], d2[keep]
+        # Depth: the ray r = (x, y, 1)'s closest approach to the axis (t = depth z; within R of the
+        # surface, which is all the z-buffer needs), and the axial coordinate s there.
         uf = u.astype(np.float32)
-        hf = h.astype(np.float32)
-        a0 = y * uf[2] - uf[1]
-        a1 = uf[0] - x * uf[2]
-        a2 = x * uf[1] - y * uf[0]
-        A = a0 * a0 + a1 * a1 + a2 * a2
-        B = a0 * hf[0] + a1 * hf[1] + a2 * hf[2]
-        C = np.float32(h @ h - R * R)
-        disc = np.maximum(B * B - A * C, 0.0)
-        t = (B - np.sqrt(disc)) / np.maximum(A, np.float32(1e-20))
         P0f = P0.astype(np.float32)
-        Xx, Xy, Xz = t * x - P0f[0], t * y - P0f[1], t - P0f[2]
-        s = Xx * uf[0] + Xy * uf[1] + Xz * uf[2]
-        # End caps: coverage along the axis with about a pixel of ramp.
-        ds = t / np.float32(self.model.fx) / np.maximum(np.sqrt(A / (x * x + y * y + 1.0)), np.float32(0.2))
-        cov *= np.clip(s / ds + 0.5, 0.0, 1.0) * np.clip((np.float32(L) - s) / ds + 0.5, 0.0, 1.0)
-        Nx, Ny, Nz = (Xx - s * uf[0]) / R, (Xy - s * uf[1]) / R, (Xz - s * uf[2]) / R
+        up = np.float32(u @ P0)
+        ru = x * uf[0] + y * uf[1] + uf[2]
+        rr = x * x + y * y + 1.0
+        rp = x * P0f[0] + y * P0f[1] + P0f[2]
+        t = (rp - ru * up) / np.maximum(rr - ru * ru, np.float32(1e-12))
+        s = t * ru - up
+        # End caps: coverage along the axis with about a pixel of ramp, only near the two ends.
+        end_px = self._axial_m_per_px(P0, u, L)
+        near_end = np.flatnonzero((s < 2.0 * end_px) | (s > L - 2.0 * end_px))
+        if near_end.size:
+            sn, tn = s[near_end], t[near_end]
+            ds = (
+                tn
+                / np.float32(self.model.fx)
+                / np.maximum(
+                    np.sqrt(np.maximum(1.0 - ru[near_end] ** 2 / rr[near_end], 0.0)), np.float32(0.2)
+                )
+            )
+            cov[near_end] *= np.clip(sn / ds + 0.5, 0.0, 1.0) * np.clip(
+                (np.float32(L) - sn) / ds + 0.5, 0.0, 1.0
+            )
+        # Shading: the surface normal from the lateral position between the two limbs (paper 003
+        # eqs 6–7: at limb j the normal is n^j; at the middle it points at the camera, −D/‖D‖), Lambert.
+        hn = h / np.linalg.norm(h)
+        w = np.cross(u, hn)  # D/‖D‖: from the camera to the axis' closest point
+        cos_t = float(np.sqrt(max(1.0 - (R / np.linalg.norm(h)) ** 2, 0.0)))
+        lat = (d2 - d1) / np.maximum(d1 + d2, np.float32(1e-3)) * np.float32(cos_t)  # sin ψ, + towards limb 1
+        lat = np.clip(lat, -1.0, 1.0)
         lt = self._light
-        shade = self._shade(Nx * lt[0] + Ny * lt[1] + Nz * lt[2], self.options.leg_albedo_dn)
+        shade = self._shade(
+            np.sqrt(1.0 - lat * lat) * np.float32(-w @ lt) + lat * np.float32(-hn @ lt),
+            self.options.leg_albedo_dn,
+        )
         self._composite(idx, cov, shade, t, color, depth)
+
+    def _axial_m_per_px(self, P0: np.ndarray, u: np.ndarray, L: float) -> float:
+        """An upper bound of the axial length (m) one pixel spans near the ends of the axis P0 + s u."""
+        worst = 0.0
+        for P in (P0, P0 + L * u):
+            dist = float(np.linalg.norm(P))
+            sin_a = float(np.linalg.norm(np.cross(P / max(dist, 1e-9), u)))
+            worst = max(worst, dist / self.model.fx / max(sin_a, 0.2))
+        return 2.0 * worst
+
+    def _clip_to_frustum(
+        self, P0: np.ndarray, P1: np.ndarray, pad_m: float
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The part of segment P0→P1 (camera frame) inside the view frustum grown by ``pad_m`` and 10 %
+        (Liang–Barsky on 5 planes), or None. Keeps the projections of what is drawn finite and inside
+        the domain where the distortion model is meaningful."""
+        x0, x1, y0, y1 = self._frustum
+        near = 0.02
+        # Half-spaces a·P + pad ≥ 0 through the camera centre (side planes) and z ≥ near.
+        planes = (
+            (np.array([1.0, 0.0, -x0]), pad_m),
+            (np.array([-1.0, 0.0, x1]), pad_m),
+            (np.array([0.0, 1.0, -y0]), pad_m),
+            (np.array([0.0, -1.0, y1]), pad_m),
+            (np.array([0.0, 0.0, 1.0]), -near),
+        )
+        t_lo, t_hi = 0.0, 1.0
+        d = P1 - P0
+        for a, off in planes:
+            f0 = float(a @ P0) + off
+            fd = float(a @ d)
+            if abs(fd) < 1e-15:
+                if f0 < 0:
+                    return None
+                continue
+            t = -f0 / fd
+            if fd > 0:
+                t_lo = max(t_lo, t)
+            else:
+                t_hi = min(t_hi, t)
+            if t_hi <= t_lo:
+                return None
+        return P0 + t_lo * d, P0 + t_hi * d
 
     @staticmethod
     def _composite(
-        idx: np.ndarray, cov: np.ndarray, value: np.ndarray, t: np.ndarray, color: np.ndarray, depth: np.ndarray
+        idx: np.ndarray,
+        cov: np.ndarray,
+        value: np.ndarray,
+        t: np.ndarray,
+        color: np.ndarray,
+        depth: np.ndarray,
     ) -> None:
         """Over-composite ``value`` with coverage ``cov`` where the surface (depth ``t``) is in front."""
         front = (t > 0) & (t < depth[idx]) & (cov > 0)
@@ -314,22 +429,34 @@ class Renderer:
         if np.any(V[:, 2] <= 1e-3):
             return
         m = len(V)
-        dense = np.concatenate([V[i] + np.linspace(0, 1, 8, endpoint=False)[:, None] * (V[(i + 1) % m] - V[i]) for i in range(m)])
+        dense = np.concatenate(
+            [V[i] + np.linspace(0, 1, 8, endpoint=False)[:, None] * (V[(i + 1) % m] - V[i]) for i in range(m)]
+        )
         idx = self._mask_indices(dense, 2.0, closed=True)
         if idx.size == 0:
             return
         x, y = self._x[idx], self._y[idx]
-        cov = np.ones(idx.size, dtype=np.float32)
         # The outline's edges: planes through the camera centre; orient so that the plate's centre
         # (inside) lies on the negative side.
         centre = V.mean(axis=0)
+        dists = []
         for i in range(m):
             ne = np.cross(V[i], V[(i + 1) % m])
             ne /= np.linalg.norm(ne)
             if ne @ centre > 0:
                 ne = -ne
-            di, ca, cb = self._line_distance(ne, idx, x, y)
-            cov *= _edge_coverage(di, ca, cb)
+            dists.append(self._line_distance(ne, idx, x, y))
+        # Inside every edge → covered; the box-filter coverage only where an edge crosses the pixel.
+        dmin = dists[0][0]
+        for di, _, _ in dists[1:]:
+            dmin = np.minimum(dmin, di)
+        cov = (dmin > 0).astype(np.float32)
+        band = np.flatnonzero(np.abs(dmin) < 1.5)
+        if band.size:
+            cb_ = np.ones(band.size, dtype=np.float32)
+            for di, ca, cb in dists:
+                cb_ *= _edge_coverage(di[band], _sub(ca, band), _sub(cb, band))
+            cov[band] = cb_
         keep = cov > 1e-4
         idx, x, y, cov = idx[keep], x[keep], y[keep], cov[keep]
         if idx.size == 0:
@@ -358,7 +485,9 @@ class Renderer:
         shade = self._shade(np.full(idx.size, float(-N @ self._light), np.float32), 1.0) * albedo
         self._composite(idx, cov, shade, t, color, depth)
 
-    def _box_filtered_print(self, qx: np.ndarray, qy: np.ndarray, wx: np.ndarray, wy: np.ndarray) -> np.ndarray:
+    def _box_filtered_print(
+        self, qx: np.ndarray, qy: np.ndarray, wx: np.ndarray, wy: np.ndarray
+    ) -> np.ndarray:
         """Print reflectance (DN) averaged over a box footprint (wx × wy, m) centred at (qx, qy) (m).
 
         The grid is padded with plate cells, so clipped indices land on plate outside the print."""
@@ -377,6 +506,17 @@ class Renderer:
         gx, gy, hx, hy = gx[sel], gy[sel], hx[sel], hy[sel]
         ix0 = np.floor(gx - hx).astype(np.int32)
         iy0 = np.floor(gy - hy).astype(np.int32)
+        flat = g.ravel()
+        # A footprint inside one cell sees that cell's level; only the others need the 3×3 box sum.
+        one = (ix0 == np.floor(gx + hx)) & (iy0 == np.floor(gy + hy))
+        ic = np.clip(iy0, 0, ny - 1) * nx + np.clip(ix0, 0, nx - 1)
+        vals = flat[ic]
+        multi = np.flatnonzero(~one)
+        out[sel] = vals
+        if multi.size == 0:
+            return out
+        sel = sel[multi]
+        gx, gy, hx, hy, ix0, iy0 = gx[multi], gy[multi], hx[multi], hy[multi], ix0[multi], iy0[multi]
         wxs, wys, ixs, iys = [], [], [], []
         for k in range(3):
             lo = ix0 + k
@@ -385,7 +525,6 @@ class Renderer:
             lo = iy0 + k
             wys.append(np.clip(np.minimum(gy + hy, lo + 1) - np.maximum(gy - hy, lo), 0.0, None))
             iys.append(np.clip(lo, 0, ny - 1) * nx)
-        flat = g.ravel()
         acc = np.zeros(sel.size, dtype=np.float32)
         for ky in range(3):
             row = np.zeros(sel.size, dtype=np.float32)
@@ -395,7 +534,9 @@ class Renderer:
         out[sel] = acc / (4.0 * hx * hy)
         return out
 
-    def _draw_occluder(self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, depth: np.ndarray) -> None:
+    def _draw_occluder(
+        self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, depth: np.ndarray
+    ) -> None:
         """A flat card in front of the middle ``fraction`` of the leg P0→P1 (camera frame), facing the camera."""
         a = P0 + (0.5 - fraction / 2) * (P1 - P0)
         b = P0 + (0.5 + fraction / 2) * (P1 - P0)
@@ -410,7 +551,6 @@ class Renderer:
         px = self.model.project(V)
         if not np.all(np.isfinite(px)):
             return
-        H, W = self.shape
         mask = np.zeros(self.shape, dtype=np.uint8)
         cv2.fillConvexPoly(mask, np.round(px * 16).astype(np.int32), 255, lineType=cv2.LINE_AA, shift=4)
         idx = np.flatnonzero(mask)
@@ -444,7 +584,11 @@ class Renderer:
         for i, frac in (occluded_legs or {}).items():
             if 0 <= i < len(seg) and frac > 0:
                 self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, depth)
-        return color.reshape(H, W)
+        img = color.reshape(H, W)
+        if self.options.optics_blur_px > 0:
+            # The lens: a symmetric PSF, so edges stay where the geometry puts them.
+            img = cv2.GaussianBlur(img, (0, 0), self.options.optics_blur_px)
+        return np.asarray(img, dtype=np.float32)
 
     def expose(self, radiance: np.ndarray, rng: np.random.Generator, gain: float = 1.0) -> np.ndarray:
         """Sensor: exposure ``gain``, read noise (σ = ``options.sensor_noise_dn``), rounding → (H, W) uint8."""

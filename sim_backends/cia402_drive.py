@@ -82,6 +82,9 @@ ABORT_PDO_LENGTH = 0x06040042
 ABORT_INCOMPATIBLE = 0x06040043
 ABORT_DEVICE_STATE = 0x08000022
 
+# Objects whose value the drive computes on each read (never cached).
+DYNAMIC_OBJECTS = frozenset({0x6041, 0x6061, 0x603F, 0x1001, 0x606C, 0x606B, 0x6063, 0x6064, 0x6069})
+
 REQUIRED_OBJECTS = {
     0x6040: "controlword",
     0x6041: "statusword",
@@ -216,6 +219,8 @@ class SimulatedCia402Drive:
         self.clock = clock
         self.scaling = scaling or AxisScaling(gear_ratio=1.0, lead_m=0.005, unit="rpm")
         self.counts_per_rev = counts_per_rev or self.scaling.counts_per_rev or 4096
+        self._raw_per_si = self.scaling.raw_per_joint_si
+        self._motor_rev_per_si = self._raw_per_si / self.scaling.raw_per_motor_rev_s
         self.od = load_dictionary(dictionary, self.id)
         self.node = canopen.LocalNode(self.id, self.od)
         # canopen's NMT slave would start a wall-clock heartbeat thread on 0x1017 writes: heartbeats are
@@ -223,6 +228,12 @@ class SimulatedCia402Drive:
         self.node._write_callbacks.remove(self.node.nmt.on_write)
         self.node.add_read_callback(self._on_read)
         self.node.add_write_callback(self._on_write)
+        # Every write (SDO download or RPDO) goes through LocalNode.set_data; wrapping it keeps the value
+        # cache exact (the write callbacks run before LocalNode stores the value).
+        self._var_cache: dict[tuple[int, int], odmod.ODVariable | None] = {}
+        self._value_cache: dict[tuple[int, int], int | None] = {}
+        self._local_set_data = self.node.set_data
+        self.node.set_data = self._set_data  # type: ignore[method-assign]
         self.network: canopen.Network | None = None
 
         self.forbidden_reads: list[ForbiddenRead] = []
@@ -242,6 +253,7 @@ class SimulatedCia402Drive:
     # -- lifecycle -----------------------------------------------------------------------------------
     def _reset_application(self) -> None:
         self.node.data_store.clear()
+        self._value_cache.clear()
         self.nmt_state = NMT_INITIALISING
         self.state = State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
@@ -257,6 +269,7 @@ class SimulatedCia402Drive:
         for index in list(self.node.data_store):
             if 0x1000 <= index <= 0x1FFF:
                 del self.node.data_store[index]
+        self._value_cache.clear()
         self._pdo_cache: tuple[dict[int, tuple[int, _PdoConfig]], list[tuple[int, _PdoConfig]]] | None = None
         self._rpdo_buffer: dict[int, bytes] = {}
         self._tpdo_sync_counter: dict[int, int] = {}
@@ -274,22 +287,26 @@ class SimulatedCia402Drive:
         self.node.nmt.network = network
         self.node.emcy.network = network
 
-    def boot(self) -> None:
-        """Power-on: boot-up message, NMT pre-operational, CiA 402 switch on disabled (transitions 0, 1)."""
+    def boot(self, *, application: bool = True) -> None:
+        """Boot-up message and NMT pre-operational; after a power-on or reset node (``application``) also
+        CiA 402 transitions 0 and 1 to switch on disabled. Reset communication keeps the drive state."""
         self._send(0x700 + self.id, b"\x00")
-        self.nmt_state = NMT_PRE_OPERATIONAL
-        self.node.nmt._state = NMT_PRE_OPERATIONAL
-        self.state = State.SWITCH_ON_DISABLED
+        self._set_nmt(NMT_PRE_OPERATIONAL)
+        if application:
+            self.state = State.SWITCH_ON_DISABLED
         self._schedule_heartbeat()
 
     # -- object access without side effects ----------------------------------------------------------
     def _var(self, index: int, subindex: int = 0) -> odmod.ODVariable | None:
-        if index not in self.od:
-            return None
-        obj = self.od[index]
-        if isinstance(obj, odmod.ODVariable):
-            return obj
-        return obj.get(subindex)
+        key = (index, subindex)
+        if key in self._var_cache:
+            return self._var_cache[key]
+        var: odmod.ODVariable | None = None
+        if index in self.od:
+            obj = self.od[index]
+            var = obj if isinstance(obj, odmod.ODVariable) else obj.get(subindex)
+        self._var_cache[key] = var
+        return var
 
     def _raw(self, index: int, subindex: int = 0) -> bytes | None:
         """Current bytes of an object as the drive holds them (dynamic values computed), no counting."""
@@ -310,12 +327,28 @@ class SimulatedCia402Drive:
 
     def value(self, index: int, subindex: int = 0, default: int | None = None) -> int | None:
         """Decoded integer value of an object (what an SDO read would return), without counting a read."""
+        key = (index, subindex)
+        if key in self._value_cache:
+            cached = self._value_cache[key]
+            return default if cached is None else cached
         var = self._var(index, subindex)
         data = self._raw(index, subindex)
-        if var is None or data is None:
-            return default
-        v = var.decode_raw(data)
-        return int(v) if isinstance(v, (int, float)) else default
+        result: int | None = None
+        if var is not None and data is not None:
+            v = var.decode_raw(data)
+            result = int(v) if isinstance(v, (int, float)) else None
+        if index not in DYNAMIC_OBJECTS:
+            # Stored values change only through set_data (wrapped below) or a reset: both clear this.
+            self._value_cache[key] = result
+        return default if result is None else result
+
+    def _set_data(self, index: int, subindex: int, data: bytes, check_writable: bool = False) -> None:
+        try:
+            self._local_set_data(index, subindex, data, check_writable)
+        finally:
+            self._value_cache.clear()
+            if 0x1400 <= index <= 0x1BFF:
+                self._pdo_cache = None
 
     def _dynamic(self, index: int, subindex: int) -> int | None:
         if index == 0x6041:
@@ -353,7 +386,7 @@ class SimulatedCia402Drive:
     @property
     def demand_velocity_si(self) -> float:
         """What the drive makes its motor do now, as joint velocity (m/s or rad/s)."""
-        return self.scaling.drive_to_joint(self._v_demand)
+        return self._v_demand / self._raw_per_si
 
     @property
     def target_velocity_drive(self) -> int:
@@ -458,7 +491,7 @@ class SimulatedCia402Drive:
             else:
                 self._reset_communication()
                 self.nmt_state = NMT_INITIALISING
-            self.boot()
+            self.boot(application=cmd == 0x81)
             return
         if was_operational and self.nmt_state != NMT_OPERATIONAL:
             self._communication_error_reaction()
@@ -830,9 +863,8 @@ class SimulatedCia402Drive:
 
     def set_actual(self, q_motor_si: float, v_joint_si: float) -> None:
         """What the plant did: motor-side joint coordinate (m or rad from the plant's zero) and joint velocity."""
-        motor_rev_per_si = self.scaling.raw_per_joint_si / self.scaling.raw_per_motor_rev_s
-        self._q_motor_rev = q_motor_si * motor_rev_per_si
-        self._v_actual = v_joint_si * self.scaling.raw_per_joint_si
+        self._q_motor_rev = q_motor_si * self._motor_rev_per_si
+        self._v_actual = v_joint_si * self._raw_per_si
 
     def bus_off(self) -> None:
         """This node's CAN controller went bus-off: it falls silent and takes the 0x6007 reaction."""

@@ -44,7 +44,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import lfilter
 
 from jointfree.config import load_toml
 from jointfree.errors import ConfigError
@@ -229,6 +228,12 @@ class ActuatorEffects:
         self._head = 0
         self._lag_a, self._lag_beta = _lag_coefficients(p.lag_s, self.dt_s)
         self._lag_x = np.zeros_like(p.lag_s)
+        self._cols = np.arange(n_actuators)
+        self._has_delay = bool(np.any(p.delay_s > 0))
+        self._has_pointwise = bool(
+            np.any(p.gain != 1.0) or np.any(p.deadband > 0) or np.any(np.isfinite(p.saturation))
+        )
+        self._has_backlash = bool(np.any(p.backlash > 0))
         self.motor_m = np.zeros(n_actuators)
         """Motor-side position (∫ of the velocity entering backlash), m or rad, from 0."""
         self.joint_m = np.zeros(n_actuators)
@@ -258,19 +263,27 @@ class ActuatorEffects:
         """Advance by dt with the commanded joint velocities (n,) → mean joint velocity over the step (n,)."""
         c = np.asarray(qdot_cmd, dtype=float).reshape(self.n)
         p = self.params
-        # delay: mean over the step of the delayed ZOH command, (1−f)·c[i−m] + f·c[i−m−1]
-        self._head = (self._head + 1) % self._hist_len
-        self._hist[self._head] = c
-        cols = np.arange(self.n)
-        v = (1.0 - self._delay_f) * self._hist[(self._head - self._delay_m) % self._hist_len, cols]
-        v = v + self._delay_f * self._hist[(self._head - self._delay_m - 1) % self._hist_len, cols]
+        if self._has_delay:
+            # delay: mean over the step of the delayed ZOH command, (1−f)·c[i−m] + f·c[i−m−1]
+            self._head = (self._head + 1) % self._hist_len
+            self._hist[self._head] = c
+            cols = self._cols
+            v = (1.0 - self._delay_f) * self._hist[(self._head - self._delay_m) % self._hist_len, cols]
+            v = v + self._delay_f * self._hist[(self._head - self._delay_m - 1) % self._hist_len, cols]
+        else:
+            v = c
         for k in range(p.lag_s.shape[0]):
             x = self._lag_x[k]
             out = self._lag_beta[k] * x + (1.0 - self._lag_beta[k]) * v
             self._lag_x[k] = self._lag_a[k] * x + (1.0 - self._lag_a[k]) * v
             v = out
-        v = np.clip(_deadband(p.gain * v, p.deadband), -p.saturation, p.saturation)
+        if self._has_pointwise:
+            v = np.clip(_deadband(p.gain * v, p.deadband), -p.saturation, p.saturation)
         self.motor_m = self.motor_m + v * self.dt_s
+        if not self._has_backlash:
+            qdot = (self.motor_m - self.joint_m) / self.dt_s  # = v, but keeps joint_m exactly ∫ like motor_m
+            self.joint_m = self.motor_m.copy()
+            return qdot
         half = 0.5 * p.backlash
         new_joint = np.clip(self.joint_m, self.motor_m - half, self.motor_m + half)
         qdot = (new_joint - self.joint_m) / self.dt_s
@@ -392,7 +405,10 @@ def simulate_effects(
         cur = padded[1 : 1 + N]  # c[i − m]
         prev = padded[0:N]  # c[i − m − 1]
         v[:, j] = (1.0 - f) * cur + f * prev
-    # lag: exact ZOH state recursion by lfilter, then the step mean
+    # lag: exact ZOH state recursion by lfilter, then the step mean (scipy.signal imported here: it
+    # takes seconds to import and only the batch needs it)
+    from scipy.signal import lfilter
+
     a_all, beta_all = _lag_coefficients(p.lag_s, dt)
     for stage in range(p.lag_s.shape[0]):
         for j in range(n):

@@ -198,7 +198,7 @@ class CameraModel:
 
     @property
     def has_distortion(self) -> bool:
-        return self._distorted  # type: ignore[attr-defined, no-any-return]
+        return self._distorted  # type: ignore[attr-defined]
 
     @property
     def pixel_scale(self) -> float:

@@ -42,6 +42,7 @@ Every key is checked: a typo is a :class:`~jointfree.errors.ConfigError` naming 
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -161,7 +162,11 @@ class CameraSetup:
     def __post_init__(self) -> None:
         if self.mount not in MOUNTS:
             raise ValueError(f"CameraSetup: mount must be one of {MOUNTS}, got {self.mount!r}")
-        need = ("base_T_cam", "platform_T_pattern") if self.mount == "eye_to_hand" else ("platform_T_cam", "base_T_pattern")
+        need = (
+            ("base_T_cam", "platform_T_pattern")
+            if self.mount == "eye_to_hand"
+            else ("platform_T_cam", "base_T_pattern")
+        )
         for name in need:
             T = getattr(self, name)
             if T is None or np.shape(T) != (4, 4) or not np.all(np.isfinite(T)):
@@ -273,14 +278,15 @@ def default_pattern(robot: ParallelRobot, kind: str = "chessboard") -> tuple[Pat
 def _leg_points(robot: ParallelRobot, n_samples: int = 24) -> np.ndarray:
     """Leg segment end points (k, 3), base frame, at home and at sampled poses around it."""
     poses = [robot.home_T]
-    try:
+    # A robot whose sampler fails still gets a view of its home pose.
+    with contextlib.suppress(KinematicsError):
         poses.extend(robot.sample_poses(np.random.default_rng(0), n_samples, spread=0.5))
-    except KinematicsError:
-        pass  # a robot whose sampler fails still gets a view of its home pose
     return np.concatenate([robot.leg_segments(T).reshape(-1, 3) for T in poses])
 
 
-def _fit_distance(R_cam: np.ndarray, target: np.ndarray, pts: np.ndarray, model: CameraModel, pad_m: float) -> float:
+def _fit_distance(
+    R_cam: np.ndarray, target: np.ndarray, pts: np.ndarray, model: CameraModel, pad_m: float
+) -> float:
     """Smallest distance along the line of sight at which every point (k, 3), padded by ``pad_m``,
     projects inside FILL of the half field of view (camera rotation ``R_cam`` (3, 3) in the base frame)."""
     a = (pts - target) @ R_cam  # camera-axis coordinates relative to the target
@@ -290,7 +296,9 @@ def _fit_distance(R_cam: np.ndarray, target: np.ndarray, pts: np.ndarray, model:
     return float(np.max(need))
 
 
-def _min_leg_separation_px(base_T_cam: np.ndarray, segs: np.ndarray, model: CameraModel, radius: float) -> float:
+def _min_leg_separation_px(
+    base_T_cam: np.ndarray, segs: np.ndarray, model: CameraModel, radius: float
+) -> float:
     """Smallest image gap (px) between the middle 70 % of any two legs' silhouettes (negative = overlap)."""
     cam_T_base = inverse_pose(base_T_cam)
     a = segs[:, 0] + 0.15 * (segs[:, 1] - segs[:, 0])
@@ -345,7 +353,8 @@ def default_camera_setup(
     front hides the one behind), at the distance where every leg end point of the home pose and of 24
     sampled poses fits in 90 % of the field of view. Planar robots: the camera looks down the z axis
     (image x = base x, image y = −base y). Eye-in-hand (spatial robots only): a camera under the platform
-    looking down at a pattern on the base, sized to fill about half of the view at home.
+    looking down at a pattern fixed in the base frame (on the base plane, or on a table 0.4 m below a
+    hanging platform), sized to fill about half of the view at home.
     """
     if model is None:
         model = CameraModel.default(width, height, fov_deg)
@@ -363,20 +372,24 @@ def default_camera_setup(
     if mount == "eye_in_hand":
         if robot.planar:
             raise ConfigError(
-                "default camera", "mount", f"{robot.name} is planar: give [extrinsics] and [pattern] pose for eye_in_hand"
+                "default camera",
+                "mount",
+                f"{robot.name} is planar: give [extrinsics] and [pattern] pose for eye_in_hand",
             )
         # Camera 2 cm under the platform origin looking down (−z of the platform).
         platform_T_cam = _rot_x_pi()
         platform_T_cam[2, 3] = -0.02
         base_T_cam = robot.home_T @ platform_T_cam
-        height_m = float(base_T_cam[2, 3])
-        if height_m <= 0.05:
-            raise ConfigError("default camera", "mount", f"{robot.name}: the platform is not above the base")
+        # The pattern lies on the base plane z = 0 under a platform above it; under a hanging platform
+        # (Par4: the nacelle hangs below the motors) on a table 0.4 m below the camera at home.
+        floor_z = 0.0 if base_T_cam[2, 3] > 0.05 else float(base_T_cam[2, 3]) - 0.4
+        height_m = float(base_T_cam[2, 3]) - floor_z
         view = 2.0 * height_m * math.tan(math.radians(fov_deg) / 2.0) * height / width
         sq = float(np.clip(np.floor(0.5 * view / (pattern.rows + 3) * 1000.0) / 1000.0, 0.005, 0.05))
-        base_pattern = PatternSpec(pattern.kind, pattern.cols, pattern.rows, sq, pattern.tag_id, 0.5 * view)
+        tag = float(np.floor(0.5 * view * 1000.0) / 1000.0)
+        base_pattern = PatternSpec(pattern.kind, pattern.cols, pattern.rows, sq, pattern.tag_id, tag)
         base_T_pattern = _rot_x_pi()  # printed face up (+z of the base)
-        base_T_pattern[:2, 3] = base_T_cam[:2, 3]
+        base_T_pattern[:3, 3] = [base_T_cam[0, 3], base_T_cam[1, 3], floor_z]
         return CameraSetup(
             model, "eye_in_hand", None, None, base_pattern, platform_T_cam, base_T_pattern, source="default"
         )
@@ -393,20 +406,20 @@ def default_camera_setup(
         return CameraSetup(model, "eye_to_hand", base_T_cam, platform_T_pattern, pattern, source="default")
 
     elev = math.radians(DEFAULT_ELEVATION_DEG)
-    best: tuple[float, float, np.ndarray] | None = None
+    candidates: list[tuple[float, int, np.ndarray]] = []
     for k in range(24):
-        az = -math.pi / 2 + k * 2.0 * math.pi / 24  # start in front (camera on the −y side)
+        az = -math.pi / 2 + k * 2.0 * math.pi / 24  # k = 0: in front (camera on the −y side)
         back = np.array([math.cos(elev) * math.cos(az), math.cos(elev) * math.sin(az), math.sin(elev)])
         R = look_at(target + back, target, np.array([0.0, 0.0, 1.0]))[:3, :3]
         d = _fit_distance(R, target, pts, model, pad)
         T = look_at(target + d * back, target, np.array([0.0, 0.0, 1.0]))
-        sep = _min_leg_separation_px(T, segs_home, model, robot.leg_radius_m)
-        # Prefer separation, then closeness (bigger legs in the image); round so that ties go to the front.
-        score = round(sep, 1)
-        if best is None or score > best[0] + 0.05 or (abs(score - best[0]) <= 0.05 and d < best[1] - 1e-6):
-            best = (score, d, T)
-    assert best is not None
-    return CameraSetup(model, "eye_to_hand", best[2], platform_T_pattern, pattern, source="default")
+        candidates.append((_min_leg_separation_px(T, segs_home, model, robot.leg_radius_m), k, T))
+    # Legs as far apart as possible; among views within 3 px of the best (symmetric robots have several),
+    # the one nearest the front, so that a small change of geometry does not swing the camera around.
+    best_sep = max(c[0] for c in candidates)
+    good = [c for c in candidates if c[0] >= best_sep - 3.0]
+    chosen = min(good, key=lambda c: min(c[1], 24 - c[1]))
+    return CameraSetup(model, "eye_to_hand", chosen[2], platform_T_pattern, pattern, source="default")
 
 
 # -- parsing --------------------------------------------------------------------------------
@@ -471,7 +484,9 @@ def camera_setup_from_section(root: Section, robot: ParallelRobot) -> CameraSetu
     root.finish()
     src = root.source + (f": {root.path}" if root.path else "")
     if mount == "eye_to_hand":
-        return CameraSetup(model or default.model, mount, camera_pose, pattern_pose, pattern, source=src, extra=extra)
+        return CameraSetup(
+            model or default.model, mount, camera_pose, pattern_pose, pattern, source=src, extra=extra
+        )
     return CameraSetup(
         model or default.model, mount, None, None, pattern, camera_pose, pattern_pose, source=src, extra=extra
     )
@@ -484,5 +499,7 @@ def load_camera_setup(robot: ParallelRobot, camera: str | Path | None = None) ->
         return camera_setup_from_section(load_toml(resolve_config(camera, "cameras")), robot)
     raw = getattr(robot, "sections", {}).get("camera")
     if raw is not None:
-        return camera_setup_from_section(Section(raw, source=robot.source or robot.name, path="camera"), robot)
+        return camera_setup_from_section(
+            Section(raw, source=robot.source or robot.name, path="camera"), robot
+        )
     return default_camera_setup(robot)

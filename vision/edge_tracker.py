@@ -48,7 +48,9 @@ class EdgeTrackerParams:
         min_contrast: smallest accepted |derivative| of the smoothed profile, grey levels per px.
         candidates_per_site: local extrema kept per site (the strongest is not always the leg's).
         ransac_hypotheses: random point pairs tried per edge.
-        inlier_px: distance to the line of an inlier point, px.
+        inlier_px: distance to the line of an inlier point, px (RANSAC and the first refit).
+        min_inlier_px: the final refits keep points within 3 σ of the line (σ from the inliers' median
+            distance), but never a tighter band than this, px.
         min_inliers: fewest inlier sites for a valid edge.
         min_inlier_ratio: fewest inlier sites / sites inside the image.
         min_extent_ratio: smallest span of the inliers along the edge / span of the sites.
@@ -65,6 +67,7 @@ class EdgeTrackerParams:
     candidates_per_site: int = 1
     ransac_hypotheses: int = 32
     inlier_px: float = 1.0
+    min_inlier_px: float = 0.3
     min_inliers: int = 8
     min_inlier_ratio: float = 0.4
     min_extent_ratio: float = 0.4
@@ -73,6 +76,9 @@ class EdgeTrackerParams:
     margin_px: float = 3.0
     learn_polarity: bool = True
     smooth_across: bool = False
+    step_px: float = 1.0
+    detrend: bool = True
+    subpixel: str = "step"
     seed: int = 0
 
 
@@ -140,6 +146,53 @@ def _check_image(image: Any, camera: CameraModel) -> np.ndarray:
     return img
 
 
+_PAD = 6  # extra profile samples on each side of the search range
+_WIN = 4  # half-window of the step model, samples
+# σ of the edge blur in a profile, px: the pixel box ⊗ bilinear sampling alone give ≈ 0.55; a real lens
+# (or the simulator's optics) adds 0.5–1 px. Each edge picks the σ that fits its sites best.
+_BLURS_PX = (0.55, 0.8, 1.1, 1.5)
+
+
+def _step_grid(step_px: float) -> np.ndarray:
+    """Edge offsets δ tried by the step model, px (±1 sample around the derivative peak)."""
+    return np.linspace(-1.0, 1.0, 11) * step_px
+
+
+def _step_model_projectors(step_px: float) -> np.ndarray:
+    """(B, G, 2W+1, 2W+1) residual projectors I − A A⁺ of the step model, for each edge blur σ of
+    _BLURS_PX and each offset δ of the grid."""
+    from math import erf, sqrt
+
+    t = np.arange(-_WIN, _WIN + 1) * step_px
+    out = []
+    for sigma in _BLURS_PX:
+        per = []
+        for d in _step_grid(step_px):
+            x = t - d
+            phi = np.array([0.5 * (1.0 + erf(v / (sigma * sqrt(2.0)))) for v in x])
+            A = np.column_stack([np.ones_like(x), np.minimum(x, 0.0), np.maximum(x, 0.0), phi])
+            per.append(np.eye(len(t)) - A @ np.linalg.pinv(A))
+        out.append(per)
+    return np.asarray(out, dtype=np.float32)
+
+
+def _sites_on(ends: np.ndarray, K: int) -> np.ndarray:
+    """(m, 2, 2) segment ends → (m, K, 2) K evenly spaced sites (cell centres) along each."""
+    t = (np.arange(K) + 0.5) / K
+    return np.asarray(ends[:, None, 0] + t[None, :, None] * (ends[:, None, 1] - ends[:, None, 0]))
+
+
+def site_points(normals: Any, extents_xy: Any, K: int) -> np.ndarray:
+    """Where :meth:`EdgeTracker.track` puts its K sites: the extents (m, 2, 2) slid onto the lines
+    (m, 3), normalized coordinates → (m, K, 2)."""
+    n = np.asarray(normals, dtype=float).reshape(-1, 3)
+    ends = np.asarray(extents_xy, dtype=float).reshape(-1, 2, 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nn = n / np.linalg.norm(n[:, :2], axis=1, keepdims=True)
+    d = np.einsum("mek,mk->me", ends, nn[:, :2]) + nn[:, None, 2]
+    return _sites_on(ends - d[..., None] * nn[:, None, :2], K)
+
+
 class EdgeTracker:
     """Tracks m straight edges frame after frame from predictions (see the module docstring).
 
@@ -158,8 +211,16 @@ class EdgeTracker:
         self._lsd: Any = None
 
     def _set_steps(self, search_px: int) -> None:
-        self._steps = np.arange(-search_px - 2, search_px + 3, dtype=float)  # profile positions, px
+        h = self.params.step_px
+        n = round(search_px / h)
+        self._n_search = n
+        # Profile positions along the normal, px: the search range ±n plus _PAD samples each side for
+        # the derivative and the step-model window.
+        self._steps = np.arange(-n - _PAD, n + _PAD + 1, dtype=float) * h
         self._steps32 = self._steps.astype(np.float32)
+        if self.params.subpixel == "step":
+            self._step_Q = _step_model_projectors(h)
+            self._step_QT = np.ascontiguousarray(self._step_Q.transpose(0, 1, 3, 2))
 
     def reset(self) -> None:
         """Forget the learned polarities (e.g. after re-initializing from the model)."""
@@ -184,8 +245,7 @@ class EdgeTracker:
             nn = normals / np.linalg.norm(normals[:, :2], axis=1, keepdims=True)
             d = np.einsum("mek,mk->me", ends, nn[:, :2]) + nn[:, None, 2]
             ends = ends - d[..., None] * nn[:, None, :2]
-        t = (np.arange(K) + 0.5) / K
-        xy = ends[:, None, 0] + t[None, :, None] * (ends[:, None, 1] - ends[:, None, 0])  # (m, K, 2)
+        xy = _sites_on(ends, K)  # (m, K, 2)
         flat = xy.reshape(-1, 2)
         px = cam.denormalize(flat)
         if not cam.has_distortion:
@@ -224,7 +284,14 @@ class EdgeTracker:
         )
 
     def _search(
-        self, img: np.ndarray, px: np.ndarray, nrm: np.ndarray, tan: np.ndarray, ok: np.ndarray, pol: np.ndarray
+        self,
+        img: np.ndarray,
+        px: np.ndarray,
+        nrm: np.ndarray,
+        tan: np.ndarray,
+        ok: np.ndarray,
+        pol: np.ndarray,
+        limit_px: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Candidate edge points along each site's normal.
 
@@ -241,41 +308,103 @@ class EdgeTracker:
         nv = nrm.reshape(M, 2).astype(np.float32)
         tv = tan.reshape(M, 2).astype(np.float32)
         # Sample positions (M, 3 parallel profiles, S steps): site + step·normal + offset·tangent.
-        mapx = (b[:, 0, None, None] + _OFFS32[None, :, None] * tv[:, 0, None, None]) + steps * nv[:, 0, None, None]
-        mapy = (b[:, 1, None, None] + _OFFS32[None, :, None] * tv[:, 1, None, None]) + steps * nv[:, 1, None, None]
+        mapx = (b[:, 0, None, None] + _OFFS32[None, :, None] * tv[:, 0, None, None]) + steps * nv[
+            :, 0, None, None
+        ]
+        mapy = (b[:, 1, None, None] + _OFFS32[None, :, None] * tv[:, 1, None, None]) + steps * nv[
+            :, 1, None, None
+        ]
         prof = cv2.remap(
             img, mapx.reshape(-1, S), mapy.reshape(-1, S), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
         prof = prof.reshape(M, 3, S).sum(axis=1, dtype=np.float32)  # 3× the mean profile
         # Derivative of the [1 2 1]-smoothed profile, per px: (2 (I₊₁ − I₋₁) + (I₊₂ − I₋₂)) / 8, /3 for the sum.
+        h = self.params.step_px
         if self.params.smooth_across:
-            g = (2.0 * (prof[:, 3:-1] - prof[:, 1:-3]) + (prof[:, 4:] - prof[:, :-4])) * np.float32(1.0 / 24.0)
+            g = (2.0 * (prof[:, 3:-1] - prof[:, 1:-3]) + (prof[:, 4:] - prof[:, :-4])) * np.float32(
+                1.0 / (24.0 * h)
+            )
         else:
-            g = (prof[:, 3:-1] - prof[:, 1:-3]) * np.float32(1.0 / 6.0)
+            g = (prof[:, 3:-1] - prof[:, 1:-3]) * np.float32(1.0 / (6.0 * h))
         polf = pol.reshape(M, 1).astype(np.float32)
         score = g * polf + np.abs(g) * (polf == 0)
-        # Local maxima above the contrast threshold (not at the window ends).
+        # Local maxima above the contrast threshold, within ±search (g[k] is at profile index k + 2).
         inner = score[:, 1:-1]
         is_peak = (inner >= score[:, :-2]) & (inner > score[:, 2:]) & (inner >= p.min_contrast)
+        lo = _PAD - 3  # inner[k] ↔ profile index k + 3; search positions are profile _PAD … _PAD + 2n
+        is_peak[:, :lo] = False
+        is_peak[:, lo + 2 * self._n_search + 1 :] = False
+        if limit_px is not None:
+            # Per-edge search limit (e.g. under half a thin leg's width, so an edge cannot jump to the
+            # leg's other limb): positions of inner[k] are steps[k + 3].
+            pos = np.abs(self._steps32[3 : 3 + inner.shape[1]])
+            lim = np.repeat(np.asarray(limit_px, dtype=np.float32), K)[:, None]
+            is_peak &= pos[None, :] <= lim
         masked = np.where(is_peak, inner, -np.inf)
         C = p.candidates_per_site
         rows = np.arange(M)[:, None]
-        if C == 1:
-            idx = np.argmax(masked, axis=1)[:, None]
-        else:
-            idx = np.argpartition(-masked, C - 1, axis=1)[:, :C]
+        idx = np.argmax(masked, axis=1)[:, None] if C == 1 else np.argpartition(-masked, C - 1, axis=1)[:, :C]
         val = masked[rows, idx]
         cand_ok = (val > -np.inf) & okf[:, None]
-        # Parabola through the peak and its neighbours (score index idx + 1).
-        gi = idx + 1
-        g0, gm, gp = score[rows, gi], score[rows, gi - 1], score[rows, gi + 1]
-        den = gm - 2.0 * g0 + gp
-        with np.errstate(invalid="ignore", divide="ignore"):
-            delta = np.clip(np.where(den < 0, 0.5 * (gm - gp) / den, 0.0), -0.5, 0.5)
-        s_pos = self._steps[2:-2][gi] + delta  # px along the normal, float64
+        gi = idx + 1  # score index of the peak; its profile index is gi + 2
+        if p.subpixel == "step":
+            s_pos = self._steps[gi + 2] + self._step_refine(prof, gi + 2, rows)
+        else:
+            s_pos = self._steps[gi + 2] + self._parabola(score, gi, rows)
         cand = px.reshape(M, 1, 2) + s_pos[..., None] * nrm.reshape(M, 1, 2)
         sign = np.sign(g[rows, gi])
         return cand.reshape(m, K, C, 2), cand_ok.reshape(m, K, C), sign.reshape(m, K, C)
+
+    def _parabola(self, score: np.ndarray, gi: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Sub-pixel offset (px) of the derivative peak: a parabola through it and its neighbours,
+        optionally after removing a linear baseline (``detrend``)."""
+        p = self.params
+        g0, gm, gp = score[rows, gi], score[rows, gi - 1], score[rows, gi + 1]
+        if p.detrend:
+            # The local slope of the profile on each side of the edge (shading of the leg, background
+            # texture): a linear baseline through the derivative 3 samples before and after the peak.
+            last = score.shape[1] - 1
+            b_lo = score[rows, np.clip(gi - 3, 0, last)]
+            b_hi = score[rows, np.clip(gi + 3, 0, last)]
+            slope = (b_hi - b_lo) / 6.0
+            mid = 0.5 * (b_lo + b_hi)
+            gm, g0, gp = gm - (mid - slope), g0 - mid, gp - (mid + slope)
+        den = gm - 2.0 * g0 + gp
+        with np.errstate(invalid="ignore", divide="ignore"):
+            delta = np.clip(np.where(den < 0, 0.5 * (gm - gp) / den, 0.0), -0.5, 0.5)
+        return np.asarray(delta * p.step_px)
+
+    def _step_refine(self, prof: np.ndarray, j0: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Sub-pixel edge offset (px, from profile sample ``j0``) by fitting, in a ±_WIN window, a
+        blurred step with its own straight-line trend on each side: I(t) = a + b₁·min(t−δ, 0) +
+        b₂·max(t−δ, 0) + c·φ(t−δ). For each δ of a grid the other four unknowns are linear, so the
+        residual is ‖Q_δ p‖² with precomputed projectors; a parabola through the best three grid values
+        gives δ. The blur σ of φ is chosen per edge from a small set. Unlike the derivative peak, this
+        is not pulled by the shading inside a leg."""
+        offs = np.arange(-_WIN, _WIN + 1)
+        win = prof[rows[..., None], j0[..., None] + offs]  # (M, C, 2W+1)
+        Bn, G = self._step_Q.shape[:2]
+        M_, C_, L_ = win.shape
+        # Residuals for every blur and offset: win @ Qᵀ, (B, G, M·C, 2W+1) → squared norms (B, G, M, C).
+        r = np.matmul(win.reshape(1, 1, M_ * C_, L_), self._step_QT)
+        res = np.einsum("bgni,bgni->bgn", r, r).reshape(Bn, G, M_, C_)
+        # One blur per edge (the optics blur is shared along an edge): the best summed fit of its sites.
+        K = self.params.sites_per_edge
+        best_fit = res.min(axis=1)  # (B, M, C)
+        per_edge = np.nan_to_num(best_fit, nan=np.inf).reshape(Bn, M_ // K, K, C_).sum(axis=(2, 3))
+        b_edge = np.argmin(per_edge, axis=0)  # (m,)
+        b_site = np.repeat(b_edge, K)[:, None].repeat(C_, axis=1)  # (M, C)
+        mi, ci = np.indices((M_, C_))
+        curve = res[b_site, :, mi, ci]  # (M, C, G)
+        k = np.clip(np.argmin(curve, axis=-1), 1, G - 2)
+        r0 = np.take_along_axis(curve, k[..., None], -1)[..., 0]
+        rm = np.take_along_axis(curve, k[..., None] - 1, -1)[..., 0]
+        rp = np.take_along_axis(curve, k[..., None] + 1, -1)[..., 0]
+        den = rm - 2.0 * r0 + rp
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = np.clip(np.where(den > 0, 0.5 * (rm - rp) / den, 0.0), -0.5, 0.5)
+        grid = _step_grid(self.params.step_px)
+        return np.asarray(grid[k] + frac * (grid[1] - grid[0]))
 
     # -- fitting ------------------------------------------------------------------------------
     def _fit(self, xy: np.ndarray, ok: np.ndarray, K: int, C: int) -> tuple[np.ndarray, np.ndarray]:
@@ -305,10 +434,7 @@ class EdgeTracker:
             c = -(a * xa + b * ya)
         dist = np.abs(a[..., None] * x[:, None, :] + b[..., None] * y[:, None, :] + c[..., None])  # (m, H, N)
         inl = (dist < thr) & ok[:, None, :]
-        if C == 1:
-            support = inl.sum(axis=-1)
-        else:
-            support = inl.reshape(m, H, K, C).any(axis=-1).sum(axis=-1)
+        support = inl.sum(axis=-1) if C == 1 else inl.reshape(m, H, K, C).any(axis=-1).sum(axis=-1)
         # Ties broken by the summed inlier distance (a better-centred hypothesis wins).
         score = support - np.where(inl, dist, 0.0).sum(axis=-1) / (thr * (N + 1))
         score = np.where(np.isfinite(score), score, -np.inf)
@@ -317,14 +443,24 @@ class EdgeTracker:
         la, lb, lc = a[r1, best], b[r1, best], c[r1, best]
         inlier = np.zeros((m, N), bool)
         line = np.full((m, 3), np.nan)
-        for _ in range(2):  # select inliers, least-squares refit; twice is enough once RANSAC is close
+        thr_e = np.full((m, 1), thr)
+        thr_min = p.min_inlier_px / self.camera.pixel_scale
+        for it in range(3):  # select inliers, least-squares refit (RANSAC is already close)
             dist1 = np.abs(la[:, None] * x + lb[:, None] * y + lc[:, None])
             dist1 = np.where(ok, dist1, np.inf)
+            if it == 1:
+                # Tighten to the measured scatter (3 σ, σ from the MAD of the inliers): a point 0.8 px
+                # off on an occluded part would otherwise tilt the line, and the tilt grows along it.
+                srt = np.sort(np.where(inlier, dist1, np.inf), axis=1)
+                n_in = inlier.sum(axis=1)
+                med = srt[np.arange(m), np.maximum(n_in - 1, 0) // 2][:, None]
+                sigma = 1.4826 * np.where((n_in > 0)[:, None] & np.isfinite(med), med, thr)
+                thr_e = np.clip(3.0 * sigma, thr_min, thr)
             if C == 1:
-                inlier = dist1 < thr
+                inlier = dist1 < thr_e
             else:
                 d3 = dist1.reshape(m, K, C)
-                inlier = (d3 == d3.min(axis=-1, keepdims=True)) & (d3 < thr)
+                inlier = (d3 == d3.min(axis=-1, keepdims=True)) & (d3 < thr_e[..., None])
                 inlier = inlier.reshape(m, N)
             w = inlier.astype(float)
             sw = w.sum(axis=1)
@@ -349,11 +485,15 @@ class EdgeTracker:
         extents_xy: Any = None,
         *,
         search_px: int | None = None,
+        limit_px: Any = None,
+        site_mask: Any = None,
     ) -> EdgeTrackResult:
         """Track m edges in ``image`` (grey H×W) from their predicted normals ``predicted`` (m, 3)
         (camera frame, oriented). ``extents_xy`` (m, 2, 2): optional normalized endpoints of the visible
         part of each edge (a leg is a segment, not an infinite line); default: the line's chord inside
-        the image. Prediction rows that are NaN are reported lost ("no prediction")."""
+        the image. Prediction rows that are NaN are reported lost ("no prediction"). ``limit_px`` (m,)
+        or scalar: a tighter per-edge search half-range, px. ``site_mask`` (m, K) bool: sites allowed
+        (False: known to be hidden, e.g. behind a nearer leg)."""
         img = _check_image(image, self.camera)
         pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
         m = pred.shape[0]
@@ -374,7 +514,13 @@ class EdgeTracker:
         try:
             xy_sites, px, nrm, tan, ok = self._sites(pred_safe, ext_safe)
             ok &= have[:, None]
-            cand_px, cand_ok, cand_sign = self._search(img, px, nrm, tan, ok, self._polarity)
+            # Support is judged against every site in the image, hidden ones included: an edge mostly
+            # behind another leg is lost rather than fitted on a few sites.
+            ok_image = ok.copy()
+            if site_mask is not None:
+                ok &= np.asarray(site_mask, dtype=bool).reshape(m, K)
+            lim = None if limit_px is None else np.broadcast_to(np.asarray(limit_px, dtype=float), (m,))
+            cand_px, cand_ok, cand_sign = self._search(img, px, nrm, tan, ok, self._polarity, lim)
         finally:
             if search_px is not None and search_px != p.search_px:
                 self._set_steps(p.search_px)
@@ -387,7 +533,7 @@ class EdgeTracker:
         cand_ok_f = cand_ok.reshape(m, K * C) & np.all(np.isfinite(xy), axis=-1)
         xy = np.where(cand_ok_f[..., None], xy, 0.0)
         lines, inlier = self._fit(xy, cand_ok_f, K, C)
-        return self._judge(pred, have, lines, inlier, xy, xy_sites, ok, cand_px, cand_sign)
+        return self._judge(pred, have, lines, inlier, xy, xy_sites, ok_image, cand_px, cand_sign)
 
     def _judge(
         self,
@@ -494,12 +640,14 @@ class EdgeTracker:
         window_px: float = 40.0,
         max_angle_rad: float = 0.15,
         min_length_px: float = 15.0,
+        limit_px: Any = None,
+        site_mask: Any = None,
     ) -> EdgeTrackResult:
         """Find lost edges again: LSD segments within ``window_px`` and ``max_angle_rad`` of each lost
         edge's prediction vote for a corrected line (length-weighted, the segment nearest the prediction
         wins), which is then tracked with the normal moving-edge search and judged as usual — so a
         re-acquired edge passes the same checks as a tracked one. Edges not in ``lost`` (default: all)
-        are tracked from their prediction.
+        are tracked from their prediction. ``limit_px`` and ``site_mask`` as for :meth:`track`.
         """
         img = _check_image(image, self.camera)
         pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
@@ -539,11 +687,16 @@ class EdgeTracker:
                 found[i] = True
         self.reset()  # the polarity learned on the lost line is meaningless now
         # The jump check now applies against the LSD line, itself within window_px of the prediction.
-        res = self.track(img, np.where(found[:, None] | ~lost_mask[:, None], new_pred, np.nan), extents_xy)
+        res = self.track(
+            img,
+            np.where(found[:, None] | ~lost_mask[:, None], new_pred, np.nan),
+            extents_xy,
+            limit_px=limit_px,
+            site_mask=site_mask,
+        )
         for i in np.flatnonzero(lost_mask & ~found):
             res.reason[i] = "not re-acquired: no LSD segment near the prediction"
         return res
-
 
 
 class LegEdgeTracker:
@@ -583,7 +736,130 @@ class LegEdgeTracker:
         self.use_reacquire = reacquire
         self._edges: np.ndarray | None = None  # (n, 2, 3) last good (or model) edges
         self._extents: np.ndarray | None = None  # (n, 2, 2, 2) normalized extents of each edge
+        self._segments: np.ndarray | None = None  # (n, 2, 3) model axis segments, camera frame
         self.last_result: EdgeTrackResult | None = None
+
+    def _occlusion_mask(self) -> np.ndarray | None:
+        """(n·2, K) sites not hidden behind a nearer leg (paper 001 §8: a leg in front hides the one
+        behind). A site is hidden when it lies inside another leg's predicted silhouette grown by the
+        search range and the step window, within that leg's length, and that leg is nearer there."""
+        if self._segments is None or self._edges is None or self._extents is None:
+            return None
+        n = self._edges.shape[0]
+        if n < 2:
+            return None
+        K = self.tracker.params.sites_per_edge
+        margin = (_WIN + 2) / self.camera.pixel_scale  # normalized units: the step window and a bit
+        xy = site_points(self._edges.reshape(-1, 3), self._extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+        seg = self._segments
+        with np.errstate(invalid="ignore", divide="ignore"):
+            L = self._edges / np.linalg.norm(self._edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
+            a = seg[:, 0, :2] / seg[:, 0, 2:3]  # axis ends, normalized (n, 2)
+            b = seg[:, 1, :2] / seg[:, 1, 2:3]
+        ab = b - a
+        ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+        t_site = np.tile((np.arange(K) + 0.5) / K, 2)  # where along its own leg each site sits
+        # Depth of leg i at its sites: interpolated between its axis ends (trim included).
+        tt = self.trim + (1.0 - 2.0 * self.trim) * t_site
+        z_self = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
+        hidden = np.zeros((n, 2 * K), bool)
+        for j in range(n):
+            others = np.arange(n) != j
+            p = xy[others]  # (n-1, 2K, 2)
+            s1 = (p @ L[j, 0, :2]) + L[j, 0, 2]
+            s2 = (p @ L[j, 1, :2]) + L[j, 1, 2]
+            inside = (s1 < margin) & (s2 < margin)
+            t = np.sum((p - a[j]) * ab[j], axis=-1) / ab2[j]
+            inside &= (t > -0.05) & (t < 1.05)
+            z_j = seg[j, 0, 2] + np.clip(t, 0.0, 1.0) * (seg[j, 1, 2] - seg[j, 0, 2])
+            hidden[others] |= inside & (z_j < z_self[others])
+        return ~hidden.reshape(n * 2, K)
+
+    def _behind_polygons(self, polygons: Any) -> np.ndarray:
+        """(n·2, K) sites that fall inside one of the planar convex ``polygons`` (camera frame; grown by
+        the search range and the step window) where the polygon is nearer than the leg."""
+        assert self._edges is not None and self._extents is not None and self._segments is not None
+        n = self._edges.shape[0]
+        K = self.tracker.params.sites_per_edge
+        margin = (_WIN + 2) / self.camera.pixel_scale
+        xy = site_points(self._edges.reshape(-1, 3), self._extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+        t_site = np.tile((np.arange(K) + 0.5) / K, 2)
+        tt = self.trim + (1.0 - 2.0 * self.trim) * t_site
+        seg = self._segments
+        z_leg = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
+        hidden = np.zeros((n, 2 * K), bool)
+        for poly in polygons:
+            V = np.asarray(poly, dtype=float).reshape(-1, 3)
+            if len(V) < 3 or np.any(V[:, 2] <= 1e-6):
+                continue
+            v2 = V[:, :2] / V[:, 2:3]
+            hull = cv2.convexHull(v2.astype(np.float32)).reshape(-1, 2).astype(float)
+            if len(hull) < 3:
+                continue
+            # Inside the hull grown by the margin: on the inner side of every edge (hull is CCW or CW).
+            e = np.roll(hull, -1, axis=0) - hull
+            orient = np.sign(np.sum(e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]))
+            nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * orient  # outward normals
+            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+            off = np.einsum("nsk,ek->nse", xy, nrm) - np.sum(nrm * hull, axis=1)
+            inside = np.all(off < margin, axis=-1)
+            # Depth of the polygon's plane along each site's ray.
+            pn = np.cross(V[1] - V[0], V[2] - V[0])
+            ray = np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                z_poly = (pn @ V[0]) / (ray @ pn)
+            hidden |= inside & (z_poly > 0) & (z_poly < z_leg)
+        return hidden.reshape(n * 2, K)
+
+    def _widths_px(self, edges: np.ndarray, ext: np.ndarray) -> np.ndarray:
+        """(n,) apparent width of each leg, px: distance from the middle of limb 1's extent to limb 2
+        (inf where unknown, so that the search is then not limited)."""
+        n = edges.shape[0]
+        out = np.full(n, np.inf)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            l1 = edges[:, 0] / np.linalg.norm(edges[:, 0, :2], axis=1, keepdims=True)
+            l2 = edges[:, 1] / np.linalg.norm(edges[:, 1, :2], axis=1, keepdims=True)
+            mid = ext[:, 0].mean(axis=1)  # (n, 2)
+            on1 = mid - (np.sum(l1[:, :2] * mid, axis=1) + l1[:, 2])[:, None] * l1[:, :2]
+            w = np.abs(np.sum(l2[:, :2] * on1, axis=1) + l2[:, 2]) * self.camera.pixel_scale
+        good = np.isfinite(w)
+        out[good] = w[good]
+        return out
+
+    def _check_limb_pairs(self, res: EdgeTrackResult, pred: np.ndarray, ext: np.ndarray) -> None:
+        """Leg-level sanity: the two limbs of a leg must lie on the inner (negative) side of each other,
+        apart by about the predicted width. Otherwise one edge has locked onto the other limb (or onto
+        something else) and both are declared lost: a leg is never reported from a wrong pair."""
+        n = pred.shape[0]
+        valid = res.valid.reshape(n, 2)
+        normals = res.normals.reshape(n, 2, 3)
+        scale = self.camera.pixel_scale
+        both = valid.all(axis=1) & np.all(np.isfinite(ext), axis=(1, 2, 3))
+        if not both.any():
+            return
+        idx = np.flatnonzero(both)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            L = normals[idx] / np.linalg.norm(normals[idx, :, :2], axis=-1, keepdims=True)  # (k, 2, 3)
+            P = pred[idx] / np.linalg.norm(pred[idx, :, :2], axis=-1, keepdims=True)
+        mid = ext[idx].mean(axis=2)  # (k, 2 edges, 2) middle of each edge's extent
+        # The extent's middle slid onto the measured (resp. predicted) line j, then its signed distance
+        # to the other limb k = 1 − j.
+        on_m = mid - (np.sum(L[..., :2] * mid, -1) + L[..., 2])[..., None] * L[..., :2]
+        on_p = mid - (np.sum(P[..., :2] * mid, -1) + P[..., 2])[..., None] * P[..., :2]
+        Lk, Pk = L[:, ::-1], P[:, ::-1]
+        seps = (np.sum(Lk[..., :2] * on_m, -1) + Lk[..., 2]) * scale  # (k, 2)
+        pseps = (np.sum(Pk[..., :2] * on_p, -1) + Pk[..., 2]) * scale
+        ok = (seps < 0).all(axis=1) & (
+            (np.abs(seps) >= 0.5 * np.abs(pseps) - 2.0) & (np.abs(seps) <= 1.5 * np.abs(pseps) + 2.0)
+        ).all(axis=1)
+        for r in np.flatnonzero(~ok):
+            i = int(idx[r])
+            why = (
+                f"limbs of leg {i + 1} inconsistent (separation {seps[r, 0]:.1f}/{seps[r, 1]:.1f} px, "
+                f"predicted {pseps[r, 0]:.1f}/{pseps[r, 1]:.1f} px)"
+            )
+            _invalidate(res, 2 * i, why)
+            _invalidate(res, 2 * i + 1, why)
 
     def predict_from_segments(self, segments_cam: Any) -> tuple[np.ndarray, np.ndarray]:
         """Model prediction: axis segments (n, 2, 3) in the camera frame, m → edges (n, 2, 3) and the
@@ -602,11 +878,16 @@ class LegEdgeTracker:
     def initialize(self, segments_cam: Any) -> None:
         """(Re)start from the model: axis segments (n, 2, 3) in the camera frame."""
         self._edges, self._extents = self.predict_from_segments(segments_cam)
+        self._segments = np.asarray(segments_cam, dtype=float).reshape(-1, 2, 3).copy()
         self.tracker.reset()
 
-    def track(self, image: Any, timestamp_s: float, segments_cam: Any = None) -> Measurement:
+    def track(
+        self, image: Any, timestamp_s: float, segments_cam: Any = None, *, occluders_cam: Any = None
+    ) -> Measurement:
         """Measure the legs in ``image``. ``segments_cam`` (n, 2, 3): a model prediction to start from
-        (required on the first call); otherwise the last measurement is the prediction."""
+        (required on the first call); otherwise the last measurement is the prediction.
+        ``occluders_cam``: planar convex polygons ((k, 3) vertices each, camera frame, m) that may hide
+        legs — e.g. the platform plate at its predicted pose; sites behind them are not used."""
         if segments_cam is not None:
             self.initialize(segments_cam)
         if self._edges is None or self._extents is None:
@@ -614,22 +895,42 @@ class LegEdgeTracker:
         n = self._edges.shape[0]
         pred = self._edges.reshape(-1, 3)
         ext = self._extents.reshape(-1, 2, 2)
-        res = self.tracker.track(image, pred, ext)
+        # A thin leg's two limbs can be closer than the search range: search less than half the
+        # predicted width, so that an edge cannot lock onto the leg's other limb.
+        width = self._widths_px(self._edges, self._extents)
+        limit = np.repeat(np.clip(0.45 * width, 1.5, self.tracker.params.search_px), 2)
+        mask = self._occlusion_mask()
+        if occluders_cam is not None:
+            behind = self._behind_polygons(occluders_cam)
+            mask = ~behind if mask is None else mask & ~behind
+        res = self.tracker.track(image, pred, ext, limit_px=limit, site_mask=mask)
+        if segments_cam is not None and res.valid.any():
+            # From the model the prediction can be px off and tilted; the sub-pixel peak estimate
+            # depends slightly on where the samples fall, so one more pass from the fitted lines (a
+            # prediction that is now within a fraction of a pixel) removes that tilt.
+            again = self.tracker.track(
+                image, np.where(res.valid[:, None], res.normals, pred), ext, limit_px=limit, site_mask=mask
+            )
+            for i in np.flatnonzero(res.valid & again.valid):
+                _copy_row(res, again, int(i))
         if self.use_reacquire and not res.valid.all():
             lost = ~res.valid & np.all(np.isfinite(pred), axis=1)
             if lost.any():
-                again = self.tracker.reacquire(image, np.where(lost[:, None], pred, np.nan), ext, lost)
+                again = self.tracker.reacquire(
+                    image, np.where(lost[:, None], pred, np.nan), ext, lost, limit_px=limit, site_mask=mask
+                )
                 for i in np.flatnonzero(lost & again.valid):
                     _copy_row(res, again, int(i))
                 for i in np.flatnonzero(lost & ~again.valid):
                     res.reason[i] = f"{res.reason[i]}; {again.reason[i]}"
+        self._check_limb_pairs(res, pred.reshape(n, 2, 3), ext.reshape(n, 2, 2, 2))
         self.last_result = res
         edges = res.normals.reshape(n, 2, 3)
         valid = res.valid.reshape(n, 2)
         # The next prediction: measured edges where valid, the previous prediction elsewhere; the
         # extents slide onto the new lines (done inside the tracker by projection).
         self._edges = np.where(valid[..., None], edges, self._edges)
-        both = valid.all(axis=1)
+        both = np.asarray(valid.all(axis=1), dtype=bool)
         u = np.full((n, 3), np.nan)
         h = np.full((n, 3), np.nan)
         if both.any():
@@ -650,9 +951,38 @@ class LegEdgeTracker:
         )
 
 
+def _invalidate(res: EdgeTrackResult, i: int, why: str) -> None:
+    res.valid[i] = False
+    res.normals[i] = np.nan
+    res.residual_px[i] = np.nan
+    res.reason[i] = why
+
+
 def _copy_row(dst: EdgeTrackResult, src: EdgeTrackResult, i: int) -> None:
     for name in ("normals", "valid", "n_sites", "n_inliers", "inlier_ratio", "residual_px", "jump_px"):
         getattr(dst, name)[i] = getattr(src, name)[i]
     dst.inlier_mask[i] = src.inlier_mask[i]
     dst.candidates_px[i] = src.candidates_px[i]
     dst.reason[i] = ""
+
+
+def extrapolate_normals(n_older: Any, n_last: Any) -> np.ndarray:
+    """Constant-velocity prediction of image lines, (m, 3) normals each → (m, 3).
+
+    Each line is written (θ, ρ) in normalized coordinates (cosθ·x + sinθ·y = ρ, orientation kept);
+    both move on linearly for one more frame. Rows with a NaN fall back to ``n_last``.
+    """
+    a = np.asarray(n_older, dtype=float).reshape(-1, 3)
+    b = np.asarray(n_last, dtype=float).reshape(-1, 3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        la = a / np.linalg.norm(a[:, :2], axis=1, keepdims=True)
+        lb = b / np.linalg.norm(b[:, :2], axis=1, keepdims=True)
+    th_a, th_b = np.arctan2(la[:, 1], la[:, 0]), np.arctan2(lb[:, 1], lb[:, 0])
+    dth = (th_b - th_a + np.pi) % (2 * np.pi) - np.pi
+    th = th_b + dth
+    rho = -lb[:, 2] + (-lb[:, 2] + la[:, 2])
+    out = np.stack([np.cos(th), np.sin(th), -rho], axis=1)
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    bad = ~np.all(np.isfinite(out), axis=1) | ~np.all(np.isfinite(a), axis=1)
+    out[bad] = b[bad]
+    return out

@@ -45,4 +45,4 @@ class Measurement:
         """(n_legs,) bool: both edges of the leg measured, or None without edges."""
         if self.edge_valid is None:
             return None
-        return np.asarray(self.edge_valid, dtype=bool).all(axis=-1)
+        return np.asarray(np.asarray(self.edge_valid, dtype=bool).all(axis=-1), dtype=bool)

@@ -201,7 +201,9 @@ class CalibrationResult:
             out.append(row)
         return out
 
-    def errors_vs(self, base_joints_m: np.ndarray, platform_joints_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def errors_vs(
+        self, base_joints_m: np.ndarray, platform_joints_m: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Distances (n,) between identified and given A_i, and between identified and given B_i, m."""
         return (
             np.linalg.norm(self.base_joints_m - base_joints_m, axis=1),

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -136,7 +137,10 @@ def _result(
     rms_m: float,
     unit: str,
     skipped: list[str],
-    **kw: object,
+    *,
+    limit_lengths_m: np.ndarray | None = None,
+    joint_offsets_m: np.ndarray | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> CalibrationResult:
     A = np.stack([s.x[0:3] for s in sols])
     B = np.stack([s.x[3:6] for s in sols])
@@ -152,7 +156,9 @@ def _result(
         residual_unit=unit,
         condition=np.array([s.condition for s in sols]),
         skipped=list(skipped),
-        **kw,  # type: ignore[arg-type]
+        limit_lengths_m=limit_lengths_m,
+        joint_offsets_m=joint_offsets_m,
+        extra=extra or {},
     )
 
 
@@ -278,7 +284,9 @@ def calibrate_pairs(
     )
 
 
-def pairs_cost(recording: LimitRecording, base_joints_m: np.ndarray, platform_joints_m: np.ndarray) -> np.ndarray:
+def pairs_cost(
+    recording: LimitRecording, base_joints_m: np.ndarray, platform_joints_m: np.ndarray
+) -> np.ndarray:
     """Eq 30 literally, per leg (n,): ½ Σ_{j≠k, same limit} (|L_ij|² − |L_ik|²)², in m⁴."""
     out = np.zeros(recording.n_legs)
     for i in range(recording.n_legs):
@@ -310,7 +318,9 @@ def calibrate_differential(
         poses, twists, s = recording.poses[sel], recording.twists[sel], recording.directions[sel]
         R, t = poses[:, :3, :3], poses[:, :3, 3]
 
-        def fun(x: np.ndarray, R: np.ndarray = R, t: np.ndarray = t, tw: np.ndarray = twists, s: np.ndarray = s) -> np.ndarray:
+        def fun(
+            x: np.ndarray, R: np.ndarray = R, t: np.ndarray = t, tw: np.ndarray = twists, s: np.ndarray = s
+        ) -> np.ndarray:
             L = np.einsum("mij,j->mi", R, x[3:6]) + t - x[0:3]
             u_m = np.einsum("mji,mj->mi", R, L / np.linalg.norm(L, axis=1, keepdims=True))
             rows = np.hstack([u_m, np.cross(x[3:6], u_m)])

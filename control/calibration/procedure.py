@@ -22,6 +22,7 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -32,7 +33,7 @@ from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.errors import CalibrationError, DataError
 
 PAPER_POSE_NOISE = (5e-4, 1e-3)  # m, rad per frame (paper 000 §5.3)
-DEFAULT_FRAMES = 25
+DEFAULT_FRAMES = 600
 REAL_DATA_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 
 Progress = Callable[[int, int, str], None]
@@ -48,7 +49,7 @@ class Truth:
 
 
 def load_real_hexapod(path: Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(A_nom, B_nom, A_real, B_real) (6, 3) each in m, and… see :func:`real_joint_offsets`."""
+    """(A_nom, B_nom, A_real, B_real), (6, 3) each, m: the joint centres of hexapod_geometry.json."""
     data = _read_geometry(path)
     return (
         np.asarray(data["u_nom"], float).T / 1000,
@@ -64,7 +65,7 @@ def real_joint_offsets(path: Path | None = None) -> np.ndarray:
     return (np.asarray(data["lo_real"], float) - np.asarray(data["lo_nom"], float)) / 1000
 
 
-def _read_geometry(path: Path | None) -> dict:  # type: ignore[type-arg]
+def _read_geometry(path: Path | None) -> dict[str, Any]:
     p = (REAL_DATA_DIR / "hexapod_geometry.json") if path is None else path
     try:
         data = json.loads(p.read_text())
@@ -75,7 +76,9 @@ def _read_geometry(path: Path | None) -> dict:  # type: ignore[type-arg]
     for key in ("u_nom", "s_nom", "u_real", "s_real", "lo_nom", "lo_real"):
         if key not in data:
             raise DataError(f"{p}: missing key {key!r}")
-    return data  # type: ignore[no-any-return]
+    if not isinstance(data, dict):
+        raise DataError(f"{p}: expected a JSON object")
+    return data
 
 
 def make_truth(nominal: DistanceLegRobot, truth: str, geometry_path: Path | None = None) -> Truth:
@@ -85,8 +88,10 @@ def make_truth(nominal: DistanceLegRobot, truth: str, geometry_path: Path | None
     if truth != "real":
         raise CalibrationError(f"unknown truth {truth!r} (expected nominal or real)")
     A_nom, B_nom, A_real, B_real = load_real_hexapod(geometry_path)
-    if nominal.n_legs != 6 or np.abs(nominal.base_joints_m - A_nom).max() > 1e-6 or (
-        np.abs(nominal.platform_joints_m - B_nom).max() > 1e-6
+    if (
+        nominal.n_legs != 6
+        or np.abs(nominal.base_joints_m - A_nom).max() > 1e-6
+        or (np.abs(nominal.platform_joints_m - B_nom).max() > 1e-6)
     ):
         raise CalibrationError(
             f"{nominal.name}: --truth real is the real hexapod of hexapod_geometry.json; this robot's nominal "
@@ -105,22 +110,25 @@ def label(at_max: np.ndarray) -> str:
 
 
 def true_pose_by_continuation(
-    truth: DistanceLegRobot, q_from: np.ndarray, T_from: np.ndarray, q_to: np.ndarray, step_m: float = 0.01
+    truth: DistanceLegRobot, q_from: np.ndarray, T_from: np.ndarray, q_to: np.ndarray, step_m: float = 0.002
 ) -> np.ndarray:
     """FK of ``truth`` at ``q_to`` following the joint-space segment from (q_from, T_from); raises."""
     n_steps = max(1, int(np.ceil(np.abs(q_to - q_from).max() / step_m)))
     T = T_from
     for s in np.linspace(0.0, 1.0, n_steps + 1)[1:]:
         res = truth.fkm_solve(q_from + s * (q_to - q_from), T)
+        # FK failing on a fine path means the path meets the workspace boundary (a singularity).
         if not res.converged:
-            raise CalibrationError(res.reason)
+            raise CalibrationError(f"meets a singularity at {100 * s:.0f} % of the way ({res.reason})")
         if np.linalg.cond(truth.dinv(res.T)) > 1e6:
-            raise CalibrationError("singular configuration on the way")
+            raise CalibrationError(f"singular at {100 * s:.0f} % of the way")
         T = res.T
     return T
 
 
-def measure_pose(T_true: np.ndarray, rng: np.random.Generator, pose_noise: tuple[float, float], frames: int) -> np.ndarray:
+def measure_pose(
+    T_true: np.ndarray, rng: np.random.Generator, pose_noise: tuple[float, float], frames: int
+) -> np.ndarray:
     """The average of ``frames`` noisy measurements of a still pose (noise in the fixed frame)."""
     sigma_t, sigma_r = pose_noise
     t = T_true[:3, 3] + rng.normal(0.0, sigma_t, (frames, 3))
@@ -131,22 +139,30 @@ def measure_pose(T_true: np.ndarray, rng: np.random.Generator, pose_noise: tuple
     return out
 
 
-def simulate_limit_recording(
-    nominal: DistanceLegRobot,
-    truth: Truth,
-    rng: np.random.Generator,
-    *,
-    pose_noise: tuple[float, float] = PAPER_POSE_NOISE,
-    frames: int = DEFAULT_FRAMES,
-    progress: Progress | None = None,
-) -> LimitRecording:
-    """Visit the 2^n limit configurations of the simulated robot and record measured poses.
+@dataclass(frozen=True)
+class TrueConfigurations:
+    """The reachable limit configurations of the true robot: true poses, legs at max, sensor readings."""
 
-    Joint values recorded are what a joint sensor would read: the nominal limits (the comparison
-    method of eq 29 needs them; the joint-free methods never read them).
-    """
-    if frames < 1:
-        raise CalibrationError(f"frames must be >= 1, got {frames}")
+    poses: np.ndarray  # (m, 4, 4) true base_T_platform
+    at_max: np.ndarray  # (m, n) bool
+    labels: list[str]
+    joint_values: np.ndarray  # (m, n) what a joint sensor reads: the nominal limits
+    skipped: list[str]
+
+
+def _check_independent_legs(nominal: DistanceLegRobot) -> None:
+    if nominal.n_legs != nominal.dof:
+        raise CalibrationError(
+            f"{nominal.name}: limit configurations need one independently driven leg per DOF; it has "
+            f"{nominal.n_legs} legs for {nominal.dof} DOF (a redundant robot cannot put every leg at a chosen limit)"
+        )
+
+
+def true_limit_configurations(
+    nominal: DistanceLegRobot, truth: Truth, *, progress: Progress | None = None
+) -> TrueConfigurations:
+    """Drive the true robot from home into each of the 2^n limit configurations (by continuation)."""
+    _check_independent_legs(nominal)
     lim = nominal.joint_limits
     q_home_read = lim.mean(axis=1)
     T_home = true_pose_by_continuation(
@@ -167,7 +183,7 @@ def simulate_limit_recording(
         except CalibrationError as exc:
             skipped.append(f"{name}: {exc}")
             continue
-        poses.append(measure_pose(T_true, rng, pose_noise, frames))
+        poses.append(T_true)
         at_max_rows.append(at_max)
         labels.append(name)
         readings.append(q_read)
@@ -175,12 +191,35 @@ def simulate_limit_recording(
         progress(len(configs), len(configs), "done")
     if not poses:
         raise CalibrationError("no limit configuration is reachable")
+    return TrueConfigurations(np.stack(poses), np.stack(at_max_rows), labels, np.stack(readings), skipped)
+
+
+def simulate_limit_recording(
+    nominal: DistanceLegRobot,
+    truth: Truth,
+    rng: np.random.Generator,
+    *,
+    pose_noise: tuple[float, float] = PAPER_POSE_NOISE,
+    frames: int = DEFAULT_FRAMES,
+    progress: Progress | None = None,
+    true_configurations: TrueConfigurations | None = None,
+) -> LimitRecording:
+    """Visit the 2^n limit configurations of the simulated robot and record measured poses.
+
+    Joint values recorded are what a joint sensor would read: the nominal limits (the comparison
+    method of eq 29 needs them; the joint-free methods never read them). ``true_configurations``
+    reuses the (deterministic) true poses of an earlier call, e.g. to repeat the noise with other seeds.
+    """
+    if frames < 1:
+        raise CalibrationError(f"frames must be >= 1, got {frames}")
+    tc = true_configurations or true_limit_configurations(nominal, truth, progress=progress)
+    poses = np.stack([measure_pose(T, rng, pose_noise, frames) for T in tc.poses])
     return LimitRecording(
-        poses=np.stack(poses),
-        at_max=np.stack(at_max_rows),
-        labels=labels,
-        joint_values=np.stack(readings),
-        skipped=skipped,
+        poses=poses,
+        at_max=tc.at_max.copy(),
+        labels=list(tc.labels),
+        joint_values=tc.joint_values.copy(),
+        skipped=list(tc.skipped),
         frames=frames,
     )
 
@@ -192,28 +231,22 @@ def simulate_differential_recording(
     *,
     pose_noise: tuple[float, float] = PAPER_POSE_NOISE,
     frames: int = DEFAULT_FRAMES,
-    joint_step_m: float = 0.01,
+    joint_step_m: float = 0.005,
     duration_s: float = 1.0,
     progress: Progress | None = None,
+    true_configurations: TrueConfigurations | None = None,
 ) -> DifferentialRecording:
     """Eq 18–19 data: in each limit configuration, move each leg in turn away from its stop at the same
     joint velocity (``joint_step_m`` in ``duration_s``), the others held, and measure the mean twist
     from the poses before and after (each averaged over ``frames``). The twist is attributed to the
     mid-point pose T_before·exp(τ̂/2), exact to second order in the step.
     """
-    lim = nominal.joint_limits
-    q_home_read = lim.mean(axis=1)
-    q_home_true = q_home_read + truth.joint_offsets_m
-    T_home = true_pose_by_continuation(truth.robot, truth.robot.ikm(nominal.home_T), nominal.home_T, q_home_true)
-    poses, twists, legs, dirs, labels, skipped = [], [], [], [], [], []
-    configs = limit_configurations(nominal.n_legs)
-    for k, at_max in enumerate(configs):
-        name = label(at_max)
-        if progress is not None:
-            progress(k, len(configs), name)
-        q_true = np.where(at_max, lim[:, 1], lim[:, 0]) + truth.joint_offsets_m
+    _check_independent_legs(nominal)
+    tc = true_configurations or true_limit_configurations(nominal, truth, progress=progress)
+    poses, twists, legs, dirs, labels, skipped = [], [], [], [], [], list(tc.skipped)
+    for T0, at_max, name, q_read in zip(tc.poses, tc.at_max, tc.labels, tc.joint_values):
+        q_true = q_read + truth.joint_offsets_m
         try:
-            T0 = true_pose_by_continuation(truth.robot, q_home_true, T_home, q_true)
             motions = []
             for i in range(nominal.n_legs):
                 s = -1.0 if at_max[i] else 1.0  # away from the stop
@@ -232,8 +265,6 @@ def simulate_differential_recording(
             legs.append(i)
             dirs.append(s)
             labels.append(f"{name}:leg{i + 1}")
-    if progress is not None:
-        progress(len(configs), len(configs), "done")
     if not poses:
         raise CalibrationError("no limit configuration is reachable")
     return DifferentialRecording(

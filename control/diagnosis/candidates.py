@@ -77,12 +77,14 @@ def geometric_regressors(replay: Replay, smooth_s: float = 0.25) -> np.ndarray:
     candidate would win on clean data.
     """
     dt = float(np.median(np.diff(replay.t_pose_s)))
-    size = max(1, int(round(smooth_s / dt)) | 1)
+    size = max(1, round(smooth_s / dt) | 1)
     comps = uniform_filter1d(replay.components, size=size, axis=0, mode="nearest")
     return replay.demean(comps - comps.mean(axis=0))
 
 
-def specs_for(types: Sequence[str], values: Sequence[float], actuator: int | None = None) -> list[EffectSpec]:
+def specs_for(
+    types: Sequence[str], values: Sequence[float] | np.ndarray, actuator: int | None = None
+) -> list[EffectSpec]:
     """EffectSpecs of ``types`` with ``values`` on one 1-based ``actuator`` or all (None)."""
     return [EffectSpec(t, actuator, float(v)) for t, v in zip(types, values)]
 
@@ -133,7 +135,7 @@ class CandidateModel:
     def to_values(self, x: np.ndarray) -> np.ndarray:
         return np.array([s.offset + s.unit * xi for xi, s in zip(x, self.scales)])
 
-    def specs(self, values: Sequence[float]) -> list[EffectSpec]:
+    def specs(self, values: Sequence[float] | np.ndarray) -> list[EffectSpec]:
         """All specs this candidate simulates (fixed ones first), actuators 1-based on the full robot."""
         mine: list[EffectSpec] = []
         if len(self.cols) == 1:
@@ -143,7 +145,7 @@ class CandidateModel:
         return [*self.fixed, *mine]
 
     # -- residuals --------------------------------------------------------------------------------
-    def raw_residual(self, values: Sequence[float]) -> np.ndarray:
+    def raw_residual(self, values: Sequence[float] | np.ndarray) -> np.ndarray:
         """Windowed residual (k, len(cols)) of the effects alone (no geometric correction)."""
         key = tuple(float(v) for v in values)
         hit = self._cache.get(key)
@@ -161,7 +163,9 @@ class CandidateModel:
         g, *_ = np.linalg.lstsq(self.X[mask], -r[mask], rcond=None)
         return np.asarray(g)
 
-    def residual(self, values: Sequence[float], mask: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
+    def residual(
+        self, values: Sequence[float] | np.ndarray, mask: np.ndarray, g: np.ndarray | None = None
+    ) -> np.ndarray:
         """Residual (k, len(cols)) with the geometric correction fitted on ``mask`` (or the given g)."""
         r = self.raw_residual(values)
         if self.geometric:
@@ -172,10 +176,24 @@ class CandidateModel:
 
     # -- fitting ----------------------------------------------------------------------------------
     def fit(self, mask: np.ndarray, start: Sequence[float | None] | None = None) -> Fit:
+        """Least-squares fit on the samples in ``mask`` (see :meth:`fit_or_skip`)."""
+        fit = self.fit_or_skip(mask, start)
+        assert fit is not None  # no give-up threshold, so always a fit
+        return fit
+
+    def fit_or_skip(
+        self,
+        mask: np.ndarray,
+        start: Sequence[float | None] | None = None,
+        *,
+        give_up_above: float | None = None,
+    ) -> Fit | None:
         """Least-squares fit on the samples in ``mask`` (bool (k,)).
 
         ``start`` gives a starting value per type; a None (or no ``start``) is found by a coarse grid
-        first, since delay and backlash objectives have local minima far from the answer.
+        first, since delay and backlash objectives have local minima far from the answer. With
+        ``give_up_above``, a grid whose best squared error is not below it returns None without the
+        local solve (a screening shortcut: such a candidate cannot win).
         """
         nfev = 0
         if not self.types:
@@ -183,13 +201,20 @@ class CandidateModel:
             g = self.geometric_slopes(r, mask) if self.geometric else None
             rr = self.residual([], mask, g)
             return Fit(self.cols, self.types, np.zeros(0), self.geometric, g, float(np.sum(rr[mask] ** 2)), 0)
-        given = list(start) if start is not None else [None] * len(self.types)
+        given: list[float | None] = list(start) if start is not None else [None] * len(self.types)
         if any(v is None for v in given):
-            given, n_grid = self._grid_start(mask, given)
+            filled, n_grid, grid_sse = self._grid_start(mask, given)
+            given = list(filled)
             nfev += n_grid
+            if give_up_above is not None and grid_sse >= give_up_above:
+                return None
         lo = np.array([(s.lo - s.offset) / s.unit for s in self.scales])
         hi = np.array([(s.hi - s.offset) / s.unit for s in self.scales])
-        x0 = np.clip(self.to_x([float(v) for v in given]), lo + 1e-6 * (hi - lo), hi - 1e-6 * (hi - lo))
+        x0 = np.clip(
+            self.to_x([float(v) for v in given if v is not None]),
+            lo + 1e-6 * (hi - lo),
+            hi - 1e-6 * (hi - lo),
+        )
 
         def fun(x: np.ndarray) -> np.ndarray:
             return self.residual(self.to_values(x), mask)[mask].ravel()
@@ -209,10 +234,14 @@ class CandidateModel:
             nfev + int(sol.nfev),
         )
 
-    def _grid_start(self, mask: np.ndarray, given: list[float | None]) -> tuple[list[float], int]:
-        """Fill the None entries of ``given`` from each type's grid, one type at a time."""
+    def _grid_start(self, mask: np.ndarray, given: list[float | None]) -> tuple[list[float], int, float]:
+        """Fill the None entries of ``given`` from each type's grid, one type at a time.
+
+        Returns the start, the number of evaluations and the squared error at the start.
+        """
         best = [s.grid[0] if v is None else float(v) for v, s in zip(given, self.scales)]
         n = 0
+        best_sse = np.inf
         for i, s in enumerate(self.scales):
             if given[i] is not None:
                 continue
@@ -223,4 +252,5 @@ class CandidateModel:
                 scores.append(float(np.sum(self.residual(trial, mask)[mask] ** 2)))
                 n += 1
             best[i] = s.grid[int(np.argmin(scores))]
-        return best, n
+            best_sse = min(scores)
+        return best, n, best_sse

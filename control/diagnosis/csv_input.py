@@ -205,12 +205,14 @@ def _hold_commands(
         q[r] = last
     if partial:
         notes.append(f"{partial} command rows missed some actuators: each actuator holds its last command")
-    for j in np.flatnonzero(before_first):
-        notes.append(f"actuator {j + 1}: no command in its first {before_first[j]} command rows, taken as 0")
+    for a in np.flatnonzero(before_first):
+        notes.append(f"actuator {a + 1}: no command in its first {before_first[a]} command rows, taken as 0")
     # Equal time stamps: the later row is the command that holds from that instant on.
     keep = np.append(t[1:] != t[:-1], True)
     if not np.all(keep):
-        notes.append(f"{int(np.sum(~keep))} command rows shared a time stamp with the next one: the last kept")
+        notes.append(
+            f"{int(np.sum(~keep))} command rows shared a time stamp with the next one: the last kept"
+        )
     return t[keep], q[keep]
 
 

@@ -6,11 +6,12 @@ joint positions are home plus that displacement, the true pose is the robot's FK
 measured pose is the true pose with camera noise (translation σ in m per axis, rotation σ in rad per
 axis, applied in the mobile frame). Commands and camera run at different rates and phases.
 
-The excitation is designed in joint space, independently per actuator, so that every effect is
-visible on every actuator and no two actuators move alike: a random sequence of dwells, slow segments
-(1.5–6 mm/s on the hexapod — across the deadband range) and fast ones (10–30 mm/s), each of random
-sign, so there are many reversals; the sign is pulled back toward mid-stroke when the planned joint
-strays from home, and segments end before a joint leaves ±10 % of its stroke. Speeds scale with the stroke for other robots.
+The excitation (:func:`excitation`) is designed in joint space, independently per actuator, so that
+every effect is visible on every actuator and no two actuators move alike: a random sequence of
+dwells, slow segments (1.5–6 mm/s on the hexapod — across the deadband range) and fast ones
+(10–30 mm/s), each of random sign, so there are many reversals; the sign is pulled back toward home
+when the planned joint strays, and segments end before a joint leaves ±15 % of its stroke.
+Redundantly actuated robots are excited in pose space.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from jointfree.control.kinematics.base import ParallelRobot, rotvec_from_pose
+from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.errors import KinematicsError
 from jointfree.sim_backends.effects import EffectSpec, simulate_effects
 
@@ -36,9 +37,6 @@ RANGES: dict[str, tuple[float, float]] = {
     "deadband": (0.0005, 0.003),
     "backlash": (0.0002, 0.0015),
 }
-
-HEXAPOD_STROKE_M = 0.1
-"""The stroke the excitation speeds are designed for; other robots scale by their own stroke."""
 
 
 @dataclass
@@ -77,16 +75,47 @@ def random_effect(
     candidates = [a for a in candidates if a not in exclude_actuators]
     common_ok = None in candidates
     per = [a for a in candidates if a is not None]
-    actuator: int | None
-    if common_ok and (not per or rng.random() < p_common):
-        actuator = None
-    else:
-        actuator = int(rng.choice(per))
+    actuator = None if common_ok and (not per or rng.random() < p_common) else int(rng.choice(per))
     lo, hi = RANGES[etype]
     value = float(rng.uniform(lo, hi))
     if etype == "gain":
         value = 1.0 + value * (1.0 if rng.random() < 0.5 else -1.0)
     return EffectSpec(etype, actuator, value)
+
+
+def _segments(
+    rng: np.random.Generator,
+    k: int,
+    dt: float,
+    slow: tuple[float, float],
+    fast: tuple[float, float],
+    bound: float,
+) -> np.ndarray:
+    """One velocity profile (k,): dwells, slow and fast segments of random sign, staying within ±bound."""
+    v = np.zeros(k)
+    i = 0
+    planned = 0.0  # the commanded integral, from the start
+    while i < k:
+        kind = rng.choice(["dwell", "slow", "fast", "fast"])
+        seg_s = rng.uniform(0.15, 0.4) if kind == "dwell" else rng.uniform(0.2, 1.2)
+        if kind == "dwell":
+            speed = 0.0
+        elif kind == "slow":
+            speed = rng.uniform(*slow)
+        else:
+            speed = rng.uniform(*fast)
+        sign = 1.0 if rng.random() < 0.5 else -1.0
+        if abs(planned) > 0.5 * bound:
+            sign = -float(np.sign(planned))
+        m = max(1, round(seg_s / dt))
+        if speed > 0:
+            # Stop the segment before the planned value leaves ±bound.
+            room = bound - sign * planned
+            m = max(1, min(m, int(room / (speed * dt))))
+        v[i : i + m] = sign * speed
+        planned += sign * speed * min(m, k - i) * dt
+        i += m
+    return v
 
 
 def excitation(
@@ -95,53 +124,59 @@ def excitation(
     duration_s: float,
     rate_hz: float,
     *,
-    excursion: float = 0.1,
+    excursion: float = 0.15,
+    speed_scale: float = 1.0,
+    space: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Joint-velocity commands (t (j,), qdot (j, n)) with reversals, slow and fast segments and dwells.
 
-    Each planned joint stays within ±``excursion``·stroke of home: the hexapod's legs are nearly
-    vertical, so independent leg motions of more than about ±10 mm tilt the platform by tenths of a
-    radian and approach singular poses.
+    A robot with as many actuators as degrees of freedom is excited in joint space, each joint
+    independently within ±``excursion``·stroke of home (the hexapod's legs are nearly vertical:
+    independent leg motions beyond about ±10 mm tilt the platform by tenths of a radian). Speeds are
+    absolute (SI at the joint, times ``speed_scale``), because the effects' ranges are: a deadband of
+    3 mm/s needs slow segments of that order whatever the stroke. A redundantly
+    actuated robot (a cable robot: more cables than DOF) must move consistently, so it is excited in
+    pose space — each twist component independently — and the commands are the IKM's increments
+    along the planned pose.
     """
     n = robot.n_legs
     dt = 1.0 / rate_hz
-    t = np.arange(int(round(duration_s * rate_hz))) * dt
+    t = np.arange(round(duration_s * rate_hz)) * dt
     span = float(np.mean(robot.joint_limits[:, 1] - robot.joint_limits[:, 0]))
-    scale = span / HEXAPOD_STROKE_M
-    bound = excursion * span
+    slow = (1.5e-3 * speed_scale, 6e-3 * speed_scale)
+    fast = (10e-3 * speed_scale, 30e-3 * speed_scale)
     qdot = np.zeros((t.size, n))
-    for j in range(n):
-        i = 0
-        planned = 0.0  # displacement from home of the commanded integral
-        while i < t.size:
-            kind = rng.choice(["dwell", "slow", "fast", "fast"])
-            seg_s = rng.uniform(0.15, 0.4) if kind == "dwell" else rng.uniform(0.2, 1.2)
-            if kind == "dwell":
-                speed = 0.0
-            elif kind == "slow":
-                speed = rng.uniform(1.5e-3, 6e-3) * scale
-            else:
-                speed = rng.uniform(10e-3, 30e-3) * scale
-            sign = 1.0 if rng.random() < 0.5 else -1.0
-            if abs(planned) > 0.5 * bound:
-                sign = -float(np.sign(planned))
-            m = max(1, int(round(seg_s * rate_hz)))
-            if speed > 0:
-                # Stop the segment before the planned joint leaves ±bound around home.
-                room = bound - sign * planned
-                m = max(1, min(m, int(room / (speed * dt))))
-            qdot[i : i + m, j] = sign * speed
-            planned += sign * speed * m * dt
-            i += m
+    if space not in ("auto", "joint", "pose"):
+        raise ValueError(f"space must be auto, joint or pose, got {space!r}")
+    if space == "joint" or (space == "auto" and n == robot.dof):
+        for j in range(n):
+            qdot[:, j] = _segments(rng, t.size, dt, slow, fast, excursion * span)
+    else:
+        half = robot.workspace_half_range()
+        seg = robot.leg_segments(robot.home_T)
+        radius = float(np.mean(np.linalg.norm(seg[:, 1] - robot.home_T[:3, 3], axis=1))) or 1.0
+        nu = np.zeros((t.size, robot.dof))
+        for a, axis in enumerate(robot.twist_axes):
+            f = 1.0 if axis < 3 else 1.0 / radius  # rotation: the same speed at the joints' radius
+            nu[:, a] = _segments(
+                rng,
+                t.size,
+                dt,
+                (slow[0] * f, slow[1] * f),
+                (fast[0] * f, fast[1] * f),
+                excursion * 2 * half[a],
+            )
+        # q̇ from IKM differences along the planned pose, so that the integral of the commands stays
+        # consistent with one pose at every command time (D_inv·ν held over a step would drift).
+        T = robot.home_T
+        q_prev = robot.ikm(T)
+        for i in range(t.size):
+            T = robot.move(T, nu[i], dt)
+            q_next = robot.ikm(T)
+            qdot[i] = (q_next - q_prev) / dt
+            q_prev = q_next
     qdot[-1] = 0.0
     return t, qdot
-
-
-def _noisy(rng: np.random.Generator, T: np.ndarray, sigma_t_m: float, sigma_r_rad: float) -> np.ndarray:
-    out = T.copy()
-    out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(rng.normal(0.0, sigma_r_rad, 3)).as_matrix()
-    out[:3, 3] = T[:3, 3] + rng.normal(0.0, sigma_t_m, 3)
-    return out
 
 
 def generate_session(
@@ -156,34 +191,50 @@ def generate_session(
     sigma_r_rad: float = 5e-4,
     clock_offset_s: float = 0.0,
     truth: ParallelRobot | None = None,
+    cmd_step: float | None = None,
+    speed_scale: float = 1.0,
+    excursion: float = 0.15,
+    space: str = "auto",
 ) -> Session:
     """Simulate a session of ``robot`` whose actuators have ``specs`` (see module docstring).
 
     ``truth`` (default ``robot``) is the geometry the plant really has — a geometric error when it
-    differs; ``clock_offset_s`` is added to the camera's time stamps (a second clock).
+    differs; ``clock_offset_s`` is added to the camera's time stamps (a second clock); ``cmd_step``
+    quantizes the commands (m/s) as a drive's integer velocity unit would — the plant runs on the
+    quantized values, which are also what the CSV holds; ``speed_scale`` multiplies the
+    excitation's speeds (e.g. for revolute joints, rad/s) and ``excursion`` bounds each joint to
+    ±excursion·stroke around home; ``space`` is passed to :func:`excitation`.
     """
     truth = robot if truth is None else truth
-    t_cmd, qdot = excitation(robot, rng, duration_s, cmd_rate_hz)
+    t_cmd, qdot = excitation(
+        robot, rng, duration_s, cmd_rate_hz, speed_scale=speed_scale, excursion=excursion, space=space
+    )
+    if cmd_step is not None:
+        qdot = np.round(qdot / cmd_step) * cmd_step
     phase = rng.uniform(0.0, 1.0 / cam_rate_hz)
     t_cam = np.arange(phase, t_cmd[-1], 1.0 / cam_rate_hz)
     t_all = np.union1d(t_cmd, t_cam)
     owner = np.clip(np.searchsorted(t_cmd, t_all, side="right") - 1, 0, t_cmd.size - 1)
     dq = simulate_effects(list(specs), t_all, qdot[owner], dt_s=1e-3)[np.searchsorted(t_all, t_cam)]
     q0 = truth.ikm(truth.home_T)
-    true_pose = np.zeros((t_cam.size, 6))
-    meas = np.zeros((t_cam.size, 6))
+    Ts = np.zeros((t_cam.size, 4, 4))
     T = truth.home_T
     for i, dqi in enumerate(dq):
-        res = truth.fkm_solve(q0 + dqi, T)
+        res = truth.fkm_solve(q0 + dqi, T, tol=1e-10)
         if not res.converged:
             raise KinematicsError(f"generator: FK failed at t = {t_cam[i]:.3f} s ({res.reason})")
-        T = res.T
-        true_pose[i] = np.concatenate([T[:3, 3], rotvec_from_pose(T)])
-        Tm = _noisy(rng, T, sigma_t_m, sigma_r_rad)
-        if robot.planar:
-            # A planar camera measurement: noise only in x, y and the rotation about z.
-            Tm = robot.pose(robot.components(Tm))
-        meas[i] = np.concatenate([Tm[:3, 3], rotvec_from_pose(Tm)])
+        T = Ts[i] = res.T
+    R_true = Rotation.from_matrix(Ts[:, :3, :3])
+    true_pose = np.hstack([Ts[:, :3, 3], R_true.as_rotvec()])
+    # Camera noise: a small rotation in the mobile frame and a translation offset, per frame.
+    rot_noise = rng.normal(0.0, sigma_r_rad, (t_cam.size, 3))
+    t_noise = rng.normal(0.0, sigma_t_m, (t_cam.size, 3))
+    # A robot with fewer DOF is measured with noise on its own components only (planar: x, y, rz).
+    for a in range(6):
+        if a not in robot.pose_axes:
+            (t_noise if a < 3 else rot_noise)[:, a % 3] = 0.0
+    R_meas = R_true * Rotation.from_rotvec(rot_noise)
+    meas = np.hstack([Ts[:, :3, 3] + t_noise, R_meas.as_rotvec()])
     return Session(t_cmd, qdot, t_cam + clock_offset_s, meas, true_pose, list(specs))
 
 

@@ -16,14 +16,16 @@ for cross-validation (see :mod:`jointfree.control.diagnosis.selection`).
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import median_filter
+from scipy.spatial.transform import Rotation
 
 from jointfree.control.diagnosis.csv_input import DiagnosisData
-from jointfree.control.kinematics.base import ParallelRobot, pose_from_rotvec
+from jointfree.control.kinematics.base import AXIS_NAMES, ParallelRobot
 from jointfree.errors import DataError, KinematicsError
 from jointfree.sim_backends.effects import EffectSpec, simulate_effects
 
@@ -122,23 +124,26 @@ def _poses_to_joints(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """IKM of every measured pose; poses the nominal model cannot reach are dropped and named."""
     pose = data.pose.copy()
-    if robot.planar:
-        off = np.abs(pose[:, [2, 3, 4]]).max(axis=0)
+    free = [a for a in range(6) if a not in robot.pose_axes]
+    if free:
+        # A robot with fewer than 6 DOF (planar, Schönflies): the components it cannot have are the
+        # camera's noise (or a planar file's zeros) — the pose is projected onto the robot's own.
+        off = np.abs(pose[:, free]).max(axis=0)
+        names = ", ".join(AXIS_NAMES[a] for a in free)
         if np.any(off > 1e-6):
-            notes.append(
-                f"planar robot: z, rx, ry should be 0 and reach {off.max():.3g}: projected onto the plane"
-            )
-        pose[:, [2, 3, 4]] = 0.0
+            notes.append(f"{robot.name} has no {names}: measured values up to {off.max():.3g} projected away")
+        pose[:, free] = 0.0
     q = np.full((pose.shape[0], robot.n_legs), np.nan)
-    comps = np.full((pose.shape[0], robot.dof), np.nan)
-    bad: list[int] = []
-    for i, p in enumerate(pose):
-        T = pose_from_rotvec(p[:3], p[3:])
-        try:
+    # The components are the pose's own (x, y, z, rotation vector) restricted to the robot's axes.
+    comps = pose[:, list(robot.pose_axes)].copy()
+    R = Rotation.from_rotvec(pose[:, 3:]).as_matrix()
+    T = np.eye(4)
+    for i in range(pose.shape[0]):
+        T[:3, :3] = R[i]
+        T[:3, 3] = pose[i, :3]
+        # A pose the nominal model cannot reach stays NaN and is dropped below, with its line.
+        with contextlib.suppress(KinematicsError):
             q[i] = robot.ikm(T)
-            comps[i] = robot.components(T)
-        except KinematicsError:
-            bad.append(i)
     ok = np.all(np.isfinite(q), axis=1)
     if not np.all(ok):
         lines = data.pose_line[~ok]
@@ -165,33 +170,48 @@ def _glitches(t: np.ndarray, q: np.ndarray, qdot_max: np.ndarray) -> np.ndarray:
     return np.any(np.abs(d) > thresh, axis=1)
 
 
-def _clock_lead(t: np.ndarray, q: np.ndarray, t_cmd: np.ndarray, c: np.ndarray, max_s: float = 0.5) -> float:
-    """Lag (s) of the measured joint motion behind the commands, from their cross-correlation peak.
+def velocity_xcorr(
+    t: np.ndarray, q: np.ndarray, t_cmd: np.ndarray, c: np.ndarray, max_s: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised cross-correlation of commanded and measured joint velocity vs lag, per actuator.
 
-    Positive: motion follows the command (a delay). Negative: the poses lead the commands, which no
-    actuator can do — the two streams are on different clocks.
+    Both are resampled at the median camera period; the measured velocity is the gradient of
+    q (k, n). Returns lags (L,) in s — positive: the motion follows the command — and the
+    correlation (L, n) in [−1, 1].
     """
+    n = q.shape[1]
     if t.size < 20:
-        return 0.0
+        return np.zeros(1), np.zeros((1, n))
     dt = float(np.median(np.diff(t)))
     grid = np.arange(t[0], t[-1], dt)
     if grid.size < 20:
-        return 0.0
-    v_meas = np.column_stack([np.gradient(np.interp(grid, t, q[:, j]), dt) for j in range(q.shape[1])])
+        return np.zeros(1), np.zeros((1, n))
+    v_meas = np.column_stack([np.gradient(np.interp(grid, t, q[:, j]), dt) for j in range(n)])
     idx = np.clip(np.searchsorted(t_cmd, grid, side="right") - 1, 0, t_cmd.size - 1)
     v_cmd = c[idx]
     v_meas -= v_meas.mean(axis=0)
     v_cmd = v_cmd - v_cmd.mean(axis=0)
     n_lag = min(int(max_s / dt), grid.size // 4)
     lags = np.arange(-n_lag, n_lag + 1)
-    score = np.zeros(lags.size)
+    corr = np.zeros((lags.size, n))
     for i, L in enumerate(lags):
         if L >= 0:
             a, b = v_cmd[: grid.size - L], v_meas[L:]
         else:
             a, b = v_cmd[-L:], v_meas[: grid.size + L]
-        score[i] = float(np.sum(a * b))
-    return float(lags[int(np.argmax(score))] * dt)
+        denom = np.sqrt(np.sum(a**2, axis=0) * np.sum(b**2, axis=0))
+        corr[i] = np.sum(a * b, axis=0) / np.where(denom > 0, denom, 1.0)
+    return lags * dt, corr
+
+
+def _clock_lead(t: np.ndarray, q: np.ndarray, t_cmd: np.ndarray, c: np.ndarray) -> float:
+    """Lag (s) of the measured joint motion behind the commands, from the pooled correlation peak.
+
+    Positive: motion follows the command (a delay). Negative: the poses lead the commands, which no
+    actuator can do — the two streams are on different clocks.
+    """
+    lags, corr = velocity_xcorr(t, q, t_cmd, c)
+    return float(lags[int(np.argmax(corr.sum(axis=1)))])
 
 
 def build_replay(

@@ -14,6 +14,7 @@ not be diluted by five legs that were right already. gain = 1 − rms_after / rm
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -123,7 +124,9 @@ def _reversal_share(replay: Replay, resid: np.ndarray, j: int, horizon_s: float 
 def _effect_entries(model: FinalModel) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for (t, v), folds in zip(model.common, model.common_folds):
-        out.append({"type": t, "actuator": None, "value": v, "unit": UNITS[t], "ci95": list(jackknife_ci(v, folds))})
+        out.append(
+            {"type": t, "actuator": None, "value": v, "unit": UNITS[t], "ci95": list(jackknife_ci(v, folds))}
+        )
     for j in sorted(model.per):
         types, values = model.per[j]
         for i, (t, v) in enumerate(zip(types, values)):
@@ -199,5 +202,20 @@ def summarize(replay: Replay, model: FinalModel) -> Diagnosis:
 
 def diagnose(data: DiagnosisData, robot: ParallelRobot) -> Diagnosis:
     """Replay ``data`` on ``robot``, select the effects the held-out data supports, summarize."""
-    replay = build_replay(data, robot)
-    return summarize(replay, select(replay))
+    with _one_blas_thread():
+        replay = build_replay(data, robot)
+        return summarize(replay, select(replay))
+
+
+def _one_blas_thread() -> AbstractContextManager[object]:
+    """Single-threaded BLAS while fitting, when threadpoolctl is installed.
+
+    The fits make thousands of small BLAS calls on ~10⁴-long vectors (inside scipy's least squares);
+    a multi-threaded OpenBLAS on a busy machine spends most of its time spinning there (measured: a
+    1-parameter fit 22 ms with one thread, 400 ms with the default on a loaded 2-core machine).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")

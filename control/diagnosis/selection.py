@@ -29,7 +29,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import t as student_t
 
-from jointfree.control.diagnosis.candidates import EFFECT_CANDIDATES, CandidateModel, Fit, geometric_regressors
+from jointfree.control.diagnosis.candidates import (
+    EFFECT_CANDIDATES,
+    CandidateModel,
+    Fit,
+    geometric_regressors,
+)
 from jointfree.control.diagnosis.replay import Replay
 from jointfree.sim_backends.effects import EffectSpec
 
@@ -167,11 +172,12 @@ def select_actuator(replay: Replay, j: int, log: list[str]) -> ModelChoice:
         ]
         if not current.model.geometric:
             options.append((current.types, True))
-        for types, geometric in options:
-            model = CandidateModel(replay, [j], types, geometric=geometric)
+        for types, geo in options:
+            model = CandidateModel(replay, [j], types, geometric=geo)
             start: list[float | None] = [*current.fit.values.tolist(), None][: len(types)]
-            fit = model.fit(all_mask, start)
-            if fit.sse > (1.0 - MIN_GAIN) * current.fit.sse:
+            # A grid that does not even bring half the required gain is not solved further.
+            fit = model.fit_or_skip(all_mask, start, give_up_above=(1.0 - 0.5 * MIN_GAIN) * current.fit.sse)
+            if fit is None or fit.sse > (1.0 - MIN_GAIN) * current.fit.sse:
                 continue  # cannot win out of sample
             tried.append(ModelChoice(model, fit, cross_validate(model, fit)))
         if not tried:
@@ -217,17 +223,21 @@ def select(replay: Replay) -> FinalModel:
     for types in per_types.values():
         for t in types:
             counts[t] = counts.get(t, 0) + 1
+    # Held-out error of the current structure: the per-actuator selections' own cross-validation
+    # until a common effect is kept, then that structure's.
+    cur_sse = float(sum(ch.cv.sse for ch in per.values()))
+    cur_final: FinalModel | None = None
     for etype, cnt in sorted(counts.items(), key=lambda kv: -kv[1]):
         if n < 2 or cnt < max(2, (n + 1) // 2):
             continue
-        cur = _final(replay, common, per_types, per_values, geometric, log=None)
         trial_types = {j: tuple(t for t in ts if t != etype) for j, ts in per_types.items()}
         trial_values = {
             j: np.array([v for t, v in zip(per_types[j], per_values[j]) if t != etype]) for j in per_types
         }
-        start = float(np.median([v for j in per_types for t, v in zip(per_types[j], per_values[j]) if t == etype]))
+        start = float(
+            np.median([v for j in per_types for t, v in zip(per_types[j], per_values[j]) if t == etype])
+        )
         trial = _final(replay, [*common, (etype, start)], trial_types, trial_values, geometric, log=None)
-        cur_sse = float(np.sum(cur.heldout_after**2))
         new_sse = float(np.sum(trial.heldout_after**2))
         if new_sse <= (1.0 + COMMON_SLACK) * cur_sse:
             value = dict(trial.common)[etype]
@@ -238,8 +248,14 @@ def select(replay: Replay) -> FinalModel:
             common = trial.common
             per_types = trial_types
             per_values = {j: trial.per[j][1] if j in trial.per else np.zeros(0) for j in per_types}
+            cur_sse, cur_final = new_sse, trial
         else:
-            log.append(f"common {etype} not kept: held-out error {new_sse / cur_sse:.3f}× the per-actuator ones")
+            log.append(
+                f"common {etype} not kept: held-out error {new_sse / cur_sse:.3f}× the per-actuator ones"
+            )
+    if cur_final is not None:
+        cur_final.log = log
+        return cur_final
     return _final(replay, common, per_types, per_values, geometric, log=log)
 
 
@@ -258,7 +274,9 @@ def _fit_structure(
     """
     n = replay.n
     if common:
-        fixed = [EffectSpec(t, j + 1, float(v)) for j in per_types for t, v in zip(per_types[j], per_values[j])]
+        fixed = [
+            EffectSpec(t, j + 1, float(v)) for j in per_types for t, v in zip(per_types[j], per_values[j])
+        ]
         cm = CandidateModel(replay, list(range(n)), [t for t, _ in common], fixed=fixed)
         cfit = cm.fit(mask, start=[v for _, v in common])
         common = list(zip([t for t, _ in common], cfit.values.tolist()))
@@ -303,8 +321,8 @@ def _final(
         for j in per_types:
             p_folds[j][f] = fv[j]
         for j in geometric:
-            g_folds[j][f] = float(np.sqrt(np.mean((X @ fg[j]) ** 2)))  # type: ignore[operator]
-    geo_rms = {j: float(np.sqrt(np.mean((X @ gs[j]) ** 2))) for j in geometric}  # type: ignore[operator]
+            g_folds[j][f] = float(np.sqrt(np.mean((X @ np.asarray(fg[j])) ** 2)))
+    geo_rms = {j: float(np.sqrt(np.mean((X @ np.asarray(gs[j])) ** 2))) for j in geometric}
     before = replay.residual(replay.simulate([]))
     return FinalModel(
         common=common,

@@ -205,14 +205,15 @@ class ParallelRobot(ABC):
         *,
         tol: float = 1e-12,
         max_iter: int = 50,
-        lsq_residual_max: float = 1e-4,
+        lsq_residual_max: float = 5e-3,
     ) -> FkResult:
         """Newton–Gauss iterations T ← T·exp(D_inv⁺ (q − IKM(T))). Reports non-convergence.
 
-        With more legs than DOF (a redundant robot, e.g. 4 cables for 3 DOF) measured joint values are
-        never exactly consistent: the least-squares pose is accepted once the Gauss–Newton step vanishes,
-        if the remaining joint residual is at most ``lsq_residual_max`` (m or rad); otherwise the values
-        do not belong to one pose and the result says so.
+        With more legs than DOF (a redundant robot, e.g. 4 cables for 3 DOF) measured or integrated joint
+        values are never exactly consistent: the least-squares pose is accepted once the Gauss–Newton
+        step vanishes, if the remaining joint residual norm is at most ``lsq_residual_max`` (m or rad;
+        5 mm default: a simulator integrating cable velocities drifts by fractions of a millimetre);
+        otherwise the values do not belong to one pose and the result says so.
         """
         q = np.asarray(q, dtype=float).reshape(-1)
         if q.shape != (self.n_legs,):

@@ -5,7 +5,8 @@ differential IKM in the mobile frame has rows [u_iᵀ, (B_i × u_i)ᵀ] where u_
 frame. The planar variant keeps the columns (vx, vy, ωz).
 
 Geometry (config ``[geometry]``): ``base_joints`` A_i (n, 3) in the fixed frame, ``platform_joints`` B_i
-(n, 3) in the mobile frame, ``leg_length_limits`` [qmin, qmax], ``leg_radius``, all in metres.
+(n, 3) in the mobile frame, ``leg_length_limits`` [qmin, qmax] (or one [qmin, qmax] row per leg),
+``leg_radius``, all in metres.
 """
 
 from __future__ import annotations
@@ -108,9 +109,16 @@ def from_config(root: Section, name: str, kind: str) -> DistanceLegRobot:
     A = geo.matrix("base_joints", None, 3, min_rows=min_legs)
     n = A.shape[0]
     B = geo.matrix("platform_joints", n, 3)
-    limits = geo.vector("leg_length_limits", 2)
-    if not 0 < limits[0] < limits[1]:
-        raise geo.error("leg_length_limits", f"expected 0 < qmin < qmax, got {limits.tolist()}")
+    raw_limits = geo.data.get("leg_length_limits")
+    if isinstance(raw_limits, list) and raw_limits and isinstance(raw_limits[0], list):
+        # Per-leg limits (n rows): what a calibration identifies; the minimal schema has one pair.
+        limits = geo.matrix("leg_length_limits", n, 2)
+    else:
+        limits = np.tile(geo.vector("leg_length_limits", 2), (n, 1))
+    for i, (lo, hi) in enumerate(limits):
+        if not 0 < lo < hi:
+            which = "" if np.all(limits == limits[0]) else f" for leg {i + 1}"
+            raise geo.error("leg_length_limits", f"expected 0 < qmin < qmax, got {[lo, hi]}{which}")
     radius = geo.number("leg_radius", 0.015, positive=True)
     geo.finish()
     home_components = None
@@ -121,7 +129,7 @@ def from_config(root: Section, name: str, kind: str) -> DistanceLegRobot:
     robot = DistanceLegRobot(
         name=name,
         kind=kind,
-        joint_limits=np.tile(limits, (n, 1)),
+        joint_limits=limits,
         leg_radius_m=radius,
         home_T=np.eye(4),
         twist_axes=PLANAR_AXES if planar else SPATIAL_AXES,

@@ -32,10 +32,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from jointfree.config import Section
-from jointfree.control.kinematics.base import ParallelRobot, rotvec_from_pose
+from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.control.kinematics.config_helpers import check_home, read_joint_limits
 from jointfree.errors import KinematicsError
 
@@ -91,22 +90,33 @@ class Par4Robot(ParallelRobot):
         return np.cos(q) * r - np.sin(q) * z, -np.sin(q) * r - np.cos(q) * z
 
     def nacelle_angle(self, T: np.ndarray) -> float:
-        """θ, the rod angle (rad) of a pose; raises if the pose is not a rotation about z or beyond the limit."""
-        rv = rotvec_from_pose(T)
-        if abs(rv[0]) > 1e-9 or abs(rv[1]) > 1e-9:
-            raise KinematicsError(f"{self.name}: the tool only turns about z, got rotation vector {rv}")
-        theta = float(rv[2]) / self.amplification
+        """θ, the rod angle (rad) of a pose; raises if the pose is not a rotation about z or beyond the limit.
+
+        The tool only turns about the fixed z axis, so the angle is read as atan2(R₁₀, R₀₀) after checking
+        that R is a z rotation (this runs in every FK iteration: a general rotation-vector conversion
+        would dominate the cost).
+        """
+        R = T[:3, :3]
+        tilt = max(abs(R[0, 2]), abs(R[1, 2]), abs(R[2, 0]), abs(R[2, 1]))
+        if tilt > 1e-9:
+            raise KinematicsError(
+                f"{self.name}: the tool only turns about z, got a tilted rotation (|R_xz| etc. = {tilt:.3g})"
+            )
+        phi = float(np.arctan2(R[1, 0], R[0, 0]))
+        theta = phi / self.amplification
         if abs(theta) > self.nacelle_angle_limit_rad:
             raise KinematicsError(
-                f"{self.name}: tool angle {rv[2]:.4g} rad needs nacelle angle {theta:.4g} rad, beyond "
+                f"{self.name}: tool angle {phi:.4g} rad needs nacelle angle {theta:.4g} rad, beyond "
                 f"±{self.nacelle_angle_limit_rad:.4g}"
             )
         return theta
 
     def rod_vectors(self, theta: float) -> np.ndarray:
         """E D_0i (4, 3) in the fixed frame: R_z(θ)·e for chains 1, 2 and 0 for chains 3, 4."""
+        c, s = np.cos(theta), np.sin(theta)
+        e = self.rod_m
         out = np.zeros((4, 3))
-        out[list(ROD_CHAINS)] = Rotation.from_rotvec([0.0, 0.0, theta]).apply(self.rod_m)
+        out[list(ROD_CHAINS)] = [c * e[0] - s * e[1], s * e[0] + c * e[1], e[2]]
         return out
 
     def nacelle_points(self, T: np.ndarray) -> np.ndarray:

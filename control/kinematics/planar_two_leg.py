@@ -139,7 +139,13 @@ class PlanarTwoLegRobot(ParallelRobot):
         return seg
 
     def fkm_solve(
-        self, q: np.ndarray, T_guess: np.ndarray | None = None, *, tol: float = 1e-12, max_iter: int = 50
+        self,
+        q: np.ndarray,
+        T_guess: np.ndarray | None = None,
+        *,
+        tol: float = 1e-12,
+        max_iter: int = 50,
+        lsq_residual_max: float = 5e-3,
     ) -> FkResult:
         """Closed form: C on the configured side of B_1B_2. ``T_guess`` is not needed (kept for the API)."""
         q = np.asarray(q, dtype=float).reshape(-1)

@@ -55,12 +55,18 @@ def _pose44(name: str, T: Any) -> np.ndarray:
     if A.shape != (4, 4) or not np.all(np.isfinite(A)):
         raise ConfigError("camera", name, f"expected a finite 4×4 pose, got shape {A.shape}")
     R = A[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(A[3], [0, 0, 0, 1]):
-        raise ConfigError("camera", name, "not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
+    if (
+        not np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+        or np.linalg.det(R) < 0
+        or not np.allclose(A[3], [0, 0, 0, 1])
+    ):
+        raise ConfigError(
+            "camera", name, "not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)"
+        )
     return A
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class CameraExtrinsics:
     """Where the camera and the pattern are, as far as a law needs to know.
 
@@ -75,10 +81,15 @@ class CameraExtrinsics:
     platform_T_pattern: np.ndarray = field(default_factory=lambda: np.eye(4))
     platform_T_cam: np.ndarray = field(default_factory=lambda: np.eye(4))
     base_T_pattern: np.ndarray = field(default_factory=lambda: np.eye(4))
+    cam_T_base: np.ndarray = field(init=False, repr=False)
+    pattern_T_platform: np.ndarray = field(init=False, repr=False)
+    cam_T_platform_fixed: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.mount not in ("eye_to_hand", "eye_in_hand"):
-            raise ConfigError("camera", "mount", f"expected 'eye_to_hand' or 'eye_in_hand', got {self.mount!r}")
+            raise ConfigError(
+                "camera", "mount", f"expected 'eye_to_hand' or 'eye_in_hand', got {self.mount!r}"
+            )
         for name in ("base_T_cam", "platform_T_pattern", "platform_T_cam", "base_T_pattern"):
             object.__setattr__(self, name, _pose44(name, getattr(self, name)))
         object.__setattr__(self, "cam_T_base", inverse_pose(self.base_T_cam))
@@ -97,20 +108,22 @@ class CameraExtrinsics:
             if v is not None:
                 kw[name] = v
         if mount == "eye_in_hand" and getattr(setup, "platform_T_cam", None) is None:
-            raise ConfigError("camera", "platform_T_cam", "an eye-in-hand setup must give the camera on the platform")
+            raise ConfigError(
+                "camera", "platform_T_cam", "an eye-in-hand setup must give the camera on the platform"
+            )
         return cls(**kw)
 
     def base_T_platform_from_pattern(self, cam_T_pattern: np.ndarray) -> np.ndarray:
         """Platform pose from a measured pattern pose (paper 000 eqs 16–17)."""
         if self.mount == "eye_to_hand":
-            return self.base_T_cam @ cam_T_pattern @ self.pattern_T_platform  # type: ignore[attr-defined]
-        return self.base_T_pattern @ inverse_pose(cam_T_pattern) @ self.cam_T_platform_fixed  # type: ignore[attr-defined]
+            return self.base_T_cam @ cam_T_pattern @ self.pattern_T_platform
+        return self.base_T_pattern @ inverse_pose(cam_T_pattern) @ self.cam_T_platform_fixed
 
     def cam_T_pattern_from_platform(self, base_T_platform: np.ndarray) -> np.ndarray:
         """The pattern pose the camera sees when the platform is at ``base_T_platform``."""
         if self.mount == "eye_to_hand":
-            return self.cam_T_base @ base_T_platform @ self.platform_T_pattern  # type: ignore[attr-defined]
-        return self.cam_T_platform_fixed @ inverse_pose(base_T_platform) @ self.base_T_pattern  # type: ignore[attr-defined]
+            return self.cam_T_base @ base_T_platform @ self.platform_T_pattern
+        return self.cam_T_platform_fixed @ inverse_pose(base_T_platform) @ self.base_T_pattern
 
 
 @dataclass
@@ -124,8 +137,9 @@ class LawOutput:
         gain: λ used this cycle (after the conditioning slowdown), 1/s.
         cond_interaction: condition number of N (or L); cond_dinv: of D_inv(T̂).
         base_T_platform: (4, 4) the pose estimate T̂ used for D_inv and N, or None.
-        limit_scale: factor in [0, 1] applied by the velocity/acceleration limits.
-        slowdown: factor in [0, 1] applied by the conditioning monitor.
+        limit_scale: the factor in [0, 1] that scaled the law's raw command −λN⁺e: the velocity and
+            acceleration limits times the monitor's slowdown (applied after the velocity limit).
+        slowdown: factor in [0, 1] asked by the conditioning monitor.
         stop_reason: None, or a short word (see module docstring); stop_message says why.
     """
 
@@ -237,15 +251,26 @@ class Law(ABC):
             gain = ConstantGain(1.0)
         self.gain: Gain = ConstantGain(float(gain)) if isinstance(gain, int | float) else gain
         self.limits = limits if limits is not None else Limits()
-        self.monitor = monitor if monitor is not None else self.default_monitor()
+        self.monitor = monitor if monitor is not None else self.default_monitor(robot)
         self._qdot_prev = np.zeros(robot.n_legs)
         self._t_prev: float | None = None
         self.set_target(base_T_target)
 
     # -- interface -------------------------------------------------------------------------------
+    #: cond(N) thresholds (slow, stop) of the law's default monitor
+    interaction_thresholds: ClassVar[tuple[float, float]] = (200.0, 2000.0)
+
     @classmethod
-    def default_monitor(cls) -> ConditioningMonitor:
-        return ConditioningMonitor()
+    def default_monitor(cls, robot: ParallelRobot) -> ConditioningMonitor:
+        """The law's cond(N) thresholds, and cond(D_inv) thresholds relative to the robot's own
+        conditioning at home (×10 slow, ×100 stop): D_inv's condition number has units (m vs rad)
+        and differs by family — hexapod ~37, Par4 ~54, five-bar ~4 at home."""
+        try:
+            ref = max(1.0, matrix_cond(robot.dinv(robot.home_T)))
+        except KinematicsError:
+            ref = 10.0
+        slow, stop = cls.interaction_thresholds
+        return ConditioningMonitor(slow, stop, 10.0 * ref, 100.0 * ref)
 
     @property
     def desired_features(self) -> np.ndarray:
@@ -256,14 +281,20 @@ class Law(ABC):
         """A new target pose (4, 4) of the platform in the base frame; recomputes the desired features."""
         T = np.asarray(base_T_target, dtype=float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ConfigError(f"law {self.name}", "target", f"expected a finite 4×4 pose, got shape {T.shape}")
+            raise ConfigError(
+                f"law {self.name}", "target", f"expected a finite 4×4 pose, got shape {T.shape}"
+            )
         try:
             q = self.robot.ikm(T)
         except KinematicsError as exc:
-            raise ConfigError(f"law {self.name}", "target", f"outside the workspace of {self.robot.name}: {exc}") from None
+            raise ConfigError(
+                f"law {self.name}", "target", f"outside the workspace of {self.robot.name}: {exc}"
+            ) from None
         if not np.all(self.robot.within_limits(q)):
             raise ConfigError(
-                f"law {self.name}", "target", f"puts joints outside their limits on {self.robot.name}: {np.round(q, 4).tolist()}"
+                f"law {self.name}",
+                "target",
+                f"puts joints outside their limits on {self.robot.name}: {np.round(q, 4).tolist()}",
             )
         self.base_T_target = T
         self._desired_features = self._desired(T)
@@ -294,15 +325,20 @@ class Law(ABC):
         slowdown, reason, message = self.monitor.assess(cond_n, cond_d)
         if reason is not None:
             return self._stopped(reason, message, e, step.base_T_platform, cond_n, cond_d)
-        lam = self.gain(err_norm) * slowdown
+        lam = self.gain(err_norm)
         twist = -lam * tau0
         qdot = D @ twist
         full = np.zeros(6)
         full[list(self.robot.twist_axes)] = twist
-        s = self.limits.velocity_scale(qdot, full)
-        dt = None if self._t_prev is None else measurement.timestamp_s - self._t_prev
-        if dt is not None and dt > 0:
-            s = min(s, self.limits.acceleration_scale(s * qdot, self._qdot_prev, dt) * s)
+        # The slowdown applies after the velocity limit: near a singularity N⁺e grows and the limit
+        # alone would keep the robot at full speed; the monitor must actually slow it down.
+        s = self.limits.velocity_scale(qdot, full) * slowdown
+        lam *= slowdown
+        if self.limits.max_joint_acceleration is not None:
+            # From rest the first frame has no period to scale by: it commands nothing and starts
+            # the ramp (the acceleration limit would otherwise be skipped exactly when it matters).
+            dt = 0.0 if self._t_prev is None else measurement.timestamp_s - self._t_prev
+            s = s * self.limits.acceleration_scale(s * qdot, self._qdot_prev, dt) if dt > 0 else 0.0
         twist, qdot = twist * s, qdot * s
         self._qdot_prev, self._t_prev = qdot, measurement.timestamp_s
         return LawOutput(

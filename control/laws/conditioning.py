@@ -39,7 +39,9 @@ class ConditioningMonitor:
         for prefix in ("interaction", "dinv"):
             slow, stop = getattr(self, f"{prefix}_slow"), getattr(self, f"{prefix}_stop")
             if slow is not None and stop is not None and not (1.0 <= slow < stop):
-                raise ConfigError("conditioning", prefix, f"need 1 ≤ slow < stop, got slow={slow}, stop={stop}")
+                raise ConfigError(
+                    "conditioning", prefix, f"need 1 ≤ slow < stop, got slow={slow}, stop={stop}"
+                )
 
     @staticmethod
     def _factor(cond: float, slow: float | None, stop: float | None) -> float:
@@ -56,13 +58,19 @@ class ConditioningMonitor:
         fi = self._factor(cond_interaction, self.interaction_slow, self.interaction_stop)
         fd = self._factor(cond_dinv, self.dinv_slow, self.dinv_stop)
         if fi == 0.0:
-            return 0.0, STOP_CONTROLLER, (
-                f"interaction matrix condition number {cond_interaction:.3g} ≥ {self.interaction_stop:g}: "
-                "the features no longer determine the motion (controller singularity)"
+            return (
+                0.0,
+                STOP_CONTROLLER,
+                (
+                    f"interaction matrix condition number {cond_interaction:.3g} ≥ {self.interaction_stop:g}: "
+                    "the features no longer determine the motion (controller singularity)"
+                ),
             )
         if fd == 0.0:
-            return 0.0, STOP_ROBOT, (
-                f"D_inv condition number {cond_dinv:.3g} ≥ {self.dinv_stop:g}: robot singularity"
+            return (
+                0.0,
+                STOP_ROBOT,
+                (f"D_inv condition number {cond_dinv:.3g} ≥ {self.dinv_stop:g}: robot singularity"),
             )
         return min(fi, fd), None, ""
 

@@ -71,7 +71,9 @@ def parse_gain(gain: float | None = None, adaptive: str | tuple[float, float, fl
             try:
                 values = tuple(float(p) for p in parts)
             except ValueError:
-                raise ConfigError("gain", "--adaptive", f"expected L0,LINF,K numbers, got {adaptive!r}") from None
+                raise ConfigError(
+                    "gain", "--adaptive", f"expected L0,LINF,K numbers, got {adaptive!r}"
+                ) from None
         else:
             values = tuple(float(p) for p in adaptive)
         if len(values) != 3:

@@ -78,7 +78,7 @@ class GeometricFeatureCamera:
         edges = directions = moments = None
         valid = None
         if ext.mount == "eye_to_hand":
-            u_c, h_c = transform_lines(ext.cam_T_base, u_b, h_b)  # type: ignore[attr-defined]
+            u_c, h_c = transform_lines(ext.cam_T_base, u_b, h_b)
             edges = edges_from_lines(u_c, h_c, self.robot.leg_radius_m)
             valid = np.ones(edges.shape[:2], dtype=bool)
             if self.round_px or self.pixel_noise_px > 0:
@@ -86,7 +86,9 @@ class GeometricFeatureCamera:
                 # a lost edge is never silently wrong: flagged invalid, its leg's lines zeroed
                 bad = ~np.all(valid, axis=1)
                 dummy = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-                directions, moments = lines_from_edges(np.where(bad[:, None, None], dummy, edges), self.robot.leg_radius_m)
+                directions, moments = lines_from_edges(
+                    np.where(bad[:, None, None], dummy, edges), self.robot.leg_radius_m
+                )
                 directions[bad] = 0.0
                 moments[bad] = 0.0
             else:
@@ -149,6 +151,15 @@ class KinematicPlant:
     def advance(self, qdot_cmd: np.ndarray, duration_s: float) -> None:
         """Hold ``qdot_cmd`` (n,) for ``duration_s``, then update the true pose."""
         steps = max(1, round(duration_s / self.dt_s))
+        if self.robot.n_legs > self.robot.dof:
+            # Redundant robots (cable robots): joints cannot move independently; the platform takes
+            # the least-squares twist of the actual joint velocities and the joints follow it.
+            for _ in range(steps):
+                v = qdot_cmd if self.effects is None else self.effects.step(qdot_cmd)
+                twist, *_ = np.linalg.lstsq(self.robot.dinv(self.T), v, rcond=None)
+                self.T = self.robot.move(self.T, twist, self.dt_s)
+            self.q = self.robot.ikm(self.T)
+            return
         if self.effects is None:
             self.q = np.clip(self.q + qdot_cmd * steps * self.dt_s, self.lo, self.hi)
         else:
@@ -209,7 +220,7 @@ def run_closed_loop(
     keep_outputs: bool = False,
 ) -> Trace:
     """Run camera → law → plant at ``rate_hz`` for ``duration_s``; stops (holds) on a law stop."""
-    n_frames = int(math.floor(duration_s * rate_hz + 1e-9)) + 1
+    n_frames = math.floor(duration_s * rate_hz + 1e-9) + 1
     period = 1.0 / rate_hz
     n, dof = plant.robot.n_legs, law.robot.dof
     t = np.zeros(n_frames)

@@ -23,6 +23,7 @@ import numpy as np
 
 from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.control.laws.base import (
+    STOP_KINEMATICS,
     STOP_POSE_ESTIMATE,
     STOP_TRACKING,
     Law,
@@ -34,8 +35,11 @@ from jointfree.control.laws.conditioning import ConditioningMonitor
 from jointfree.control.laws.gains import Gain
 from jointfree.control.laws.interaction import (
     LineModel,
+    cross_rows,
     edge_jacobians,
+    edges_to_image,
     lines_from_edges,
+    se3_exp_fast,
     skew_batch,
     transform_line_jacobians,
     transform_lines,
@@ -51,7 +55,7 @@ class LegLaw(Law):
     Extra args:
         legs: indices of the observed legs (default all; paper 001 §8 — a subset may suffice).
         initial_guess_T: (4, 4) where the pose estimate starts on the first frame (default home).
-        estimator_iterations: Gauss–Newton steps per frame once warm (cold start: up to 50).
+        estimator_iterations: Gauss–Newton steps per frame once warm (cold start: until converged, ≤ 50).
     """
 
     #: features per leg, 3-vectors: 1 (direction), 2 (edges), 2 (u and h)
@@ -72,19 +76,25 @@ class LegLaw(Law):
         monitor: ConditioningMonitor | None = None,
         legs: Sequence[int] | None = None,
         initial_guess_T: np.ndarray | None = None,
-        estimator_iterations: int = 3,
+        estimator_iterations: int = 1,
     ) -> None:
         self.line_model = LineModel(robot)
         n = robot.n_legs
         self.legs = np.arange(n) if legs is None else np.asarray(sorted(set(int(i) for i in legs)))
         if self.legs.size == 0 or self.legs.min() < 0 or self.legs.max() >= n:
-            raise ConfigError(f"law {self.name}", "legs", f"leg indices must lie in 0..{n - 1}, got {list(self.legs)}")
+            raise ConfigError(
+                f"law {self.name}", "legs", f"leg indices must lie in 0..{n - 1}, got {list(self.legs)}"
+            )
         self.estimator_iterations = int(estimator_iterations)
-        self._initial_guess = np.array(robot.home_T if initial_guess_T is None else initial_guess_T, dtype=float)
+        self._initial_guess = np.array(
+            robot.home_T if initial_guess_T is None else initial_guess_T, dtype=float
+        )
         self._T_est: np.ndarray | None = None
         super().__init__(robot, camera, base_T_target, gain=gain, limits=limits, monitor=monitor)
         if self.camera.mount != "eye_to_hand":
-            raise ConfigError(f"law {self.name}", "camera.mount", "leg-observation laws need a fixed (eye-to-hand) camera")
+            raise ConfigError(
+                f"law {self.name}", "camera.mount", "leg-observation laws need a fixed (eye-to-hand) camera"
+            )
         s_d, J_d = self.model_features(self.base_T_target)
         self._refuse_if_uncontrollable(self._interaction(J_d, s_d), self.describe_features())
 
@@ -95,7 +105,7 @@ class LegLaw(Law):
     def _camera_lines(self, T: np.ndarray) -> tuple[np.ndarray, ...]:
         u, h, Mu, Mh = self.line_model.jacobians(T)
         idx = self.legs
-        cam_T_base = self.camera.cam_T_base  # type: ignore[attr-defined]
+        cam_T_base = self.camera.cam_T_base
         u_c, h_c = transform_lines(cam_T_base, u[idx], h[idx])
         Mu_c, Mh_c = transform_line_jacobians(cam_T_base, Mu[idx], Mh[idx])
         return u_c, h_c, Mu_c, Mh_c
@@ -119,10 +129,8 @@ class LegLaw(Law):
 
     def _interaction(self, J: np.ndarray, s_d: np.ndarray) -> np.ndarray:
         """N (rows, dof) for the error e(s, s_d), given the features' interaction J (…, 3, dof)."""
-        if self.geodesic:  # e = s × s_d → ė = −[s_d]× ṡ
-            N = -np.einsum("...ab,...bk->...ak", skew_batch(s_d), J)
-        else:
-            N = J
+        # geodesic: e = s × s_d → ė = −[s_d]× ṡ;  difference: ė = ṡ
+        N = -np.einsum("...ab,...bk->...ak", skew_batch(s_d), J) if self.geodesic else J
         return N.reshape(-1, J.shape[-1])
 
     # -- per frame ------------------------------------------------------------------------------
@@ -136,20 +144,32 @@ class LegLaw(Law):
         """Gauss–Newton fit of ``model(T) → (s, J)`` to measured features; returns (T̂, s(T̂), J(T̂))."""
         cold = self._T_est is None
         T = self._initial_guess.copy() if self._T_est is None else self._T_est
-        max_iter = 50 if cold else max(1, self.estimator_iterations)
+        # Warm: at least ``estimator_iterations`` steps, more (≤ 10) while a step still exceeds
+        # 1e-4 (0.1 mm or 0.1 mrad: the robot moved fast between frames). The interaction J of the
+        # last evaluation is reused for the law — at most that last small step away from T̂ — so a
+        # frame costs one model evaluation when the robot is slow, two or three when it is fast.
+        max_iter = 50 if cold else 10
+        min_iter = 1 if cold else max(1, self.estimator_iterations)
         target = s_meas.reshape(-1)[rows]
-        for it in range(max_iter + 1):
+        axes = list(self.robot.twist_axes)
+        full = np.zeros(6)
+
+        def move(T: np.ndarray, step: np.ndarray) -> np.ndarray:  # robot.move without scipy
+            full[axes] = step
+            return T @ se3_exp_fast(full)
+
+        for it in range(max_iter):
             s, J = model(T)
             r = target - s.reshape(-1)[rows]
-            if it == max_iter:
-                break
             step, _ = solve_twist(J.reshape(-1, J.shape[-1])[rows], r)
             norm = float(np.linalg.norm(step))
+            if norm < 1e-10 or (not cold and it + 1 >= min_iter and norm < 1e-4):
+                if norm >= 1e-10:
+                    T = move(T, step)
+                break
             if norm > 0.1:  # damped: keeps a cold start from jumping to another assembly mode
                 step *= 0.1 / norm
-            if norm < 1e-10:
-                break
-            T = self.robot.move(T, step)
+            T = move(T, step)
         rms = float(np.sqrt(np.mean(r * r))) if r.size else math.inf
         if not rms <= self.max_estimate_rms:
             self._T_est = None
@@ -168,22 +188,27 @@ class LegLaw(Law):
             raise StepFailure(STOP_TRACKING, f"only {legs_seen} of {len(self.legs)} legs measured")
         model, s_est, valid_est = self.estimator_features(measurement)
         try:
-            if model is self.model_features:
+            if model == self.model_features:  # bound methods: equal, never identical
                 T_hat, _, J = self.estimate_pose(model, s_est, rows, self.required_features)
             else:
                 rows_est = np.repeat(valid_est.reshape(-1), 3)
-                T_hat, _, _ = self.estimate_pose(model, s_est, rows_est, "leg lines")
-                _, J = self.model_features(T_hat)
+                T_hat, _, J_est = self.estimate_pose(model, s_est, rows_est, "leg lines")
+                J = self._interaction_from_estimator(J_est, T_hat)
         except KinematicsError as exc:
+            # the features put the robot at (or beyond) its workspace boundary — a Type 1
+            # singularity, a leg out of reach: a workspace stop, not a tracking problem
             self._T_est = None
-            raise StepFailure(STOP_POSE_ESTIMATE, f"pose estimate left the workspace: {exc}") from None
+            raise StepFailure(
+                STOP_KINEMATICS, f"the pose estimate reached the workspace boundary: {exc}"
+            ) from None
         s_d = self._desired_features
-        if self.geodesic:
-            e = np.cross(s_meas, s_d).reshape(-1)
-        else:
-            e = (s_meas - s_d).reshape(-1)
+        e = cross_rows(s_meas, s_d).reshape(-1) if self.geodesic else (s_meas - s_d).reshape(-1)
         N = self._interaction(J, s_d)
         return Step(error=e[rows], N=N[rows], base_T_platform=T_hat)
+
+    def _interaction_from_estimator(self, J_est: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
+        """The law's feature interaction at T̂ when the estimate fitted other features (default: evaluate)."""
+        return self.model_features(T_hat)[1]
 
     def _legs_array(self, name: str, a: np.ndarray | None, shape_tail: tuple[int, ...]) -> np.ndarray:
         if a is None:
@@ -200,7 +225,9 @@ class LegLaw(Law):
             return np.ones((len(self.legs), 2), dtype=bool)
         v = np.asarray(m.edge_valid, dtype=bool)
         if v.shape != (self.robot.n_legs, 2):
-            raise StepFailure("bad_measurement", f"edge_valid has shape {v.shape}, expected {(self.robot.n_legs, 2)}")
+            raise StepFailure(
+                "bad_measurement", f"edge_valid has shape {v.shape}, expected {(self.robot.n_legs, 2)}"
+            )
         return v[self.legs]
 
 
@@ -224,13 +251,20 @@ class LegDirectionLaw(LegLaw):
 
     def __init__(self, *args: Any, pose_from: str = "auto", **kwargs: Any) -> None:
         if pose_from not in ("auto", "lines", "directions"):
-            raise ConfigError("law leg-direction", "pose_from", f"expected auto, lines or directions, got {pose_from!r}")
+            raise ConfigError(
+                "law leg-direction", "pose_from", f"expected auto, lines or directions, got {pose_from!r}"
+            )
         self.pose_from = pose_from
         super().__init__(*args, **kwargs)
 
     def _line_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u_c, h_c, Mu_c, Mh_c = self._camera_lines(T)
         return np.stack([u_c, h_c], axis=1), np.stack([Mu_c, Mh_c], axis=1)
+
+    def _interaction_from_estimator(self, J_est: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
+        if J_est.shape[1] == 2:  # fitted the lines (u, h): the direction rows M_u are already there
+            return J_est[:, :1]
+        return super()._interaction_from_estimator(J_est, T_hat)
 
     def estimator_features(self, m: Measurement) -> tuple[Any, np.ndarray, np.ndarray]:
         has_lines = (m.directions is not None and m.moments is not None) or m.edges is not None
@@ -241,9 +275,10 @@ class LegDirectionLaw(LegLaw):
         s, valid = _measured_lines(self, m)
         return self._line_features, s, valid
 
-    @classmethod
-    def default_monitor(cls) -> ConditioningMonitor:
-        return ConditioningMonitor(interaction_slow=100.0, interaction_stop=1000.0)
+    # cond(N) of leg directions is ~5–40 over the shipped robots' workspaces (hexapod, Par4,
+    # five-bar) and grows without bound at the hidden robot's singularities; paper 003's Table 1
+    # targets, picked "near" one, sit at 400–600, where 1 px of noise already costs 10–40 mm.
+    interaction_thresholds = (50.0, 500.0)
 
     def describe_features(self) -> str:
         return "leg directions"
@@ -278,15 +313,40 @@ class LegEdgeLaw(LegLaw):
     vectors_per_leg = 2
     geodesic = True
 
+    # Edge normals barely move with depth: cond(N) is ~100–700 over the shipped robots' workspaces
+    # with every leg seen (hexapod, Par4), more with legs hidden. Thresholds sit above that.
+    interaction_thresholds = (1000.0, 10000.0)
+
     def describe_features(self) -> str:
         return "leg edges"
 
+    def __init__(self, *args: Any, image_K: np.ndarray | None = None, **kwargs: Any) -> None:
+        """``image_K`` (3, 3): servo the edges in that image frame (paper 001 eqs 29–33: the pixel
+        frame with K, or paper 003 §2.1's conditioned pixels) instead of the camera frame."""
+        if image_K is not None:
+            K = np.asarray(image_K, dtype=float)
+            if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
+                raise ConfigError("law leg-edge", "image_K", "expected an invertible finite 3×3 matrix")
+            image_K = K
+        self.image_K = image_K
+        super().__init__(*args, **kwargs)
+
     def model_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u_c, h_c, Mu_c, Mh_c = self._camera_lines(T)
-        return edge_jacobians(u_c, h_c, self.robot.leg_radius_m, Mu_c, Mh_c)
+        edges, L = edge_jacobians(u_c, h_c, self.robot.leg_radius_m, Mu_c, Mh_c)
+        if self.image_K is not None:
+            n_im, L_im = edges_to_image(self.image_K, edges, L)
+            assert L_im is not None
+            return n_im, L_im
+        return edges, L
 
     def measured_features(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
-        return self._legs_array("edges", m.edges, (2, 3)), self._edges_valid(m)
+        edges = self._legs_array("edges", m.edges, (2, 3))
+        valid = self._edges_valid(m)
+        if self.image_K is not None:
+            safe = np.where(valid[..., None], edges, np.array([1.0, 0.0, 0.0]))  # lost edges may hold zeros
+            edges = edges_to_image(self.image_K, safe)[0]
+        return edges, valid
 
 
 class PluckerLineLaw(LegLaw):

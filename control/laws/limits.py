@@ -23,7 +23,8 @@ class Limits:
         max_joint_velocity: |q̇_i| bound, m/s or rad/s: a scalar for every joint or one per joint (n,).
         max_linear_velocity_m_s: ‖(vx, vy, vz)‖ bound of the twist, m/s.
         max_angular_velocity_rad_s: ‖(ωx, ωy, ωz)‖ bound of the twist, rad/s.
-        max_joint_acceleration: |q̈_i| bound between two commands, m/s² or rad/s² (scalar or (n,)).
+        max_joint_acceleration: |q̈_i| bound between two commands, m/s² or rad/s² (scalar or (n,)); the
+            law's first frame after a reset then commands zero (no period to ramp over yet).
     """
 
     max_joint_velocity: float | np.ndarray | None = None
@@ -64,8 +65,10 @@ class Limits:
         When no s satisfies every joint (the previous command pointed elsewhere), the s that
         minimizes the worst violation is returned, so the command still changes as slowly as it can.
         """
-        if self.max_joint_acceleration is None or dt_s <= 0:
+        if self.max_joint_acceleration is None:
             return 1.0
+        if dt_s <= 0:
+            return 0.0
         a = np.broadcast_to(np.asarray(self.max_joint_acceleration, dtype=float) * dt_s, qdot.shape)
         lo, hi = 0.0, 1.0
         for c, p, ai in zip(qdot, qdot_prev, a):

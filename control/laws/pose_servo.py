@@ -58,7 +58,9 @@ class PoseServoLaw(Law):
             raise StepFailure(STOP_TRACKING, "the measurement has no pattern pose")
         cam_T_pattern = np.asarray(measurement.cam_T_pattern, dtype=float)
         if cam_T_pattern.shape != (4, 4):
-            raise StepFailure("bad_measurement", f"cam_T_pattern has shape {cam_T_pattern.shape}, expected (4, 4)")
+            raise StepFailure(
+                "bad_measurement", f"cam_T_pattern has shape {cam_T_pattern.shape}, expected (4, 4)"
+            )
         T_hat = self.camera.base_T_platform_from_pattern(cam_T_pattern)
         s = self.error_of(T_hat)
         L = pose_interaction(s)

@@ -1,0 +1,263 @@
+"""The self-calibration procedure through the drivers: drive legs into their limits with no encoder.
+
+For each limit configuration (each leg at its lower or upper stop), the procedure commands a slow
+joint velocity towards the target stops through an :class:`~jointfree.drivers.bank.ActuatorBank`
+(the CANopen bank on the simulator's virtual bus, or real drives), watches the camera pose, and
+declares the configuration reached when the pose stops changing (a *stall*: every leg is pushing
+against its stop). It then stops the legs, averages ``frames`` camera poses, and goes on. No joint
+position or velocity is read at any point: joint values in the recording are None.
+
+Order and safety. Configurations are visited in Gray-code order (one leg flips between neighbours:
+short moves, paths that stay near known ground). Those the *nominal* model predicts unreachable (the
+straight joint-space path from home meets a singularity) are skipped up front. While moving, a pose
+that cannot be measured, or a nominal D_inv condition number above ``cond_stop`` (the robot is nearing
+a singularity the truth has and the nominal model has not), aborts the move: the legs are driven back
+for as long as they moved, the configuration is skipped and named.
+
+Stall detection. Over the last ``stall_window_s`` of camera poses, the least-squares slopes of the
+translation and of the rotation vector (relative to the window's first pose) must both be small:
+``stall_speed_m_s`` and ``stall_rate_rad_s``. With 0.5 mm / 1 mrad noise per frame at 50 Hz over 1 s the
+slope noise is ≈ 0.25 mm/s and 0.5 mrad/s, while a leg moving at v moves the platform by at least
+v/2 in translation or v/(2·|B|) in rotation — the thresholds sit between.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from jointfree.clock import Clock
+from jointfree.control.calibration.data import LimitRecording
+from jointfree.control.calibration.procedure import (
+    Progress,
+    label,
+    make_truth,
+    true_limit_configurations,
+)
+from jointfree.control.kinematics.distance_leg import DistanceLegRobot
+from jointfree.drivers.bank import ActuatorBank
+from jointfree.errors import CalibrationError, JointfreeError
+
+PoseSource = Callable[[], np.ndarray]
+"""One camera measurement of base_T_platform (4, 4); raises a JointfreeError when the pose is lost."""
+
+
+def gray_order(n_legs: int) -> list[np.ndarray]:
+    """The 2^n limit configurations in reflected Gray-code order: neighbours differ by one leg."""
+    out = []
+    for k in range(2**n_legs):
+        g = k ^ (k >> 1)
+        out.append(np.array([(g >> (n_legs - 1 - i)) & 1 for i in range(n_legs)], dtype=bool))
+    return out
+
+
+def predicted_reachable(nominal: DistanceLegRobot) -> tuple[set[str], list[str]]:
+    """Labels the nominal model can reach from home, and the skipped ones with the reason."""
+    tc = true_limit_configurations(nominal, make_truth(nominal, "nominal"))
+    return set(tc.labels), [f"{s} (predicted by the nominal model)" for s in tc.skipped]
+
+
+class PoseTrend:
+    """Sliding window of (t, pose) samples and the slopes of translation and rotation over it."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self.samples: deque[tuple[float, np.ndarray]] = deque()
+
+    def add(self, t_s: float, T: np.ndarray) -> None:
+        self.samples.append((t_s, T))
+        while self.samples and self.samples[0][0] < t_s - self.window_s - 1e-9:
+            self.samples.popleft()
+
+    def clear(self) -> None:
+        self.samples.clear()
+
+    def span_s(self) -> float:
+        return self.samples[-1][0] - self.samples[0][0] if len(self.samples) > 1 else 0.0
+
+    def slopes(self) -> tuple[float, float]:
+        """(|dt/dt| m/s, |dθ/dt| rad/s) by least squares over the window."""
+        t = np.array([s[0] for s in self.samples])
+        poses = np.stack([s[1] for s in self.samples])
+        R0 = Rotation.from_matrix(poses[0, :3, :3])
+        rv = (Rotation.from_matrix(poses[:, :3, :3]) * R0.inv()).as_rotvec()
+        A = np.stack([t - t.mean(), np.ones_like(t)], axis=1)
+        coef, *_ = np.linalg.lstsq(A, np.hstack([poses[:, :3, 3], rv]), rcond=None)
+        return float(np.linalg.norm(coef[0, :3])), float(np.linalg.norm(coef[0, 3:]))
+
+
+def average_poses(poses: Sequence[np.ndarray]) -> np.ndarray:
+    """Mean translation and scipy's rotation mean of a still pose measured several times."""
+    P = np.stack(poses)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_matrix(P[:, :3, :3]).mean().as_matrix()
+    out[:3, 3] = P[:, :3, 3].mean(axis=0)
+    return out
+
+
+def record_through_drives(
+    nominal: DistanceLegRobot,
+    bank: ActuatorBank,
+    measure: PoseSource,
+    advance: Callable[[float], None],
+    clock: Clock,
+    *,
+    speed_si: float = 0.008,
+    cycle_s: float = 0.02,
+    frames: int = 600,
+    camera_period_s: float = 1 / 30,
+    stall_window_s: float = 1.0,
+    stall_speed_m_s: float = 1.5e-3,
+    stall_rate_rad_s: float = 3e-3,
+    cond_stop: float = 500.0,
+    settle_s: float = 0.2,
+    configurations: Sequence[np.ndarray] | None = None,
+    progress: Progress | None = None,
+) -> LimitRecording:
+    """Visit limit configurations through ``bank`` and record the averaged camera pose of each.
+
+    Args:
+        nominal: the robot model the controller has (only its limits and D_inv are used).
+        bank: an enabled actuator bank; only ``set_velocities`` is called (zero at the end).
+        measure: one camera measurement of base_T_platform per call.
+        advance: let ``dt`` seconds pass (simulation: step the HIL world; live: sleep on the clock).
+        clock: the run's clock (timestamps of the measurements).
+        speed_si: joint speed towards the stops, m/s — slow enough not to fault a drive at the stop.
+        configurations: which to visit (default: all, Gray order, minus the predicted unreachable).
+    """
+    if frames < 1:
+        raise CalibrationError(f"frames must be >= 1, got {frames}")
+    n = nominal.n_legs
+    stroke = float(np.max(nominal.joint_limits[:, 1] - nominal.joint_limits[:, 0]))
+    reachable, skipped = predicted_reachable(nominal)
+    wanted = list(configurations) if configurations is not None else gray_order(n)
+    plan = [c for c in wanted if label(c) in reachable]
+    skipped = [s for s in skipped if s.split(":")[0] in {label(c) for c in wanted}]
+    timeout_s = 1.5 * stroke / speed_si + stall_window_s + 2.0
+    poses, at_max_rows, labels = [], [], []
+    trend = PoseTrend(stall_window_s)
+    total = len(plan)
+
+    def stop_for(duration_s: float) -> None:
+        t_end = clock.now() + duration_s
+        while clock.now() < t_end - 1e-9:
+            bank.set_velocities(np.zeros(n))
+            advance(cycle_s)
+
+    for k, at_max in enumerate(plan):
+        name = label(at_max)
+        if progress is not None:
+            progress(k, total, name)
+        qdot = np.where(at_max, speed_si, -speed_si)
+        trend.clear()
+        t_start = clock.now()
+        reason = ""
+        while True:
+            bank.set_velocities(qdot)
+            advance(cycle_s)
+            try:
+                T = measure()
+            except JointfreeError as exc:
+                reason = f"pose lost while moving ({exc})"
+                break
+            if np.linalg.cond(nominal.dinv(T)) > cond_stop:
+                reason = f"nearing a singularity (cond D_inv > {cond_stop:g})"
+                break
+            trend.add(clock.now(), T)
+            if trend.span_s() >= stall_window_s - 1e-9 and clock.now() - t_start >= stall_window_s:
+                v, w = trend.slopes()
+                if v < stall_speed_m_s and w < stall_rate_rad_s:
+                    break
+            if clock.now() - t_start > timeout_s:
+                reason = f"no stall within {timeout_s:.1f} s"
+                break
+        moved_s = clock.now() - t_start
+        if reason:
+            # Back off along the way we came, for as long as we moved, then leave this one out.
+            t_end = clock.now() + moved_s
+            while clock.now() < t_end - 1e-9:
+                bank.set_velocities(-qdot)
+                advance(cycle_s)
+            stop_for(settle_s)
+            skipped.append(f"{name}: {reason}")
+            continue
+        stop_for(settle_s)
+        shots = []
+        for _ in range(frames):
+            bank.set_velocities(np.zeros(n))
+            advance(camera_period_s)
+            shots.append(measure())
+        poses.append(average_poses(shots))
+        at_max_rows.append(at_max)
+        labels.append(name)
+    bank.set_velocities(np.zeros(n))
+    if progress is not None:
+        progress(total, total, "done")
+    if not poses:
+        raise CalibrationError("no limit configuration was reached")
+    return LimitRecording(
+        poses=np.stack(poses),
+        at_max=np.stack(at_max_rows),
+        labels=labels,
+        joint_values=None,
+        skipped=skipped,
+        frames=frames,
+    )
+
+
+_channel_counter = [0]  # unique virtual-bus channel names within one process
+
+
+def record_in_hil_world(
+    nominal: DistanceLegRobot,
+    *,
+    truth: str = "real",
+    rng: np.random.Generator,
+    pose_noise: tuple[float, float],
+    frames: int,
+    configurations: Sequence[np.ndarray] | None = None,
+    progress: Progress | None = None,
+) -> tuple[LimitRecording, DistanceLegRobot, dict[int, list[object]]]:
+    """Run :func:`record_through_drives` against the simulator: a HIL world (plant + simulated CiA 402
+    drives on a virtual CAN bus, lock-step on a virtual clock) and the production CANopen bank.
+
+    The camera is modelled as the plant's true pose plus ``pose_noise`` per frame (the rendered camera
+    path belongs to the servo loop). Returns the recording, the true robot (for comparison only) and
+    the drives' log of forbidden reads (position/velocity actual values — must stay empty).
+    """
+    from jointfree.clock import VirtualClock
+    from jointfree.control.calibration.procedure import measure_pose
+    from jointfree.drivers.canopen_bank import CanopenBank
+    from jointfree.sim_backends.hil import HilWorld
+
+    clock = VirtualClock()
+    _channel_counter[0] += 1
+    channel = f"jointfree-calibrate-{id(clock)}-{_channel_counter[0]}"
+    world = HilWorld(nominal, channel=channel, clock=clock, truth=truth, seed=int(rng.integers(2**31)))
+    try:
+        bank = CanopenBank(world.axes, clock, interface="virtual", channel=channel)
+        try:
+            bank.configure()
+            bank.enable()
+            recording = record_through_drives(
+                nominal,
+                bank,
+                lambda: measure_pose(world.true_pose(), rng, pose_noise, 1),
+                world.step,
+                clock,
+                frames=frames,
+                configurations=configurations,
+                progress=progress,
+            )
+            bank.disable()
+        finally:
+            bank.close()
+        true_robot = world.plant.truth
+        assert isinstance(true_robot, DistanceLegRobot)
+        forbidden: dict[int, list[object]] = {k: list(v) for k, v in world.forbidden_reads().items()}
+        return recording, true_robot, forbidden
+    finally:
+        world.close()

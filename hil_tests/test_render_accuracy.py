@@ -1,0 +1,150 @@
+"""Rendered frames are accurate enough for sub-pixel vision: limb edges where the analytic projection
+puts them (≤ 0.3 px, with and without lens distortion), and the pattern pose recovered by
+cv2.findChessboardCorners + cv2.solvePnP within 0.2 mm / 0.5 mrad at the default distance."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, se3_log
+from jointfree.robots import load_robot
+from jointfree.sim_backends.camera_render import Renderer, RenderOptions, plate_outline_for
+from jointfree.vision.camera_model import CameraModel
+from jointfree.vision.camera_setup import CameraSetup, default_camera_setup
+from jointfree.vision.lines import limb_segments
+
+FLAT = RenderOptions(background="plain", ambient=1.0, sensor_noise_dn=0.0)
+
+
+def _renderer(robot: ParallelRobot, setup: CameraSetup, options: RenderOptions) -> Renderer:
+    seg = robot.leg_segments(robot.home_T)
+    inv = inverse_pose(robot.home_T)
+    outline = plate_outline_for(setup, seg[:, 1] @ inv[:3, :3].T + inv[:3, 3], 0.03)
+    return Renderer(setup, robot.leg_radius_m, outline, options, seed=1)
+
+
+def _edge_offsets(
+    image: np.ndarray,
+    setup: CameraSetup,
+    seg_cam: np.ndarray,
+    radius: float,
+    inside_dn: float,
+    outside_dn: float,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Independent sub-pixel edge measurement: for points of each analytic limb (distorted projection),
+    read the image along the local normal (bilinear) and locate the edge by the area of the step
+    (exact for a box-filtered step between two flat levels). Returns per edge (analytic px (k, 2),
+    signed offsets (k,) px, positive outward, the rendered edge points (k, 2)); profiles disturbed by
+    other objects are left out."""
+    model = setup.model
+    img = image.astype(np.float32)
+    limbs = limb_segments(seg_cam[:, 0], seg_cam[:, 1], radius)  # (n, 2, 2, 3)
+    lam = np.linspace(0.15, 0.85, 40)
+    s = np.arange(-5.0, 5.0 + 1e-9, 0.25)
+    out = []
+    for i in range(len(seg_cam)):
+        axis_px = model.project(seg_cam[i, 0] + lam[:, None] * (seg_cam[i, 1] - seg_cam[i, 0]))
+        for j in range(2):
+            a, b = limbs[i, j]
+            P = a + lam[:, None] * (b - a)
+            p = model.project(P)
+            t = model.project(P + 1e-4 * (b - a)) - model.project(P - 1e-4 * (b - a))
+            nrm = np.stack([-t[:, 1], t[:, 0]], 1)
+            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+            nrm *= np.sign(np.sum(nrm * (p - axis_px), axis=1))[:, None]  # outward
+            xs = (p[:, None, 0] + s[None] * nrm[:, None, 0]).astype(np.float32)
+            ys = (p[:, None, 1] + s[None] * nrm[:, None, 1]).astype(np.float32)
+            prof = cv2.remap(
+                img, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=-1000.0
+            )
+            clean = (np.abs(prof[:, :8] - inside_dn) < 0.5).all(1) & (
+                np.abs(prof[:, -8:] - outside_dn) < 0.5
+            ).all(1)
+            frac = (prof - outside_dn) / (inside_dn - outside_dn)
+            pos = s[0] + np.sum(frac[:, :-1] + frac[:, 1:], axis=1) * 0.5 * 0.25  # trapezoid area
+            out.append((p[clean], pos[clean], (p + pos[:, None] * nrm)[clean]))
+    return out
+
+
+@pytest.mark.parametrize("distorted", [False, True])
+def test_rendered_limb_edges_match_the_analytic_projection(distorted: bool) -> None:
+    robot = load_robot("gough_stewart")
+    setup = default_camera_setup(robot)
+    if distorted:
+        K = setup.model.K
+        model = CameraModel(K, np.array([-0.15, 0.05, 0.0005, -0.0004, 0.0]), 1024, 768)
+        setup = CameraSetup(model, setup.mount, setup.base_T_cam, setup.platform_T_pattern, setup.pattern)
+    T = robot.home_T
+    seg = robot.leg_segments(T)
+    image = _renderer(robot, setup, FLAT).render_radiance(T, seg)
+    cam_T_base = setup.cam_T_base(T)
+    seg_cam = seg @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+    results = _edge_offsets(image, setup, seg_cam, robot.leg_radius_m, FLAT.leg_albedo_dn, FLAT.background_dn)
+    measured = [r for r in results if len(r[1]) >= 10]
+    assert len(measured) >= 8, "most of the 12 limb edges must be clear of other objects somewhere"
+    worst = max(float(np.max(np.abs(off))) for _, off, _ in measured)
+    assert worst < 0.3, f"a rendered edge point is {worst:.3f} px from the analytic limb"
+    if not distorted:
+        # Fit a line to each rendered edge; it must lie within 0.3 px of the analytic line over the edge.
+        for p, _, q in measured:
+            vx, vy, x0, y0 = (
+                float(v) for v in cv2.fitLine(q.astype(np.float32), cv2.DIST_L2, 0, 1e-6, 1e-6).ravel()
+            )
+            dist_ends = np.abs((p[[0, -1], 0] - x0) * vy - (p[[0, -1], 1] - y0) * vx)
+            assert float(dist_ends.max()) < 0.3, f"fitted edge {dist_ends.round(3)} px from the analytic one"
+
+
+def _chessboard_pose(image: np.ndarray, setup: CameraSetup, true_cam_T_pattern: np.ndarray) -> np.ndarray:
+    pat = setup.pattern
+    ok, corners = cv2.findChessboardCorners(image, (pat.cols, pat.rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH)
+    assert ok, "the rendered chessboard is not found by OpenCV"
+    corners = cv2.cornerSubPix(
+        image, corners, (5, 5), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    ).reshape(-1, 2)
+    obj = pat.object_points()
+    proj = setup.model.project(obj @ true_cam_T_pattern[:3, :3].T + true_cam_T_pattern[:3, 3])
+    if np.linalg.norm(corners[0] - proj[0]) > np.linalg.norm(corners[-1] - proj[0]):
+        corners = corners[::-1]  # OpenCV may start from the other end of the board
+    ok, rvec, tvec = cv2.solvePnP(obj, corners, setup.model.K, setup.model.dist, flags=cv2.SOLVEPNP_ITERATIVE)
+    assert ok
+    est = np.eye(4)
+    est[:3, :3] = cv2.Rodrigues(rvec)[0]
+    est[:3, 3] = tvec.ravel()
+    return est
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pattern_pose_from_a_rendered_frame_by_solvepnp(seed: int) -> None:
+    robot = load_robot("gough_stewart")
+    setup = default_camera_setup(robot)
+    T = robot.home_T
+    renderer = _renderer(robot, setup, RenderOptions(sensor_noise_dn=1.0))  # textured background, noise
+    image = renderer.render(T, robot.leg_segments(T), np.random.default_rng(seed))
+    true = setup.cam_T_pattern(T)
+    est = _chessboard_pose(image, setup, true)
+    err = se3_log(inverse_pose(true) @ est)
+    dt_mm = 1e3 * float(np.linalg.norm(est[:3, 3] - true[:3, 3]))
+    dr_mrad = 1e3 * float(np.linalg.norm(err[3:]))
+    assert dt_mm < 0.2, f"translation error {dt_mm:.3f} mm at {np.linalg.norm(true[:3, 3]):.2f} m"
+    assert dr_mrad < 0.5, f"rotation error {dr_mrad:.3f} mrad"
+
+
+def test_apriltag_is_detected_with_its_id_and_corners() -> None:
+    robot = load_robot("gough_stewart")
+    setup = default_camera_setup(robot, pattern_kind="apriltag")
+    T = robot.home_T
+    image = _renderer(robot, setup, RenderOptions()).render(
+        T, robot.leg_segments(T), np.random.default_rng(0)
+    )
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), params)
+    corners, ids, _ = det.detectMarkers(image)
+    assert ids is not None and ids.ravel().tolist() == [setup.pattern.tag_id]
+    true = setup.cam_T_pattern(T)
+    obj = setup.pattern.object_points()
+    proj = setup.model.project(obj @ true[:3, :3].T + true[:3, 3])
+    err = np.linalg.norm(corners[0].reshape(4, 2) - proj, axis=1)
+    assert float(err.max()) < 0.3, f"tag corners {err.round(3)} px from the analytic projection"

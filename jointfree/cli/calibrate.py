@@ -1,0 +1,148 @@
+"""``jointfree calibrate``: joint-free self-calibration (paper 000 §4, §5.2) of a distance-leg robot.
+
+Simulated (``--sim``): the 2^n stretched/tucked configurations of the simulated robot (true geometry
+``--truth real``: the real hexapod of ../shared/data/real/hexapod_geometry.json; the config stays
+nominal), measured with ``--pose-noise`` per camera frame averaged over ``--frames``. With
+``--drivers`` the same procedure runs through the production CANopen bank against the HIL world
+(simulated CiA 402 drives on a virtual CAN bus, 1 kHz plant): legs are driven into their stops and the
+stall is detected from the camera pose — slow (minutes of simulated motion). ``--data FILE``
+calibrates from a recorded limit recording. ``--out FILE`` writes the calibrated robot TOML.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from jointfree.cli.common import parse_floats, print_json
+from jointfree.control.calibration.methods import METHODS
+from jointfree.control.calibration.procedure import DEFAULT_FRAMES, PAPER_POSE_NOISE
+from jointfree.control.calibration.run import run_calibration
+from jointfree.errors import ConfigError
+from jointfree.robots import load_robot
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="identify the joint centres from camera poses alone (self-calibration)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--robot", default="gough_stewart", help="shipped robot name or TOML path (nominal model)")
+    p.add_argument(
+        "--method", required=True, choices=METHODS, help="calibration method (paper 000 eqs 19–21, 29–30)"
+    )
+    p.add_argument("--sim", action="store_true", help="run the procedure on the simulated robot")
+    p.add_argument(
+        "--drivers",
+        action="store_true",
+        help="with --sim: run the procedure through the drivers (HIL world: plant, simulated CiA 402 "
+        "drives on a virtual CAN bus, the production CANopen bank; stall detection from the camera)",
+    )
+    p.add_argument(
+        "--truth", choices=("nominal", "real"), default="real", help="the simulator's true geometry"
+    )
+    p.add_argument(
+        "--pose-noise",
+        default=f"{PAPER_POSE_NOISE[0]},{PAPER_POSE_NOISE[1]}",
+        help="per-frame pose noise: position std (m), rotation std (rad); default paper 000's 0.5 mm, 1 mrad",
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=DEFAULT_FRAMES,
+        help=f"camera frames averaged per pose (default {DEFAULT_FRAMES})",
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
+    p.add_argument("--data", type=Path, help="calibrate from a recorded limit recording (JSON) instead")
+    p.add_argument("--record", type=Path, help="save the (simulated) limit recording to this JSON file")
+    p.add_argument("--out", type=Path, help="write the calibrated robot TOML here")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    noise = parse_floats(args.pose_noise, "--pose-noise", 2)
+    if noise.min() < 0:
+        raise ConfigError(
+            "command line", "--pose-noise", f"expected two numbers >= 0, got {args.pose_noise!r}"
+        )
+    if args.frames < 1:
+        raise ConfigError("command line", "--frames", f"expected an integer >= 1, got {args.frames}")
+    robot = load_robot(args.robot)
+    console = Console(stderr=True)
+    with Progress(
+        TextColumn("[bold]configurations"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=True,
+        disable=args.data is not None or not args.sim,
+    ) as bar:
+        task = bar.add_task("", total=None)
+
+        def progress(k: int, total: int, name: str) -> None:
+            bar.update(task, completed=k, total=total, description=name)
+
+        run = run_calibration(
+            robot,
+            args.method,
+            sim=args.sim,
+            truth=args.truth,
+            pose_noise=(float(noise[0]), float(noise[1])),
+            frames=args.frames,
+            seed=args.seed,
+            data_path=args.data,
+            drivers=args.drivers,
+            record_path=args.record,
+            out_path=args.out,
+            progress=progress,
+        )
+    report = run.report
+    if args.json:
+        print_json(report)
+        return 0
+    out = Console()
+    table = Table(
+        title=f"{robot.name}: {args.method} calibration from {report['n_configurations']} configurations"
+    )
+    for col in ("leg", "A (mm)", "±A (mm)", "B (mm)", "±B (mm)"):
+        table.add_column(col)
+    if "max_error_vs_truth_m" in report:
+        table.add_column("err A / B vs truth (mm)")
+    for leg in report["legs"]:
+        cells = [
+            str(leg["leg"]),
+            " ".join(f"{1e3 * v:.2f}" for v in leg["A"]),
+            " ".join(f"{1e3 * v:.2f}" for v in leg["A_std_m"]),
+            " ".join(f"{1e3 * v:.2f}" for v in leg["B"]),
+            " ".join(f"{1e3 * v:.2f}" for v in leg["B_std_m"]),
+        ]
+        if "A_error_vs_truth_m" in leg:
+            cells.append(f"{1e3 * leg['A_error_vs_truth_m']:.3f} / {1e3 * leg['B_error_vs_truth_m']:.3f}")
+        table.add_row(*cells)
+    out.print(table)
+    out.print(
+        f"residual RMS {report['residual_rms']:.3g} {report['residual_unit']}; condition ≤ {report['condition_max']:.3g}"
+    )
+    if report["skipped"]:
+        out.print(
+            f"skipped {len(report['skipped'])} unreachable configurations: " + "; ".join(report["skipped"])
+        )
+    if "max_error_vs_truth_m" in report:
+        out.print(
+            f"largest error vs truth {1e3 * report['max_error_vs_truth_m']:.3f} mm "
+            f"(nominal model: {1e3 * report['nominal_max_error_vs_truth_m']:.3f} mm)"
+        )
+    if "out" in report:
+        out.print(f"calibrated robot written to {report['out']}")
+    sys.stdout.flush()
+    return 0

@@ -1,0 +1,427 @@
+"""Pose of a planar pattern in the camera frame: chessboard, circle grid, AprilTag (tag36h11).
+
+Detection is OpenCV's (``findChessboardCornersSB`` / ``findChessboardCorners`` + ``cornerSubPix``,
+``findCirclesGrid`` with a tunable blob detector, ``cv2.aruco.ArucoDetector``); the pose is
+``cv2.solvePnP`` (IPPE for a plane, or iterative) refined by Levenberg–Marquardt
+(``cv2.solvePnPRefineLM``), and comes with its RMS reprojection error and, from the Jacobian of the
+reprojection (``cv2.projectPoints``), a first-order covariance of (rotation vector, translation).
+
+Pattern frames follow :class:`jointfree.vision.camera_setup.PatternSpec` (OpenCV's convention, so that
+``solvePnP`` gives ``cam_T_pattern`` directly): origin at the centre of the pattern, x to the right and y
+down as a viewer facing the print reads it, z = x × y into the plate. An AprilTag's frame is the
+same at the tag's centre, its corners in ``cv2.aruco`` order (top-left, top-right, bottom-right,
+bottom-left of the printed tag).
+
+Frame conventions of paper 000 eqs 16–17 (the sensor fixed frame f and mobile frame m):
+
+* eye-to-hand: the camera is the fixed frame and the pattern the mobile one: ``f_T_m = cam_T_pattern``;
+* eye-in-hand: the pattern is fixed and the camera moves with the platform: ``f_T_m = cam_T_pattern⁻¹``.
+
+:func:`sensor_pose` implements both; :func:`base_T_platform_from_pattern` adds known mounting transforms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, TypeAlias
+
+import cv2
+import numpy as np
+
+from jointfree.errors import CameraError, TrackingLost
+from jointfree.vision.camera_model import CameraModel
+from jointfree.vision.features import Measurement
+
+MOUNTS = ("eye_to_hand", "eye_in_hand")
+
+
+# -- pattern descriptions ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class Chessboard:
+    """``cols`` × ``rows`` inner corners (OpenCV ``patternSize``), squares of ``square_m`` m."""
+
+    cols: int
+    rows: int
+    square_m: float
+
+    def object_points(self) -> np.ndarray:
+        """(cols·rows, 3) inner corners in the pattern frame, m, row by row (OpenCV's order)."""
+        j, i = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
+        x = (j.ravel() - (self.cols - 1) / 2.0) * self.square_m
+        y = (i.ravel() - (self.rows - 1) / 2.0) * self.square_m
+        return np.column_stack([x, y, np.zeros_like(x)])
+
+
+@dataclass(frozen=True)
+class CircleGrid:
+    """``cols`` × ``rows`` circles ``spacing_m`` apart; ``asymmetric`` for OpenCV's staggered grid
+    (then ``spacing_m`` is the distance between neighbours on a diagonal's half, OpenCV's convention:
+    circle (i, j) at ((2j + i mod 2)·s, i·s))."""
+
+    cols: int
+    rows: int
+    spacing_m: float
+    asymmetric: bool = False
+    dark_blobs: bool = True
+
+    def object_points(self) -> np.ndarray:
+        """(cols·rows, 3) circle centres in the pattern frame, m, in ``findCirclesGrid`` order."""
+        j, i = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
+        x = (2 * j + i % 2).ravel() * self.spacing_m if self.asymmetric else j.ravel() * self.spacing_m
+        y = i.ravel() * self.spacing_m
+        pts = np.column_stack([x, y, np.zeros_like(x, dtype=float)]).astype(float)
+        pts[:, :2] -= pts[:, :2].mean(axis=0)
+        return pts
+
+
+@dataclass(frozen=True)
+class AprilTags:
+    """AprilTags of one family (default tag36h11) of side ``tag_size_m`` (the black square, as
+    ``cv2.aruco`` and ViSP measure it). ``layout`` maps tag id → pattern_T_tag (4, 4) for a multi-tag
+    board; without it each tag is its own pattern (:func:`detect_apriltags` + :func:`tag_poses`)."""
+
+    tag_size_m: float
+    family: str = "DICT_APRILTAG_36h11"
+    layout: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def tag_object_points(self) -> np.ndarray:
+        """(4, 3) corners of one tag in its own frame, ``cv2.aruco`` order."""
+        s = self.tag_size_m / 2.0
+        return np.array([[-s, -s, 0.0], [s, -s, 0.0], [s, s, 0.0], [-s, s, 0.0]])
+
+
+Pattern: TypeAlias = Chessboard | CircleGrid | AprilTags
+
+
+def pattern_from_spec(spec: Any) -> Pattern:
+    """A :class:`jointfree.vision.camera_setup.PatternSpec` (chessboard or apriltag) → a pattern here."""
+    kind = getattr(spec, "kind", None)
+    if kind == "chessboard":
+        return Chessboard(int(spec.cols), int(spec.rows), float(spec.square_m))
+    if kind == "apriltag":
+        return AprilTags(float(spec.tag_size_m), layout={int(spec.tag_id): np.eye(4)})
+    raise CameraError(f"pattern pose: no pattern to detect (kind {kind!r})")
+
+
+# -- results ----------------------------------------------------------------------------------
+@dataclass
+class PatternPose:
+    """A pattern pose and how good it is.
+
+    Attributes:
+        cam_T_pattern: (4, 4) pattern frame in the camera frame, m.
+        reprojection_error_px: RMS distance between detected and reprojected points, px.
+        n_points: points used.
+        image_points: (k, 2) detected points, px.
+        object_points: (k, 3) the same points in the pattern frame, m.
+        covariance: (6, 6) first-order covariance of (rotation vector (rad), translation (m)) from the
+            reprojection Jacobian and the residual variance, or None when under-determined.
+        ids: tag ids used (AprilTags), else empty.
+    """
+
+    cam_T_pattern: np.ndarray
+    reprojection_error_px: float
+    n_points: int
+    image_points: np.ndarray
+    object_points: np.ndarray
+    covariance: np.ndarray | None = None
+    ids: list[int] = field(default_factory=list)
+
+    @property
+    def position_std_m(self) -> np.ndarray | None:
+        """(3,) standard deviations of the translation, m (from :attr:`covariance`)."""
+        return None if self.covariance is None else np.sqrt(np.diag(self.covariance)[3:])
+
+    @property
+    def rotation_std_rad(self) -> np.ndarray | None:
+        """(3,) standard deviations of the rotation vector, rad."""
+        return None if self.covariance is None else np.sqrt(np.diag(self.covariance)[:3])
+
+    def to_measurement(self, timestamp_s: float) -> Measurement:
+        q = {"pattern_points": float(self.n_points), "pattern_rms_px": self.reprojection_error_px}
+        if self.covariance is not None:
+            q["pattern_pos_std_m"] = float(np.sqrt(np.trace(self.covariance[3:, 3:])))
+        return Measurement(
+            timestamp_s=float(timestamp_s),
+            cam_T_pattern=self.cam_T_pattern.copy(),
+            quality=q,
+            reprojection_error_px=self.reprojection_error_px,
+        )
+
+
+# -- detection --------------------------------------------------------------------------------
+def _grey(image: Any) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim != 2 or img.size == 0:
+        raise CameraError(f"pattern detection: expected a grey H×W image, got shape {img.shape}")
+    if img.dtype != np.uint8:
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    return img
+
+
+def detect_chessboard(image: Any, cols: int, rows: int, *, sector_based: bool = False) -> np.ndarray | None:
+    """Inner corners (cols·rows, 2), px, or None when the board is not found.
+
+    Default: ``findChessboardCorners`` then ``cornerSubPix`` (window sized to the squares, at most
+    23×23 px); ``sector_based`` uses
+    ``findChessboardCornersSB`` (more robust to blur and lighting, its own sub-pixel refinement).
+    """
+    img = _grey(image)
+    size = (int(cols), int(rows))
+    if sector_based:
+        ok, corners = cv2.findChessboardCornersSB(
+            img, size, flags=cv2.CALIB_CB_EXHAUSTIVE + cv2.CALIB_CB_ACCURACY
+        )
+        return np.asarray(corners, dtype=float).reshape(-1, 2) if ok else None
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE
+    ok, corners = cv2.findChessboardCorners(img, size, flags=flags)
+    if not ok:
+        return None
+    # The refinement window must stay inside one square: a window wider than the squares converges
+    # onto the wrong saddle (boards seen small, as on a robot platform). Half-size = 40 % of the spacing.
+    c = corners.reshape(-1, 2).astype(float)
+    grid = c.reshape(int(rows), int(cols), 2)
+    spacing = min(
+        float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))),
+        float(np.median(np.linalg.norm(np.diff(grid, axis=0), axis=2))),
+    )
+    half = int(np.clip(np.floor(0.4 * spacing), 2, 11))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+    corners = cv2.cornerSubPix(img, corners.astype(np.float32), (half, half), (-1, -1), criteria)
+    return np.asarray(corners, dtype=float).reshape(-1, 2)
+
+
+def blob_detector_params(
+    *, min_area_px: float = 20.0, max_area_px: float = 20000.0, dark_blobs: bool = True
+) -> Any:
+    """``cv2.SimpleBlobDetector_Params`` for dots: area range, circularity ≥ 0.6, convexity ≥ 0.8."""
+    p = cv2.SimpleBlobDetector_Params()  # type: ignore[attr-defined]
+    p.filterByArea = True
+    p.minArea = float(min_area_px)
+    p.maxArea = float(max_area_px)
+    p.filterByCircularity = True
+    p.minCircularity = 0.6
+    p.filterByConvexity = True
+    p.minConvexity = 0.8
+    p.filterByInertia = True
+    p.minInertiaRatio = 0.1
+    p.filterByColor = True
+    p.blobColor = 0 if dark_blobs else 255
+    p.minThreshold = 10
+    p.maxThreshold = 245
+    p.thresholdStep = 10
+    return p
+
+
+def detect_circle_grid(image: Any, grid: CircleGrid, *, blob_params: Any = None) -> np.ndarray | None:
+    """Circle centres (cols·rows, 2), px, or None. Tries the given (or default) blob detector, then the
+    same with relaxed area limits, then with the clustering algorithm."""
+    img = _grey(image)
+    size = (int(grid.cols), int(grid.rows))
+    base = cv2.CALIB_CB_ASYMMETRIC_GRID if grid.asymmetric else cv2.CALIB_CB_SYMMETRIC_GRID
+    attempts = [blob_params or blob_detector_params(dark_blobs=grid.dark_blobs)]
+    attempts.append(
+        blob_detector_params(min_area_px=5.0, max_area_px=img.size / 4.0, dark_blobs=grid.dark_blobs)
+    )
+    for params in attempts:
+        detector = cv2.SimpleBlobDetector_create(params)  # type: ignore[attr-defined]
+        for flags in (base, base | cv2.CALIB_CB_CLUSTERING):
+            ok, centers = cv2.findCirclesGrid(img, size, flags=flags, blobDetector=detector)
+            if ok:
+                return np.asarray(centers, dtype=float).reshape(-1, 2)
+    return None
+
+
+def detect_apriltags(image: Any, family: str = "DICT_APRILTAG_36h11") -> dict[int, np.ndarray]:
+    """Tags found: id → (4, 2) corners, px (``cv2.aruco`` order), AprilTag corner refinement."""
+    img = _grey(image)
+    if not hasattr(cv2.aruco, family):
+        raise CameraError(f"AprilTag detection: unknown cv2.aruco dictionary {family!r}")
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, family))
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_APRILTAG
+    detector = cv2.aruco.ArucoDetector(dictionary, params)
+    corners, ids, _ = detector.detectMarkers(img)
+    if ids is None:
+        return {}
+    return {int(i): np.asarray(c, dtype=float).reshape(4, 2) for i, c in zip(ids.ravel(), corners)}
+
+
+# -- pose -------------------------------------------------------------------------------------
+def _pose_matrix(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=float).reshape(3))[0]
+    T[:3, 3] = np.asarray(tvec, dtype=float).reshape(3)
+    return T
+
+
+def solve_pose(
+    camera: CameraModel,
+    object_points: Any,
+    image_points: Any,
+    *,
+    method: str = "ippe",
+    ids: list[int] | None = None,
+    reject_outliers: bool = True,
+) -> PatternPose:
+    """cam_T_pattern from k ≥ 4 correspondences (object (k, 3) m, image (k, 2) px of the real image).
+
+    ``method``: ``ippe`` (planar; OpenCV's IPPE, then LM) or ``iterative`` (any 3-D layout; then LM).
+    ``reject_outliers``: with more than 8 points, points off by > 3 σ and > 0.5 px are dropped once and
+    the pose solved again (``n_points`` says how many were used).
+    Raises :class:`TrackingLost` when the points are too few or the solver fails.
+    """
+    obj = np.asarray(object_points, dtype=float).reshape(-1, 3)
+    img = np.asarray(image_points, dtype=float).reshape(-1, 2)
+    if len(obj) != len(img):
+        raise ValueError(f"solve_pose: {len(obj)} object points but {len(img)} image points")
+    if len(obj) < 4:
+        raise TrackingLost(f"pattern pose: {len(obj)} points, at least 4 are needed")
+    if method not in ("ippe", "iterative"):
+        raise ValueError(f"solve_pose: method must be 'ippe' or 'iterative', got {method!r}")
+    flag = cv2.SOLVEPNP_IPPE if method == "ippe" else cv2.SOLVEPNP_ITERATIVE
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=flag)
+    if not ok:
+        raise TrackingLost("pattern pose: cv2.solvePnP found no solution")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+    proj, jac = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
+    res = proj.reshape(-1, 2) - img
+    if reject_outliers and len(obj) > 8:
+        # Corners displaced by something in front of the pattern (a leg crossing the plate) fit
+        # badly: drop points beyond 3 σ (σ from the median residual) and 0.5 px, then solve again.
+        r = np.linalg.norm(res, axis=1)
+        bad = r > max(0.5, 3.0 * 1.4826 * float(np.median(r)))
+        if bad.any():
+            if np.count_nonzero(~bad) < max(4, len(obj) // 2):
+                raise TrackingLost(
+                    f"pattern pose: {np.count_nonzero(bad)} of {len(obj)} points disagree with any pose (occluded?)"
+                )
+            return solve_pose(
+                camera, obj[~bad], img[~bad], method=method, ids=ids, reject_outliers=False
+            )
+    rms = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
+    cov = None
+    dof = 2 * len(obj) - 6
+    if dof > 0:
+        J = jac[:, :6]  # d(projection)/d(rvec, tvec)
+        sigma2 = float(np.sum(res**2)) / dof
+        JtJ = J.T @ J
+        if np.linalg.cond(JtJ) < 1e12:
+            cov = np.linalg.inv(JtJ) * sigma2
+    T = _pose_matrix(rvec, tvec)
+    if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
+        raise TrackingLost("pattern pose: the solution puts the pattern behind the camera")
+    return PatternPose(T, rms, len(obj), img, obj, cov, list(ids or []))
+
+
+def estimate_pose(image: Any, camera: CameraModel, pattern: Pattern, *, method: str = "ippe") -> PatternPose:
+    """Detect ``pattern`` in ``image`` and return its pose; :class:`TrackingLost` when it is not found.
+
+    For :class:`AprilTags` with a ``layout``, every visible tag of the layout contributes its four
+    corners (one pose of the whole board); without a layout, the largest visible tag is used.
+    """
+    _check_size(image, camera)
+    if isinstance(pattern, Chessboard):
+        pts = detect_chessboard(image, pattern.cols, pattern.rows)
+        if pts is None:
+            raise TrackingLost(f"chessboard {pattern.cols}×{pattern.rows} not found in the image")
+        return solve_pose(camera, pattern.object_points(), pts, method=method)
+    if isinstance(pattern, CircleGrid):
+        pts = detect_circle_grid(image, pattern)
+        if pts is None:
+            raise TrackingLost(f"circle grid {pattern.cols}×{pattern.rows} not found in the image")
+        return solve_pose(camera, pattern.object_points(), pts, method=method)
+    tags = detect_apriltags(image, pattern.family)
+    if pattern.layout:
+        use = [i for i in sorted(tags) if i in pattern.layout]
+        if not use:
+            raise TrackingLost(
+                f"none of the AprilTags {sorted(pattern.layout)} is visible (seen: {sorted(tags)})"
+            )
+        local = pattern.tag_object_points()
+        obj = np.concatenate([local @ pattern.layout[i][:3, :3].T + pattern.layout[i][:3, 3] for i in use])
+        img = np.concatenate([tags[i] for i in use])
+        return solve_pose(camera, obj, img, method=method, ids=use)
+    if not tags:
+        raise TrackingLost("no AprilTag found in the image")
+    best = max(tags, key=lambda i: cv2.contourArea(tags[i].astype(np.float32)))
+    return solve_pose(camera, pattern.tag_object_points(), tags[best], method=method, ids=[best])
+
+
+def tag_poses(
+    image: Any, camera: CameraModel, tags: AprilTags, *, method: str = "ippe"
+) -> dict[int, PatternPose]:
+    """Every visible tag's own pose: id → cam_T_tag."""
+    _check_size(image, camera)
+    found = detect_apriltags(image, tags.family)
+    local = tags.tag_object_points()
+    return {i: solve_pose(camera, local, c, method=method, ids=[i]) for i, c in sorted(found.items())}
+
+
+def measure_pattern(image: Any, camera: CameraModel, pattern: Pattern, timestamp_s: float) -> Measurement:
+    """A :class:`Measurement` with ``cam_T_pattern`` (None when the pattern is not found — never a guess)."""
+    try:
+        return estimate_pose(image, camera, pattern).to_measurement(timestamp_s)
+    except TrackingLost:
+        return Measurement(timestamp_s=float(timestamp_s), quality={"pattern_lost": 1.0})
+
+
+def _check_size(image: Any, camera: CameraModel) -> None:
+    shape = np.asarray(image).shape
+    if shape[:2] != (camera.height, camera.width):
+        raise CameraError(
+            f"pattern pose: image is {shape[1] if len(shape) > 1 else '?'}×{shape[0]}, "
+            f"the camera model is {camera.width}×{camera.height}"
+        )
+
+
+# -- frames (paper 000 eqs 16–17) -------------------------------------------------------------
+def _inv(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def sensor_pose(cam_T_pattern: Any, mount: str) -> np.ndarray:
+    """f_T_m of paper 000: eye-to-hand (eq 16) ``cam_T_pattern``; eye-in-hand (eq 17) its inverse
+    ``pattern_T_cam`` (the pattern is then the fixed frame and the camera the mobile one)."""
+    T = np.asarray(cam_T_pattern, dtype=float)
+    if mount == "eye_to_hand":
+        return T.copy()
+    if mount == "eye_in_hand":
+        return _inv(T)
+    raise ValueError(f"sensor_pose: mount must be one of {MOUNTS}, got {mount!r}")
+
+
+def base_T_platform_from_pattern(
+    cam_T_pattern: Any,
+    mount: str,
+    *,
+    base_T_cam: Any = None,
+    platform_T_pattern: Any = None,
+    platform_T_cam: Any = None,
+    base_T_pattern: Any = None,
+) -> np.ndarray:
+    """The platform pose in the base frame from a pattern pose and the mount's fixed transforms.
+
+    eye-to-hand: base_T_platform = base_T_cam · cam_T_pattern · platform_T_pattern⁻¹;
+    eye-in-hand: base_T_platform = base_T_pattern · cam_T_pattern⁻¹ · platform_T_cam⁻¹.
+    """
+    T = np.asarray(cam_T_pattern, dtype=float)
+    if mount == "eye_to_hand":
+        if base_T_cam is None or platform_T_pattern is None:
+            raise ValueError("eye_to_hand needs base_T_cam and platform_T_pattern")
+        return np.asarray(base_T_cam, dtype=float) @ T @ _inv(np.asarray(platform_T_pattern, dtype=float))
+    if mount == "eye_in_hand":
+        if platform_T_cam is None or base_T_pattern is None:
+            raise ValueError("eye_in_hand needs platform_T_cam and base_T_pattern")
+        return (
+            np.asarray(base_T_pattern, dtype=float) @ _inv(T) @ _inv(np.asarray(platform_T_cam, dtype=float))
+        )
+    raise ValueError(f"base_T_platform_from_pattern: mount must be one of {MOUNTS}, got {mount!r}")
