@@ -483,27 +483,35 @@ class ServoLoop:
         if sup.stop is None:
             sup.check_health(health, now)
         meas = None
+        sup.skip = False
         if sup.stop is None:
             try:
                 meas = self.measure(frame)
             except TrackingLost as exc:
-                sup.trip("tracking-lost", str(exc), now)
+                sup.tracking_lost(str(exc), now)
             except (ValueError, FloatingPointError) as exc:
                 sup.trip("nan-features", f"vision failed on the frame: {exc}", now)
-        if sup.stop is None:
-            sup.check_measurement(meas, now)
+            else:
+                sup.check_measurement(meas, now)
         # 3. Law (it never raises on a runtime condition; a stop comes back as a reason).
         out = None
-        if sup.stop is None:
+        if sup.stop is None and not sup.skip:
             try:
                 out = self.law.compute(meas)
             except TrackingLost as exc:
-                sup.trip("tracking-lost", str(exc), now)
+                sup.tracking_lost(str(exc), now)
             except KinematicsError as exc:
                 sup.trip("singularity", f"the law cannot compute a command: {exc}", now)
+            reason = getattr(out, "stop_reason", None)
+            if reason and LAW_REASONS.get(str(reason)) == "tracking-lost":
+                # the law lost what it needs in this frame: bridged like a lost feature, then a stop
+                sup.tracking_lost(getattr(out, "stop_message", "") or f"law: {reason}", now)
+                out = None
+        if sup.skip:
+            self._pending_events.extend(sup.warnings[-1:])
         # 4. The measured pose (the law's own estimate when it has one) and the joints it implies.
         T_meas = q_est = None
-        if sup.stop is None:
+        if sup.stop is None and not sup.skip:
             T_meas = getattr(out, "base_T_platform", None)
             if T_meas is None or not np.all(np.isfinite(T_meas)):
                 T_meas = self.pose_of(meas)
@@ -553,7 +561,13 @@ class ServoLoop:
             )
         if cond is not None:
             self.result.max_condition_number = max(self.result.max_condition_number or 0.0, cond)
-        sent = check.qdot if check is not None else np.zeros(self.robot.n_legs)
+        # A bridged frame sends nothing: the drives hold the last command (None in the log, so the
+        # diagnosis CSV's zero-order hold is exactly what the drives did).
+        sent = (
+            check.qdot
+            if check is not None
+            else (None if sup.skip and sup.stop is None else np.zeros(self.robot.n_legs))
+        )
         self._record(
             frame,
             meas,
@@ -587,7 +601,7 @@ class ServoLoop:
         T_meas: np.ndarray | None,
         q_est: np.ndarray | None,
         out: Any,
-        sent: np.ndarray,
+        sent: np.ndarray | None,
         scale: float,
         qdot_law: np.ndarray | None,
         health: Any = None,

@@ -218,6 +218,53 @@ def hexapod_pose_servo(
     return runs
 
 
+SHIPPED_EFFECTS = (
+    "hexapod_paper_5_3"  # configs/effects/: delay, lag, gain errors, deadband, saturation 20 mm/s, backlash
+)
+SHIPPED_SPEED_LIMIT_M_S = 0.018  # just under the effects' 20 mm/s saturation
+
+
+def hexapod_pose_servo_shipped_effects(*, duration_s: float = 15.0, seed: int = 0) -> list[Run]:
+    """Case a′: the same start and target with the simulator's shipped hexapod effects file, whose
+    actuators saturate at 20 mm/s: λ = 3 and 8 with the drives saturating joint by joint, then with
+    this project's whole-command limit just below the saturation (the direction, hence the screw, kept)."""
+    from jointfree.config import resolve_config
+    from jointfree.sim_backends.effects import load_effects
+
+    robot = load_robot("gough_stewart")
+    setup = default_camera_setup(robot)
+    start, target = robot.pose(HEXAPOD_START), robot.pose(HEXAPOD_TARGET)
+    effects = load_effects(resolve_config(SHIPPED_EFFECTS, "effects"))
+    lim = Limits(max_joint_velocity=SHIPPED_SPEED_LIMIT_M_S)
+    runs = []
+    for label, gain, limits in (
+        ("λ=3", 3.0, None),
+        ("λ=8", 8.0, None),
+        ("λ=3, limit", 3.0, lim),
+        ("λ=8, limit", 8.0, lim),
+    ):
+        cam = GeometricFeatureCamera(
+            robot, setup, pose_noise=HEXAPOD_POSE_NOISE, rng=np.random.default_rng(seed)
+        )
+        runs.append(
+            _run(
+                robot,
+                "pose",
+                setup,
+                start,
+                target,
+                gain=gain,
+                duration_s=duration_s,
+                rate_hz=100.0,
+                feature_camera=cam,
+                effects=effects,
+                label=label,
+                limits=limits,
+            )
+        )
+    return runs
+
+
 # -- b, c -------------------------------------------------------------------------------------------------
 
 
@@ -404,6 +451,24 @@ def report() -> str:
         "   Overshoot: largest excursion past the target along the approach (with noise, jitter included); off-screw:"
     )
     w("   largest distance of the platform from the ideal decoupled screw while the error is above 5 %.")
+    w("")
+
+    w(
+        f"a′. Same, with the simulator's shipped effects ({SHIPPED_EFFECTS}.toml: 2 ms delay, 15 ms lag, gain errors, 0.2 mm/s"
+    )
+    w(
+        f"    deadband, 20 mm/s saturation, 0.3 mm backlash), 15 s; 'limit' = whole-command joint limit {SHIPPED_SPEED_LIMIT_M_S * 1e3:g} mm/s"
+    )
+    w(f"   {'gain':22s} {'final mm':>8s} {'mrad':>6s} {'t90 s':>6s} {'off-screw mm':>12s}")
+    for r in hexapod_pose_servo_shipped_effects():
+        p, o = r.final_errors
+        w(
+            f"   {r.label:22s} {p * 1e3:8.2f} {o * 1e3:6.2f} {r.time_to(0.1):6.2f} {r.screw_path_deviation_m() * 1e3:12.2f}"
+        )
+    w(
+        "   Saturating drives clip each joint separately and bend the path off the screw; scaling the whole command"
+    )
+    w("   keeps it. The small deadband here leaves sub-millimetre errors whatever the gain.")
     w("")
 
     b = hexapod_leg_edge()

@@ -218,21 +218,21 @@ LAW_NAMES = ("pose", "leg-direction", "leg-edge", "line")
 def default_start_target(robot: ParallelRobot) -> tuple[np.ndarray, np.ndarray]:
     """Default start and target pose components (dof,).
 
-    Hexapod: target home, start 0.0942 m and 0.312 rad away from it (paper 000 Table 1's initial
-    errors), chosen inside the joint limits with a 32 mm margin. Others: home as target and a start
-    sampled (fixed seed) well inside the limits.
+    Hexapod: the pair of :mod:`jointfree.control.reproductions` (case a), 0.0942 m and 0.312 rad apart
+    (paper 000 Table 1's initial errors), inside the joint limits and with the pattern detectable on
+    rendered frames all along the screw path. Others: home as target and a start sampled (fixed seed)
+    well inside the limits.
     """
     home = robot.components(robot.home_T)
     if robot.kind == "gough_stewart" and robot.n_legs == 6:
-        start = np.array([0.0908, 0.023, 0.5557, 0.0807, -0.3005, 0.0226])
-        start[:3] += home[:3] - np.array([0.0, 0.0, 0.565544173])
-        T = robot.pose(start)
-        if np.all(robot.within_limits(robot.ikm(T), margin=0.005)):
-            return start, home
+        from jointfree.control.reproductions import HEXAPOD_START, HEXAPOD_TARGET
+
+        start, target = np.array(HEXAPOD_START, dtype=float), np.array(HEXAPOD_TARGET, dtype=float)
+        if all(np.all(robot.within_limits(robot.ikm(robot.pose(c)), margin=0.005)) for c in (start, target)):
+            return start, target
     rng = np.random.default_rng(12345)
-    T = robot.sample_poses(
-        rng, 1, spread=0.6, margin=0.1 * float(np.min(np.ptp(robot.joint_limits, axis=1)))
-    )[0]
+    margin = 0.1 * float(np.min(np.ptp(robot.joint_limits, axis=1)))
+    T = robot.sample_poses(rng, 1, spread=0.6, margin=margin)[0]
     return robot.components(T), home
 
 
@@ -849,35 +849,34 @@ def _rendered_pattern_measure(setup: Any) -> Callable[[Any], Any]:
     return measure
 
 
-def run_sim(
-    cfg: SimConfig,
-    *,
-    session_dir: str | Any | None = None,
-    on_cycle: Callable[[dict[str, Any]], None] | None = None,
-) -> RunOutcome:
-    """One simulated run of the closed loop (see the module docstring); returns summary and result.
+@dataclass
+class PreparedSim:
+    """A validated simulated run, nothing built yet (see :func:`prepare_sim`)."""
 
-    Everything is validated before the world is built. Faults in ``cfg.inject`` are applied at their
-    exact simulation time. The session (when ``session_dir`` is given) is complete up to the end — or
-    up to the last cycle before a crash.
-    """
-    import time
-    import uuid
-    from pathlib import Path
+    robot: ParallelRobot
+    start_c: np.ndarray
+    target_c: np.ndarray
+    start_T: np.ndarray
+    target_T: np.ndarray
+    effects: list[Any]
+    setup: Any
+    law: Any
+    overrides: dict[str, Any]
+    period: float
+    limits: Any
+    resolved: dict[str, Any]
 
-    from jointfree.clock import VirtualClock
-    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop
-    from jointfree.control.session import SessionWriter
-    from jointfree.control.supervisor import Supervisor
-    from jointfree.drivers.canopen_bank import CanopenBank
+
+def prepare_sim(cfg: SimConfig) -> PreparedSim:
+    """Validate every option of a simulated run and build what needs no world (robot, camera setup,
+    law, supervisor limits, the resolved config). Raises a :class:`jointfree.errors.JointfreeError`
+    naming what is wrong; nothing is opened or moved."""
     from jointfree.robots import load_robot
     from jointfree.sim_backends.camera_geometric import GeometricNoise
     from jointfree.sim_backends.effects import EffectSpec, load_effects
-    from jointfree.sim_backends.hil import HilWorld, resolve_axes
-    from jointfree.sim_backends.sim_camera import make_sim_camera
+    from jointfree.sim_backends.hil import resolve_axes
     from jointfree.vision.camera_setup import load_camera_setup
 
-    wall0 = time.perf_counter()
     # -- validate everything first ------------------------------------------------------------
     robot = load_robot(cfg.robot)
     if cfg.camera not in ("geometric", "rendered"):
@@ -909,7 +908,6 @@ def run_sim(
     else:
         effects = load_effects(cfg.effects)
     setup = load_camera_setup(robot)
-    law_ref: list[Any] = []
     # The law is built at once (refusing an uncontrollable one before anything exists); leg laws get
     # their initial pose guess from the pattern on the first frame (below) and are built again then.
     law = build_law(cfg, robot, setup, target_T, None)
@@ -933,6 +931,48 @@ def run_sim(
         limits.heartbeat_timeout_s = 3.5 * hb_ms / 1000.0
     resolved = _sim_resolved(cfg, robot, start_c, target_c, effects, law, limits)
     resolved["camera"]["fps"] = fps_used
+
+    return PreparedSim(
+        robot, start_c, target_c, start_T, target_T, effects, setup, law, overrides, period, limits, resolved
+    )
+
+
+def run_sim(
+    cfg: SimConfig,
+    *,
+    session_dir: str | Any | None = None,
+    on_cycle: Callable[[dict[str, Any]], None] | None = None,
+) -> RunOutcome:
+    """One simulated run of the closed loop (see the module docstring); returns summary and result.
+
+    Everything is validated before the world is built. Faults in ``cfg.inject`` are applied at their
+    exact simulation time. The session (when ``session_dir`` is given) is complete up to the end — or
+    up to the last cycle before a crash.
+    """
+    import time
+    import uuid
+    from pathlib import Path
+
+    from jointfree.clock import VirtualClock
+    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop
+    from jointfree.control.session import SessionWriter
+    from jointfree.control.supervisor import Supervisor
+    from jointfree.drivers.canopen_bank import CanopenBank
+    from jointfree.sim_backends.hil import HilWorld
+    from jointfree.sim_backends.sim_camera import make_sim_camera
+
+    wall0 = time.perf_counter()
+    prep = prepare_sim(cfg)  # everything validated before anything is built
+    robot, start_T, target_T, effects, setup, law = (
+        prep.robot,
+        prep.start_T,
+        prep.target_T,
+        prep.effects,
+        prep.setup,
+        prep.law,
+    )
+    overrides, period, limits, resolved = prep.overrides, prep.period, prep.limits, prep.resolved
+    law_ref: list[Any] = []
 
     # -- build the world, the drives' bus, the controller's bank ----------------------------------
     clock = VirtualClock()
@@ -1067,13 +1107,21 @@ def run_sim(
     finally:
         if session is not None:
             session.close()
-        if bank is not None:
-            bank.close()
-        if world is not None:
-            world.close()
+        for part in (bank, world):
+            if part is not None:
+                _close_quietly(part.close)
         if ctrl_bus is not None:
-            ctrl_bus.shutdown()
-        tap.close()
+            _close_quietly(ctrl_bus.shutdown)
+        _close_quietly(tap.close)
+
+
+def _close_quietly(close: Callable[[], Any]) -> None:
+    import logging
+
+    try:
+        close()
+    except Exception as exc:  # cleanup after the run: report, never raise over the run's outcome
+        logging.getLogger(__name__).warning("closing %s: %s: %s", close, type(exc).__name__, exc)
 
 
 def _setup_fps(setup: Any) -> float:
@@ -1216,7 +1264,7 @@ def _summary(
 # --------------------------------------------------------------------------------------------------
 # Hardware runs
 # --------------------------------------------------------------------------------------------------
-class BankCanTap:
+class BankCanTap(can.Listener):
     """The session's CAN log on a real (or cross-process) bus: every frame the bank's canopen network
     sends (its ``send_message`` is wrapped) and every frame it receives (a listener on its notifier),
     stamped on the run clock. Thread-safe: the notifier thread appends, the loop drains."""
@@ -1268,7 +1316,7 @@ class BankCanTap:
     def stop(self) -> None:
         pass
 
-    def drain(self) -> list[can.Message]:
+    def drain(self) -> list[can.Message]:  # CanTap protocol
         with self._lock:
             out, self._frames = self._frames, []
         out.sort(key=lambda m: m.timestamp)
@@ -1382,7 +1430,9 @@ def run_servo(
     finally:
         if session is not None:
             session.close()
+        # Cleanup must never hide the run's own outcome or error (e.g. a notifier error re-raised by
+        # canopen on disconnect): each part is closed on its own.
         if bank is not None:
-            bank.close()
+            _close_quietly(bank.close)
         if own_camera and camera is not None:
-            camera.close()
+            _close_quietly(camera.close)

@@ -62,6 +62,8 @@ class SupervisorLimits:
         heartbeat_timeout_s: a drive silent for longer is ``heartbeat-loss``.
         max_lost_legs: legs (any edge lost) the law may run without; one more is ``tracking-lost``.
         needs_pattern: the law uses the pattern pose (pose servoing): losing it is ``tracking-lost``.
+        tracking_timeout_s: how long lost features are bridged (no new command) before
+            ``tracking-lost``; 0 = at once. :func:`limits_from_section` defaults it to the frame timeout.
     """
 
     frame_timeout_s: float
@@ -78,6 +80,7 @@ class SupervisorLimits:
     heartbeat_timeout_s: float = 0.5
     max_lost_legs: int = 0
     needs_pattern: bool = False
+    tracking_timeout_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0 < self.cond_slow < self.cond_stop):
@@ -99,7 +102,7 @@ def limits_from_section(
     """Read a ``[limits]`` table (setup files, robot ``[control]``) into :class:`SupervisorLimits`.
 
     Keys (all optional): ``max_joint_velocity`` (number or n numbers), ``max_joint_accel``,
-    ``joint_margin``, ``frame_timeout_s``, ``lookahead_s``, ``workspace_lower``/``workspace_upper`` (dof
+    ``joint_margin``, ``frame_timeout_s``, ``tracking_timeout_s``, ``lookahead_s``, ``workspace_lower``/``workspace_upper`` (dof
     numbers, pose components), ``cond_slow``, ``cond_stop``, ``heartbeat_timeout_s``, ``max_lost_legs``.
     Unknown keys are rejected.
     """
@@ -130,6 +133,7 @@ def limits_from_section(
         raise sec.error("cond_stop", f"must be above cond_slow ({cond_slow}), got {cond_stop}")
     hb = sec.number("heartbeat_timeout_s", 0.5, positive=True)
     lost = sec.integer("max_lost_legs", default_max_lost_legs, min_value=0, max_value=n)
+    tracking_timeout = sec.number("tracking_timeout_s", frame_timeout, min_value=0.0)
     sec.finish()
     assert vmax is not None and margin is not None
     return SupervisorLimits(
@@ -147,6 +151,7 @@ def limits_from_section(
         heartbeat_timeout_s=hb,
         max_lost_legs=lost,
         needs_pattern=needs_pattern,
+        tracking_timeout_s=tracking_timeout,
     )
 
 
@@ -202,6 +207,8 @@ class Supervisor:
         self.stop: StopDecision | None = None
         self.last_frame_t: float | None = None
         self.start_t: float | None = None
+        self.last_tracked_t: float | None = None
+        self.skip = False
         self.prev_qdot: np.ndarray | None = None
         self.warnings: list[str] = []
         self.max_scale_cut = 1.0
@@ -223,6 +230,7 @@ class Supervisor:
         """Arm the frame timeout at the loop's start."""
         self.last_frame_t = t_s
         self.start_t = t_s
+        self.last_tracked_t = t_s
 
     def check_frame(self, frame_t_s: float | None, now_s: float) -> StopDecision | None:
         """A frame arrived at ``frame_t_s`` (None: the read timed out) — trip on a stall."""
@@ -235,23 +243,37 @@ class Supervisor:
         return None
 
     def check_measurement(self, meas: Any, now_s: float) -> StopDecision | None:
-        """NaN/inf features, a lost pattern, or more lost legs than the law can run without."""
+        """NaN/inf features (a stop at once), a lost pattern, or more lost legs than the law can run
+        without (:meth:`tracking_lost`). :attr:`skip` tells the loop to send nothing this cycle."""
+        self.skip = False
         if meas is None:
-            return self.trip("tracking-lost", "vision returned no measurement", now_s)
+            return self.tracking_lost("vision returned no measurement", now_s)
         if not meas.is_finite():
             return self.trip(
                 "nan-features", "NaN or inf in the measured features (never sent to a drive)", now_s
             )
         if self.limits.needs_pattern and meas.cam_T_pattern is None:
-            return self.trip("tracking-lost", "the pattern is lost (pose servoing needs it)", now_s)
+            return self.tracking_lost("the pattern is lost (pose servoing needs it)", now_s)
         lost = lost_legs(meas)
         if lost and len(lost) > self.limits.max_lost_legs:
             legs = ", ".join(str(i + 1) for i in lost)
-            return self.trip(
-                "tracking-lost",
+            return self.tracking_lost(
                 f"lost leg(s) {legs}: more than the {self.limits.max_lost_legs} this law can run without",
                 now_s,
             )
+        self.last_tracked_t = now_s
+        return None
+
+    def tracking_lost(self, message: str, now_s: float) -> StopDecision | None:
+        """Features lost in this frame. Like a late frame, it is tolerated for ``tracking_timeout_s``
+        (the drives keep the last command, nothing new is sent: :attr:`skip`); then ``tracking-lost``.
+        With the default timeout (the frame timeout) one bad frame is bridged, two are not."""
+        last = self.last_tracked_t if self.last_tracked_t is not None else now_s
+        if now_s - last >= self.limits.tracking_timeout_s - 1e-9 or self.limits.tracking_timeout_s <= 0:
+            return self.trip("tracking-lost", message, now_s)
+        self.skip = True
+        self.warnings.append(f"{now_s:.3f} s: {message} (bridged)")
+        del self.warnings[:-20]
         return None
 
     def check_health(self, health: Any, now_s: float) -> StopDecision | None:

@@ -151,3 +151,12 @@ def test_shipped_camera_files_parse_for_every_robot() -> None:
                 continue
             s = load_camera_setup(robot, f.stem)
             assert s.mount == mount
+
+
+def test_fov_and_intrinsics_together_are_refused(tmp_path: Path) -> None:
+    p = tmp_path / "both.toml"
+    p.write_text(
+        "fov_deg = 50.0\n[intrinsics]\nwidth = 640\nheight = 480\nfx = 500.0\nfy = 500.0\ncx = 319.5\ncy = 239.5\n"
+    )
+    with pytest.raises(ConfigError, match="not both"):
+        load_camera_setup(load_robot("gough_stewart"), str(p))

@@ -131,8 +131,11 @@ def test_other_robot_kinds(name, specs, options, tmp_path):
     s = generate_session(robot, specs, np.random.default_rng(1), duration_s=20, **options)
     dg = diagnose(read_diagnosis_csv(write_csv(s, tmp_path / f"{name}.csv")), robot)
     assert [(e["type"], e["actuator"]) for e in dg.effects] == [(x.type, x.actuator) for x in specs]
+    revolute = name in ("five_bar", "par4")
     for e, x in zip(dg.effects, specs):
         assert e["value"] == pytest.approx(x.value, rel=0.2)
+        if x.type in ("backlash", "deadband"):
+            assert e["unit"].startswith("rad" if revolute else "m"), e
     if specs:
         assert dg.gain > 0.5
 

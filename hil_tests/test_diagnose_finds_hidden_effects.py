@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from jointfree.control.diagnosis.confusion import hidden_effects, judge, run_trial
 from jointfree.control.diagnosis.csv_input import read_diagnosis_csv
-from jointfree.control.diagnosis.generator import generate_session, write_csv
+from jointfree.control.diagnosis.generator import Session, generate_session, write_csv
 from jointfree.control.diagnosis.report import diagnose
+from jointfree.control.kinematics.base import pose_from_rotvec
 from jointfree.robots import load_robot
 from jointfree.sim_backends.effects import EffectSpec
 
@@ -78,3 +80,25 @@ def test_saturation_and_two_effects_on_one_actuator(hidden, hexapod, tmp_path):
     dg = diagnose(read_diagnosis_csv(write_csv(s, tmp_path / "s.csv")), hexapod)
     ok, why = judge(hidden, dg)
     assert ok, f"{why}; named {dg.effects}"
+
+
+def test_a_disturbance_outside_the_vocabulary_is_not_named_but_said_unexplained(hexapod, tmp_path):
+    """A 0.4 mm, 0.8 Hz oscillation of leg 3 (no effect type makes that): nothing named, actuator 3
+    reported above the noise."""
+    s = generate_session(hexapod, [], np.random.default_rng(8), duration_s=25, sigma_t_m=0.0, sigma_r_rad=0.0)
+    rng = np.random.default_rng(1)
+    poses = []
+    T = hexapod.home_T
+    for t, p in zip(s.t_pose_s, s.true_pose):
+        q = hexapod.ikm(pose_from_rotvec(p[:3], p[3:]))
+        q[2] += 0.0004 * np.sin(2 * np.pi * 0.8 * t)
+        T = hexapod.fkm(q, T)
+        R = Rotation.from_matrix(T[:3, :3]) * Rotation.from_rotvec(rng.normal(0.0, 5e-4, 3))
+        poses.append(np.concatenate([T[:3, 3] + rng.normal(0.0, 1e-4, 3), R.as_rotvec()]))
+    disturbed = Session(s.t_cmd_s, s.qdot_cmd, s.t_pose_s, np.array(poses), s.true_pose, [])
+    dg = diagnose(read_diagnosis_csv(write_csv(disturbed, tmp_path / "d.csv")), hexapod)
+    assert dg.effects == []
+    assert "actuator 3" in dg.unexplained
+    above = {p["actuator"]: p["unexplained_above_noise_m"] for p in dg.per_actuator}
+    assert above[3] > 0.2e-3
+    assert all(above[j] < 0.06e-3 for j in above if j != 3)

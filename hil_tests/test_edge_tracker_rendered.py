@@ -70,27 +70,67 @@ def _run(name: str, options: RenderOptions | None, n_poses: int = 6) -> list[dic
 
 
 @pytest.mark.parametrize(
-    ("name", "options", "max_px"), [("gough_stewart", None, 0.3), ("par4", None, 0.45), ("par4", FLAT, 0.15)]
+    ("name", "options", "max_px"), [("gough_stewart", None, 0.3), ("par4", None, 0.35), ("par4", FLAT, 0.15)]
 )
 def test_rendered_leg_edges_are_accurate_and_none_is_silently_wrong(
     name: str, options: RenderOptions | None, max_px: float
 ) -> None:
-    for k, frame in enumerate(_run(name, options)):
-        valid, visible = frame["valid"], frame["visible"]
-        # Every fully visible edge is found...
-        assert valid[visible > 0.999].all(), f"{name} pose {k}: lost a fully visible edge"
-        # ...and every edge reported valid is where the truth is, and oriented like it.
+    frames = _run(name, options)
+    for k, frame in enumerate(frames):
+        valid = frame["valid"]
+        # Every edge reported valid is where the truth is, and oriented like it...
         worst = float(np.nanmax(np.where(valid, frame["err_px"], np.nan)))
         assert worst < max_px, f"{name} pose {k}: edge error {worst:.3f} px over the visible extent"
         dots = np.sum(frame["edges"] * frame["true_edges"], axis=-1)
         assert (dots[valid] > 0.999).all()
+    # ...and nearly every fully visible edge is found. Refused on purpose: an edge that fits much worse
+    # than the others (the geometric truth ignores the plate, which can hide a leg end), and, in a
+    # first frame from the model, an edge whose leg's other limb is hidden (nothing to cross-check it
+    # with). Measured: 61 of 65 (hexapod), 47 of 48 (Par4).
+    seen = sum(int((f["visible"] > 0.999).sum()) for f in frames)
+    found = sum(int((f["valid"] & (f["visible"] > 0.999)).sum()) for f in frames)
+    assert found >= 0.9 * seen, f"{name}: found {found} of {seen} fully visible edges"
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="1 mrad needs ≈0.02 px (hexapod) / 0.005 px (Par4) edges at the default views; measured max 23 / 130 mrad, median ≈1.5 / 20 mrad",
+    reason="1 mrad needs ≈0.02 px (hexapod) / 0.005 px (Par4) edges at the default views; measured max 15 / 80 mrad, median 3.4 / 19 mrad",
 )
 @pytest.mark.parametrize("name", ["gough_stewart", "par4"])
 def test_rendered_leg_directions_within_1_mrad(name: str) -> None:
     worst = max(float(np.nanmax(f["dir_rad"])) for f in _run(name, None))
     assert worst < 1e-3, f"{name}: direction error {worst * 1e3:.1f} mrad"
+
+
+@pytest.mark.parametrize("fraction", [0.4, 1.1])
+def test_card_in_front_of_a_leg_partly_or_wholly(fraction: float) -> None:
+    """A card (not in the model) hides the middle of the hexapod's nearest leg: with 40 % hidden its
+    edges are still right; with the whole leg hidden they are lost — not replaced by the card's own
+    straight border, which runs parallel to the leg. Every edge reported anywhere is right."""
+    robot = load_robot("gough_stewart")
+    setup = default_camera_setup(robot)
+    cam = setup.model
+    renderer = Renderer(setup, robot.leg_radius_m, seed=0)
+    T = robot.home_T
+    seg = robot.leg_segments(T)
+    cam_T_base = setup.cam_T_base(T)
+    seg_cam = seg @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+    leg = int(np.argmin(seg_cam[:, :, 2].mean(axis=1)))  # the nearest leg: nothing else hides it
+    img = renderer.render(T, seg, np.random.default_rng(3), occluded_legs={leg: fraction})
+    clear = renderer.render(T, seg, np.random.default_rng(3))
+    baseline = LegEdgeTracker(cam, robot.leg_radius_m).track(clear, 0.0, seg_cam)
+    meas = LegEdgeTracker(cam, robot.leg_radius_m).track(img, 0.0, seg_cam)
+    assert meas.edges is not None and meas.edge_valid is not None
+    ends = cam.project(limb_segments(seg_cam[:, 0], seg_cam[:, 1], robot.leg_radius_m).reshape(-1, 3))
+    line = cam.normal_to_pixel_line(np.where(meas.edge_valid[..., None], meas.edges, np.nan).reshape(-1, 3))
+    err = np.abs(np.sum(ends.reshape(-1, 2, 2) * line[:, None, :2], -1) + line[:, None, 2]).max(axis=1)
+    err = err.reshape(-1, 2)
+    if fraction < 1.0:
+        assert meas.edge_valid[leg].all(), "a leg 40 % hidden must still be tracked"
+    else:
+        assert not meas.edge_valid[leg].any(), "a wholly hidden leg must be lost"
+    assert np.nanmax(np.where(meas.edge_valid, err, np.nan)) < 0.3
+    others = [i for i in range(robot.n_legs) if i != leg]
+    assert baseline.edge_valid is not None
+    # The card (three leg widths, nearer than the leg) may also cover a neighbouring leg in the image.
+    assert meas.edge_valid[others].sum() >= baseline.edge_valid[others].sum() - 2

@@ -59,10 +59,14 @@ def test_camera_stall_halts_within_one_control_plus_one_frame_period(tmp_path: P
     _check_stopped_cleanly(s, session)
 
 
-def test_lost_pattern_halts_pose_servoing_at_the_next_frame(tmp_path: Path) -> None:
+def test_lost_pattern_halts_pose_servoing_after_one_bridged_frame(tmp_path: Path) -> None:
+    """One frame without the pattern is bridged (nothing new is sent, like a late frame); the second
+    one halts: within the frame timeout (2 periods)."""
     s, session, code = _run(tmp_path, f"tracking-lost@{T_FAULT}:pattern")
     assert code == 1 and s["stop_reason"] == "tracking-lost" and "pattern" in s["stop_message"]
-    assert 0 <= s["stop_latency_s"] <= PERIOD + 1e-9
+    assert PERIOD - 1e-9 <= s["stop_latency_s"] <= 2 * PERIOD + PLANT_STEP + 1e-9
+    bridged = [c for c in session.cycles if c["state"] == "running" and c["qdot_cmd"] is None]
+    assert len(bridged) == 1 and any("bridged" in e for e in bridged[0]["events"])
     _check_stopped_cleanly(s, session)
 
 
@@ -79,7 +83,7 @@ def test_a_lost_leg_halts_where_the_law_has_no_redundant_leg(tmp_path: Path) -> 
     """Five-bar leg-direction servoing: 2 legs for 2 DOF, losing one leaves the law rank deficient → halt."""
     s, session, code = _run(tmp_path, f"tracking-lost@{T_FAULT}:1", robot="five_bar", law="leg-direction")
     assert code == 1 and s["stop_reason"] == "tracking-lost" and "leg(s) 1" in s["stop_message"]
-    assert 0 <= s["stop_latency_s"] <= PERIOD + 1e-9
+    assert 0 <= s["stop_latency_s"] <= 2 * PERIOD + PLANT_STEP + 1e-9
     _check_stopped_cleanly(s, session, n=2)
 
 
@@ -149,8 +153,8 @@ def test_bus_off_stops_and_reports(tmp_path: Path) -> None:
 def test_a_leg_driven_toward_its_limit_is_refused_before_the_limit(tmp_path: Path) -> None:
     robot = load_robot("gough_stewart")
     hi = float(robot.joint_limits[0, 1])
-    target = robot.components(robot.home_T)
-    target[2] += 0.029  # every leg ends 1–2 mm below its upper limit…
+    # a target with every leg 1.5 mm below its upper limit…
+    target = robot.components(robot.fkm(np.full(robot.n_legs, hi - 0.0015), robot.home_T))
     q_t = robot.ikm(robot.pose(target))
     assert np.all(q_t < hi) and np.all(q_t > hi - 0.003)
     s, session, code = _run(tmp_path, target=target, limits={"joint_margin": 0.003}, duration_s=4.0)

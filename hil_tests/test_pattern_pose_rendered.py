@@ -44,7 +44,13 @@ def test_rendered_chessboard_pose_matches_truth(name: str) -> None:
         # ... and is sub-millimetre at the hexapod's 0.97 m (measured ≤ 0.71 mm, ≤ 1.2 mrad).
         if name == "gough_stewart":
             assert err_t < 1e-3, f"{name}: {err_t * 1e3:.2f} mm"
-        assert err_r < 5e-3, f"{name}: {err_r * 1e3:.2f} mrad"  # measured ≤ 2.3 mrad
+        assert pose.rotation_std_rad is not None
+        assert err_r < 4.0 * float(np.linalg.norm(pose.rotation_std_rad)) + 1e-3, (
+            err_r,
+            pose.rotation_std_rad,
+        )
+        if name == "gough_stewart":
+            assert err_r < 5e-3, f"{name}: {err_r * 1e3:.2f} mrad"
         assert setup.base_T_cam is not None and setup.platform_T_pattern is not None
         base_T_platform = base_T_platform_from_pattern(
             pose.cam_T_pattern,

@@ -100,11 +100,15 @@ def _chessboard_pose(image: np.ndarray, setup: CameraSetup, true_cam_T_pattern: 
     pat = setup.pattern
     ok, corners = cv2.findChessboardCorners(image, (pat.cols, pat.rows), flags=cv2.CALIB_CB_ADAPTIVE_THRESH)
     assert ok, "the rendered chessboard is not found by OpenCV"
-    corners = cv2.cornerSubPix(
-        image, corners, (5, 5), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    ).reshape(-1, 2)
     obj = pat.object_points()
     proj = setup.model.project(obj @ true_cam_T_pattern[:3, :3].T + true_cam_T_pattern[:3, 3])
+    # cornerSubPix's window must stay well inside one square: a window reaching the neighbouring
+    # corners biases it (here 11 px for 13 px squares tripled the rotation error).
+    square_px = float(np.min(np.linalg.norm(np.diff(proj.reshape(pat.rows, pat.cols, 2), axis=1), axis=-1)))
+    win = int(np.clip(0.3 * square_px, 2, 5))
+    corners = cv2.cornerSubPix(
+        image, corners, (win, win), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    ).reshape(-1, 2)
     if np.linalg.norm(corners[0] - proj[0]) > np.linalg.norm(corners[-1] - proj[0]):
         corners = corners[::-1]  # OpenCV may start from the other end of the board
     ok, rvec, tvec = cv2.solvePnP(obj, corners, setup.model.K, setup.model.dist, flags=cv2.SOLVEPNP_ITERATIVE)
@@ -115,7 +119,7 @@ def _chessboard_pose(image: np.ndarray, setup: CameraSetup, true_cam_T_pattern: 
     return est
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
 def test_pattern_pose_from_a_rendered_frame_by_solvepnp(seed: int) -> None:
     robot = load_robot("gough_stewart")
     setup = default_camera_setup(robot)
@@ -148,3 +152,18 @@ def test_apriltag_is_detected_with_its_id_and_corners() -> None:
     proj = setup.model.project(obj @ true[:3, :3].T + true[:3, 3])
     err = np.linalg.norm(corners[0].reshape(4, 2) - proj, axis=1)
     assert float(err.max()) < 0.3, f"tag corners {err.round(3)} px from the analytic projection"
+
+
+def test_renderer_limb_normals_are_the_vision_modules() -> None:
+    from jointfree.sim_backends.camera_render import _limb_pair
+    from jointfree.vision.lines import limb_normals
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        P0 = rng.uniform(-0.5, 0.5, 3) + np.array([0.0, 0.0, 1.5])
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        h = np.cross(P0, u)
+        hn = float(np.linalg.norm(h))
+        mine = _limb_pair(*u, *(h / hn), 0.02 / hn)
+        np.testing.assert_allclose(mine, limb_normals(u, h, 0.02), atol=1e-12)

@@ -59,3 +59,11 @@ def test_hexapod_leg_edge_servoing_converges_from_a_large_displacement() -> None
     assert r.trace.stop_reason is None, r.trace.stop_message
     p, o = r.final_errors
     assert p < 0.0005 and o < 0.002
+
+
+def test_whole_command_limit_keeps_the_screw_where_saturating_drives_bend_it() -> None:
+    runs = {r.label: r for r in rep.hexapod_pose_servo_shipped_effects(duration_s=6.0)}
+    for lam in ("λ=3", "λ=8"):
+        bent, kept = runs[lam].screw_path_deviation_m(), runs[f"{lam}, limit"].screw_path_deviation_m()
+        assert kept < 0.5 * bent
+        assert runs[f"{lam}, limit"].final_errors[0] < 0.001

@@ -112,6 +112,7 @@ def test_drops_follow_the_configured_rate_and_show_as_sequence_gaps() -> None:
     lost = seqs[-1] + 1 - len(seqs)
     assert 60 <= lost <= 120  # 300 frames at p = 0.3: 90 ± 3σ (σ ≈ 8)
     assert cam.stats.drops == lost
+    assert cam.stats.extra["lost_in_camera"] == lost and "superseded" not in cam.stats.extra
 
 
 def test_timestamp_jitter_has_the_configured_spread() -> None:
@@ -320,6 +321,7 @@ def test_a_late_poll_delivers_the_newest_frame_and_counts_the_rest_as_lost() -> 
     f = cam.read(0.0)
     assert f is not None and f.seq == 10 and f.timestamp_s == pytest.approx(0.5)
     assert cam.stats.frames == 1 and cam.stats.last_seq == 10
+    assert cam.stats.extra["superseded"] == 10 and cam.stats.extra["captured"] == 1
     clock.advance(0.05)
     g = cam.read(0.0)
     assert g is not None and g.seq == 11

@@ -20,6 +20,7 @@ from jointfree.vision.camera_setup import default_camera_setup
 from jointfree.vision.edge_tracker import LegEdgeTracker
 from jointfree.vision.lines import angle_between_normals, limb_segments
 
+
 @pytest.mark.parametrize(
     ("name", "components", "options"),
     [
@@ -83,7 +84,7 @@ def test_rendered_frame_measures_the_geometric_features(
     proj = setup.model.project(obj @ geo.cam_T_pattern[:3, :3].T + geo.cam_T_pattern[:3, 3])
     # The refinement window must stay inside one square (the five-bar's squares are ~6 px).
     square_px = float(np.min(np.linalg.norm(np.diff(proj.reshape(pat.rows, pat.cols, 2), axis=1), axis=-1)))
-    win = int(np.clip(square_px * 0.4, 2, 5))
+    win = int(np.clip(square_px * 0.3, 2, 5))
     corners = cv2.cornerSubPix(
         frame.image,
         corners,

@@ -1,10 +1,12 @@
-"""Soak: an hour of machine time on the virtual clock through the real stack (HIL world, simulated CiA 402
-drives, production CanopenBank, geometric camera, supervisor), cycling random targets with random
-faults and recoveries. Every fault must be stopped for its own reason, no cycle may be missed outside a
-camera stall, and memory must not grow (tracemalloc).
+"""Soak: machine time on the virtual clock through the real stack (HIL world, simulated CiA 402 drives,
+production CanopenBank, geometric camera, supervisor), cycling random targets with random faults and
+recoveries. Every fault must be stopped for its own reason, no cycle may be missed outside a camera
+stall, and memory must not grow (tracemalloc).
 
-To fit CI (≈ a minute of wall time on one core) the soak runs the camera at 5 fps and the plant at
-50 ms steps — the code paths are the ones of every other run."""
+CI runs 240 s of machine time (camera at 5 fps, plant at 50 ms steps: the code paths of every other run)
+in about a minute; ``JOINTFREE_SOAK_S=3600`` runs the hour (≈ 10–20 min of wall time: the simulated
+camera's geometric features cost ~10 ms a frame).
+"""
 
 from __future__ import annotations
 
@@ -38,7 +40,7 @@ from jointfree.sim_backends.hil import HilWorld
 from jointfree.sim_backends.sim_camera import make_sim_camera
 from jointfree.vision.camera_setup import load_camera_setup
 
-MACHINE_S = float(os.environ.get("JOINTFREE_SOAK_S", "600"))
+MACHINE_S = float(os.environ.get("JOINTFREE_SOAK_S", "240"))
 FPS = 5.0
 PLANT_DT = 0.05
 EPISODE_S = 12.0

@@ -100,6 +100,17 @@ def _edge_coverage(d: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
     return cov
 
 
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b for two (3,) vectors in plain floats (np.cross costs ~20 µs a call on 3-vectors)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+
+
+def _norm3(a: np.ndarray) -> float:
+    return math.sqrt(float(a[0]) ** 2 + float(a[1]) ** 2 + float(a[2]) ** 2)
+
+
 def _sub(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """a[idx] for a per-pixel array, a itself for a scalar (the undistorted camera's constant gradients)."""
     return a[idx] if np.ndim(a) else a
@@ -179,6 +190,9 @@ class Renderer:
         self._light = np.array([-0.15, 0.05, -1.0]) / np.linalg.norm([-0.15, 0.05, -1.0])
         rng = np.random.default_rng(seed)
         self._background = self._make_background(rng)
+        if self.options.optics_blur_px > 0:
+            self._background = cv2.GaussianBlur(self._background, (0, 0), self.options.optics_blur_px)
+        self._touched: list[tuple[int, int, int, int]] = []  # boxes drawn in the current frame
         self._noise_bank = rng.standard_normal(
             (_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32
         )
@@ -345,14 +359,14 @@ class Renderer:
             )
         # Shading: the surface normal from the lateral position between the two limbs (paper 003
         # eqs 6–7: at limb j the normal is n^j; at the middle it points at the camera, −D/‖D‖), Lambert.
-        hn = h / np.linalg.norm(h)
-        w = np.cross(u, hn)  # D/‖D‖: from the camera to the axis' closest point
-        cos_t = float(np.sqrt(max(1.0 - (R / np.linalg.norm(h)) ** 2, 0.0)))
+        h_unit = h / hn  # hn = ‖h‖ > R from the set-up above
+        w = _cross3(u, h_unit)  # D/‖D‖: from the camera to the axis' closest point
+        cos_t = math.sqrt(max(1.0 - (R / hn) ** 2, 0.0))
         lat = (d2 - d1) / np.maximum(d1 + d2, np.float32(1e-3)) * np.float32(cos_t)  # sin ψ, + towards limb 1
         lat = np.clip(lat, -1.0, 1.0)
         lt = self._light
         shade = self._shade(
-            np.sqrt(1.0 - lat * lat) * np.float32(-w @ lt) + lat * np.float32(-hn @ lt),
+            np.sqrt(1.0 - lat * lat) * np.float32(-w @ lt) + lat * np.float32(-h_unit @ lt),
             self.options.leg_albedo_dn,
         )
         self._composite(idx, cov, shade, t, color, depth)
@@ -361,8 +375,8 @@ class Renderer:
         """An upper bound of the axial length (m) one pixel spans near the ends of the axis P0 + s u."""
         worst = 0.0
         for P in (P0, P0 + L * u):
-            dist = float(np.linalg.norm(P))
-            sin_a = float(np.linalg.norm(np.cross(P / max(dist, 1e-9), u)))
+            dist = _norm3(P)
+            sin_a = _norm3(_cross3(P / max(dist, 1e-9), u))
             worst = max(worst, dist / self.model.fx / max(sin_a, 0.2))
         return 2.0 * worst
 
@@ -400,8 +414,8 @@ class Renderer:
                 return None
         return P0 + t_lo * d, P0 + t_hi * d
 
-    @staticmethod
     def _composite(
+        self,
         idx: np.ndarray,
         cov: np.ndarray,
         value: np.ndarray,
@@ -415,6 +429,10 @@ class Renderer:
             return
         i = idx[front]
         c = cov[front]
+        W = self.shape[1]
+        rows = (int(i[0]) // W, int(i[-1]) // W)  # idx is sorted (row-major masks)
+        cols = i % W
+        self._touched.append((rows[0], rows[1], int(cols.min()), int(cols.max())))
         color[i] = c * value[front] + (1.0 - c) * color[i]
         solid = c >= 0.5
         depth[i[solid]] = t[front][solid]
@@ -441,8 +459,8 @@ class Renderer:
         centre = V.mean(axis=0)
         dists = []
         for i in range(m):
-            ne = np.cross(V[i], V[(i + 1) % m])
-            ne /= np.linalg.norm(ne)
+            ne = _cross3(V[i], V[(i + 1) % m])
+            ne /= _norm3(ne)
             if ne @ centre > 0:
                 ne = -ne
             dists.append(self._line_distance(ne, idx, x, y))
@@ -569,6 +587,7 @@ class Renderer:
         H, W = self.shape
         color = self._background.ravel().copy()
         depth = np.full(H * W, np.inf, dtype=np.float32)
+        self._touched = []
         cam_T_base = self.setup.cam_T_base(base_T_platform)
         seg = segments_base @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
         cam_T_pattern = cam_T_base @ self.setup.base_T_pattern_at(base_T_platform)
@@ -585,20 +604,29 @@ class Renderer:
             if 0 <= i < len(seg) and frac > 0:
                 self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, depth)
         img = color.reshape(H, W)
-        if self.options.optics_blur_px > 0:
-            # The lens: a symmetric PSF, so edges stay where the geometry puts them.
-            img = cv2.GaussianBlur(img, (0, 0), self.options.optics_blur_px)
-        return np.asarray(img, dtype=np.float32)
+        sigma = self.options.optics_blur_px
+        if sigma > 0 and self._touched:
+            # The lens: a symmetric PSF, so edges stay where the geometry puts them. The static
+            # background was blurred once; only the box around what was drawn is blurred here.
+            m = int(np.ceil(4.0 * sigma)) + 1
+            t = np.array(self._touched)
+            r0, r1 = max(int(t[:, 0].min()) - m, 0), min(int(t[:, 1].max()) + m + 1, H)
+            c0, c1 = max(int(t[:, 2].min()) - m, 0), min(int(t[:, 3].max()) + m + 1, W)
+            img[r0:r1, c0:c1] = cv2.GaussianBlur(np.ascontiguousarray(img[r0:r1, c0:c1]), (0, 0), sigma)
+        return img
 
     def expose(self, radiance: np.ndarray, rng: np.random.Generator, gain: float = 1.0) -> np.ndarray:
         """Sensor: exposure ``gain``, read noise (σ = ``options.sensor_noise_dn``), rounding → (H, W) uint8."""
         H, W = self.shape
-        img = radiance * np.float32(gain) if gain != 1.0 else radiance.copy()
         s = self.options.sensor_noise_dn
         if s > 0:
             k = int(rng.integers(_NOISE_BANK))
             oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
-            img += np.float32(s) * self._noise_bank[k, oy : oy + H, ox : ox + W]
+            noise = self._noise_bank[k, oy : oy + H, ox : ox + W]
+            img = cv2.addWeighted(radiance, float(gain), noise, float(s), 0.0)
+        else:
+            img = radiance * np.float32(gain)
+        # Rounding with saturation at 255; below 0 only noise on near-black pixels, clamped to 0.
         np.maximum(img, 0.0, out=img)
         return cv2.convertScaleAbs(img)
 

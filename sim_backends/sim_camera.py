@@ -20,7 +20,9 @@ so that a frame captured at ``t_k`` shows the pose at ``t_k`` (interpolated betw
 samples) even when it is delivered later. :meth:`read` first polls, then returns the newest delivered
 frame not returned yet; with a virtual clock it never waits (lock-step: advance the clock to
 :meth:`next_frame_time` first), with a wall clock it waits up to ``timeout_s``. Skipped frames show as
-sequence gaps (``stats.drops``), a read that finds nothing counts in ``stats.timeouts``.
+sequence gaps (``stats.drops``), a read that finds nothing counts in ``stats.timeouts``;
+``stats.extra`` tells the causes apart: ``captured``, ``lost_in_camera`` (drops and stalls) and
+``superseded`` (delivered frames a newer one replaced before any read).
 
 Determinism: frame k draws all its randomness from ``np.random.default_rng([seed, k])``, so the same
 seed gives the same frames whatever the polling pattern.
@@ -62,8 +64,9 @@ class CameraFault:
     """One camera fault over [start_s, end_s) on the run's clock.
 
     kinds and ``value``: ``stall`` (no frame), ``freeze`` (old content, new seq/timestamps), ``drop``
-    (value = drop probability), ``occlude`` (``leg`` 1-based; value = fraction of the leg hidden,
-    default 1), ``latency`` (value = extra latency, s), ``jitter`` (value = extra timestamp σ, s),
+    (value = drop probability), ``occlude`` (``leg`` 1-based; value = fraction of the leg hidden by a
+    card, default 1 — the geometric camera loses a leg hidden over 70 % or more of its length, a partly
+    hidden one stays measurable), ``latency`` (value = extra latency, s), ``jitter`` (value = extra timestamp σ, s),
     ``exposure`` (value = gain factor).
     """
 
@@ -281,6 +284,7 @@ class SimCamera:
                 due = [p for p in self._pending if p.deliver_s <= now + 1e-12]
                 if due:
                     newest = max(due, key=lambda p: p.frame.seq)
+                    self._bump("superseded", len([p for p in due if p.frame.seq < newest.frame.seq]))
                     self._pending = [p for p in self._pending if p.frame.seq > newest.frame.seq]
                     self._stats.record(newest.frame.seq)
                     return newest.frame
@@ -321,6 +325,7 @@ class SimCamera:
                 if t_k + self._latency_at(t_k) <= now + 1e-12 and self._delivers(k):
                     skip_below = k
                     break
+            self._bump("superseded", skip_below - self._next_k)
             for k in range(skip_below, k_last + 1):
                 self._capture(k)
             self._next_k = k_last + 1
@@ -378,6 +383,10 @@ class SimCamera:
         return None
 
     # -- internals ------------------------------------------------------------------------------
+    def _bump(self, key: str, n: int) -> None:
+        if n:
+            self._stats.extra[key] = self._stats.extra.get(key, 0.0) + float(n)
+
     def _capture_time(self, k: int) -> float:
         return self._start + k * self._period
 
@@ -390,6 +399,8 @@ class SimCamera:
     def _pose_at(self, t: float) -> np.ndarray:
         """True pose at time t, interpolated on SE(3) between the recorded samples (held at the ends)."""
         h = self._history
+        if abs(t - h[-1][0]) <= 1e-12:  # the usual case: a capture at the latest poll
+            return h[-1][1].copy()
         if t <= h[0][0]:
             return h[0][1].copy()
         if t >= h[-1][0]:
@@ -403,6 +414,10 @@ class SimCamera:
                 hi = mid
         (t0, T0), (t1, T1) = h[lo], h[hi]
         a = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+        if a <= 1e-9 or np.array_equal(T0, T1):
+            return T0.copy()
+        if a >= 1.0 - 1e-9:
+            return T1.copy()
         return T0 @ se3_exp(a * se3_log(inverse_pose(T0) @ T1))
 
     def _delivers(self, k: int) -> bool:
@@ -420,7 +435,9 @@ class SimCamera:
         rng = np.random.default_rng([self.config.seed, k])
         _, u_jit = rng.random(), rng.standard_normal()  # the first draw decides the drop (_delivers)
         if not self._delivers(k):
+            self._bump("lost_in_camera", 1)  # dropped or stalled: never captured
             return
+        self._bump("captured", 1)
         sigma_j = self.config.jitter_s + sum(f.value for f in self._active("jitter", t_k))
         stamp = t_k + sigma_j * float(np.clip(u_jit, -3.0, 3.0))
         freeze = bool(self._active("freeze", t_k))

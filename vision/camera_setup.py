@@ -249,27 +249,55 @@ def _platform_points(robot: ParallelRobot) -> np.ndarray:
     return seg[:, 1] @ inv[:3, :3].T + inv[:3, 3]
 
 
+def _fit_print(
+    pts: np.ndarray, half_units: tuple[float, float], clearance_m: float
+) -> tuple[float, np.ndarray]:
+    """Unit size u and centre (2,) of a print of half sizes u·half_units (m) on a platform whose leg ends
+    are ``pts`` (k, 2): centred on their bounding box, 80 % of the box, then shrunk until no leg end
+    lies within ``clearance_m`` of the print (no leg ends on it). u = 0 for a point-like platform."""
+    if len(pts) < 2:
+        return 0.0, pts.mean(axis=0) if len(pts) else np.zeros(2)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = (lo + hi) / 2.0
+    ext = hi - lo
+    unit = min(0.8 * ext[0] / (2 * half_units[0]), 0.8 * ext[1] / (2 * half_units[1]))
+    rel = np.abs(pts - centre)
+    while unit > 0:
+        inside = (rel[:, 0] < unit * half_units[0] + clearance_m) & (
+            rel[:, 1] < unit * half_units[1] + clearance_m
+        )
+        if not inside.any():
+            break
+        unit -= 0.0005
+    return max(unit, 0.0), centre
+
+
 def default_pattern(robot: ParallelRobot, kind: str = "chessboard") -> tuple[PatternSpec, np.ndarray]:
     """A pattern sized to the platform and its pose on the platform's +z face (``platform_T_pattern``).
 
-    The printed area (with its margin) fits in 80 % of the platform-end leg points' extent; a platform
-    that is a point (the five-bar's end effector C) carries a 6 mm-square board. For planar robots the
-    plate sits 1.5 leg radii above the leg axes so that it is not buried in the legs.
+    The printed area (with its white margin) is centred on the bounding box of the platform-end leg
+    points, 80 % of its size, and shrunk until no leg ends within a leg radius of the print; a
+    platform that is a point (the five-bar's end effector C) carries a 6 mm-square board. For planar
+    robots the plate sits 1.5 leg radii above the leg axes so that it is not buried in the legs.
     """
-    pts = _platform_points(robot)
-    ext = np.ptp(pts[:, :2], axis=0) if len(pts) > 1 else np.zeros(2)
+    pts = _platform_points(robot)[:, :2]
+    clearance = robot.leg_radius_m
     cols, rows = 8, 5
     if kind == "chessboard":
-        sq = min(0.8 * ext[0] / (cols + 3), 0.8 * ext[1] / (rows + 3))
+        # Half sizes of the printed area are (cols + 3)/2 and (rows + 3)/2 squares.
+        sq, centre = _fit_print(pts, ((cols + 3) / 2.0, (rows + 3) / 2.0), clearance)
         sq = float(np.clip(np.floor(sq * 2000.0) / 2000.0, 0.006, 0.03))  # half-millimetre steps
         spec = PatternSpec("chessboard", cols, rows, sq)
     elif kind == "apriltag":
-        size = min(0.8 * float(np.min(ext)) * 8.0 / 10.0, 0.15)
-        size = float(max(np.floor(size * 1000.0) / 1000.0, 0.04))
+        # The print is 10 cells: 8 of marker and a white cell on each side.
+        cell, centre = _fit_print(pts, (5.0, 5.0), clearance)
+        size = float(np.clip(np.floor(8.0 * cell * 1000.0) / 1000.0, 0.04, 0.15))
         spec = PatternSpec("apriltag", tag_size_m=size)
     else:
         spec = PatternSpec("none")
+        centre = pts.mean(axis=0) if len(pts) else np.zeros(2)
     T = _rot_x_pi()
+    T[:2, 3] = centre
     if robot.planar:
         T[2, 3] = 1.5 * robot.leg_radius_m
     return spec, T
@@ -445,6 +473,8 @@ def _pose_or_look_at(sec: Section) -> np.ndarray | None:
 def camera_setup_from_section(root: Section, robot: ParallelRobot) -> CameraSetup:
     """Parse a camera table (see module docstring); what it leaves out is the robot's default."""
     mount = root.string("mount", "eye_to_hand", choices=MOUNTS)
+    if root.has("fov_deg") and root.has("intrinsics"):
+        raise root.error("fov_deg", "give either fov_deg (an ideal camera) or [intrinsics], not both")
     fov = root.number("fov_deg", DEFAULT_FOV_DEG, min_value=1.0, max_value=170.0)
     model = None
     if root.has("intrinsics"):

@@ -3,17 +3,27 @@
 In the spirit of ViSP's ``vpMe`` moving edges: from a *predicted* line (the model, or the last
 measurement), sites are sampled along the predicted edge inside the image; at each site the image is
 read along the edge normal over ±``search_px`` (bilinear, averaged over three parallel profiles to
-smooth along the edge), the derivative of the profile is taken, and its strongest local extrema of the
-expected polarity become candidate edge points (sub-pixel by a parabola through the peak). Each edge is
-then fitted robustly: RANSAC over the candidates (at most one point per site), then least squares on
-the inliers, iterated. Candidate points are undistorted first, so the fit is a straight line in
-normalized coordinates and its result is directly the interpretation-plane normal n (camera frame).
+smooth along the edge), the derivative of the profile is taken, and its strongest local extremum of the
+expected polarity becomes the candidate edge point. Sub-pixel position: by default a blurred step with
+its own linear trend on each side is fitted to the profile around the peak (precomputed projectors,
+one blur per edge chosen from a small set) — the derivative peak alone leans towards a leg's shading
+by ~0.1 px; ``subpixel="parabola"`` keeps the classic parabola through the peak. Each edge is then
+fitted robustly: RANSAC over the candidates (at most one point per site), then least squares on the
+inliers with a band tightened to 3 σ of their scatter. Candidate points are undistorted first, so the
+fit is a straight line in normalized coordinates and its result is directly the interpretation-plane
+normal n (camera frame).
 
 A fit is only reported valid when it is well supported — enough inlier sites, a large enough inlier
-ratio and extent along the edge, a small residual — and when it stays near the prediction (no jump
-larger than ``max_jump_px``). Otherwise the edge is *lost*: its normal is NaN and its valid flag False;
-a lost edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's full-frame line
-segment detector (LSD) to find a lost edge again from segments near its prediction, and re-tracks it.
+ratio and extent along the edge (both counted against every site in the image, hidden ones
+included), a small residual — and when it stays near the prediction (no jump larger than
+``max_jump_px``). Otherwise the edge is *lost*: its normal is NaN and its valid flag False; a lost
+edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's full-frame line segment
+detector (LSD) to find a lost edge again from segments near its prediction, and re-tracks it.
+
+:class:`LegEdgeTracker` tracks both limbs of every leg and builds the :class:`Measurement`; from the
+model it also knows which sites a nearer leg (or a given occluder such as the platform plate) hides
+(paper 001 §8), limits the search to under half a thin leg's width, and refuses a leg whose two limbs
+are inconsistent or an edge that fits far worse than the frame's others.
 
 Polarity (dark→bright or bright→dark across the edge) is learned per site from the last valid fit,
 like ViSP: along a leg the background can change, so the sign is kept per site, not per edge.
@@ -58,6 +68,11 @@ class EdgeTrackerParams:
         max_jump_px: largest distance between the predicted and the fitted line over the edge, px.
         margin_px: sites closer than this to the border are not used.
         learn_polarity: keep each site's contrast sign from the last valid fit and demand it next time.
+        smooth_across: derivative of the [1 2 1]-smoothed profile instead of the plain central
+            difference (more noise-robust, but leans more towards shading).
+        step_px: spacing of the profile samples, px.
+        detrend: ``parabola`` only: remove a linear baseline of the derivative around the peak.
+        subpixel: ``step`` (blurred-step model fit, default) or ``parabola``.
         seed: RANSAC randomness (same seed → same result).
     """
 
@@ -80,6 +95,16 @@ class EdgeTrackerParams:
     detrend: bool = True
     subpixel: str = "step"
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.subpixel not in ("step", "parabola"):
+            raise ValueError(
+                f"EdgeTrackerParams: subpixel must be 'step' or 'parabola', got {self.subpixel!r}"
+            )
+        if self.sites_per_edge < 3 or self.search_px < 1 or self.ransac_hypotheses < 1:
+            raise ValueError("EdgeTrackerParams: sites_per_edge >= 3, search_px >= 1, ransac_hypotheses >= 1")
+        if not (0 < self.step_px <= 2.0 and self.inlier_px > 0 and self.min_inlier_px > 0):
+            raise ValueError("EdgeTrackerParams: step_px in (0, 2], inlier_px and min_inlier_px > 0")
 
 
 @dataclass
@@ -150,12 +175,12 @@ _PAD = 6  # extra profile samples on each side of the search range
 _WIN = 4  # half-window of the step model, samples
 # σ of the edge blur in a profile, px: the pixel box ⊗ bilinear sampling alone give ≈ 0.55; a real lens
 # (or the simulator's optics) adds 0.5–1 px. Each edge picks the σ that fits its sites best.
-_BLURS_PX = (0.55, 0.8, 1.1, 1.5)
+_BLURS_PX = (0.55, 0.9, 1.4)
 
 
 def _step_grid(step_px: float) -> np.ndarray:
-    """Edge offsets δ tried by the step model, px (±1 sample around the derivative peak)."""
-    return np.linspace(-1.0, 1.0, 11) * step_px
+    """Edge offsets δ tried by the step model, px (±0.8 sample around the derivative peak)."""
+    return np.linspace(-0.8, 0.8, 9) * step_px
 
 
 def _step_model_projectors(step_px: float) -> np.ndarray:
@@ -737,6 +762,8 @@ class LegEdgeTracker:
         self._edges: np.ndarray | None = None  # (n, 2, 3) last good (or model) edges
         self._extents: np.ndarray | None = None  # (n, 2, 2, 2) normalized extents of each edge
         self._segments: np.ndarray | None = None  # (n, 2, 3) model axis segments, camera frame
+        self._confirmed: np.ndarray | None = None  # (n, 2) the last frame measured this edge
+        self.lonely_jump_px = 1.5
         self.last_result: EdgeTrackResult | None = None
 
     def _occlusion_mask(self) -> np.ndarray | None:
@@ -798,7 +825,9 @@ class LegEdgeTracker:
                 continue
             # Inside the hull grown by the margin: on the inner side of every edge (hull is CCW or CW).
             e = np.roll(hull, -1, axis=0) - hull
-            orient = np.sign(np.sum(e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]))
+            orient = np.sign(
+                np.sum(e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0])
+            )
             nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * orient  # outward normals
             nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
             off = np.einsum("nsk,ek->nse", xy, nrm) - np.sum(nrm * hull, axis=1)
@@ -825,6 +854,37 @@ class LegEdgeTracker:
         good = np.isfinite(w)
         out[good] = w[good]
         return out
+
+    def _check_lonely_edges(self, res: EdgeTrackResult) -> None:
+        """An edge whose leg's other limb is lost cannot be cross-checked: a straight border parallel
+        to the leg (a card, a shadow) would pass every test. Keep it only when it continues its own
+        measurement of the last frame (not a model prediction) by less than ``lonely_jump_px``."""
+        n = len(res.valid) // 2
+        valid = res.valid.reshape(n, 2)
+        confirmed = self._confirmed if self._confirmed is not None else np.zeros((n, 2), bool)
+        for i, j in zip(*np.nonzero(valid & ~valid[:, ::-1])):
+            k = 2 * int(i) + int(j)
+            if not (confirmed[i, j] and res.jump_px[k] <= self.lonely_jump_px):
+                why = "the leg's other limb is lost" + (
+                    "" if confirmed[i, j] else " and this edge is not a continuation of its last measurement"
+                )
+                _invalidate(res, k, f"unconfirmed: {why}")
+
+    @staticmethod
+    def _check_residuals(res: EdgeTrackResult, factor: float = 4.0, floor_px: float = 0.25) -> None:
+        """An edge that fits much worse than the frame's others (residual > ``factor`` × their median
+        and > ``floor_px``) is mixing two lines — a leg crossing it, the plate behind it: lost."""
+        ok = np.flatnonzero(res.valid)
+        if ok.size < 3:
+            return
+        med = float(np.median(res.residual_px[ok]))
+        limit = max(floor_px, factor * med)
+        for i in ok[res.residual_px[ok] > limit]:
+            _invalidate(
+                res,
+                int(i),
+                f"residual {res.residual_px[i]:.2f} px, > {factor:g}× the frame's median {med:.2f} px",
+            )
 
     def _check_limb_pairs(self, res: EdgeTrackResult, pred: np.ndarray, ext: np.ndarray) -> None:
         """Leg-level sanity: the two limbs of a leg must lie on the inner (negative) side of each other,
@@ -879,6 +939,7 @@ class LegEdgeTracker:
         """(Re)start from the model: axis segments (n, 2, 3) in the camera frame."""
         self._edges, self._extents = self.predict_from_segments(segments_cam)
         self._segments = np.asarray(segments_cam, dtype=float).reshape(-1, 2, 3).copy()
+        self._confirmed = None
         self.tracker.reset()
 
     def track(
@@ -923,13 +984,16 @@ class LegEdgeTracker:
                     _copy_row(res, again, int(i))
                 for i in np.flatnonzero(lost & ~again.valid):
                     res.reason[i] = f"{res.reason[i]}; {again.reason[i]}"
+        self._check_residuals(res)
         self._check_limb_pairs(res, pred.reshape(n, 2, 3), ext.reshape(n, 2, 2, 2))
+        self._check_lonely_edges(res)
         self.last_result = res
         edges = res.normals.reshape(n, 2, 3)
         valid = res.valid.reshape(n, 2)
         # The next prediction: measured edges where valid, the previous prediction elsewhere; the
         # extents slide onto the new lines (done inside the tracker by projection).
         self._edges = np.where(valid[..., None], edges, self._edges)
+        self._confirmed = valid.copy()
         both = np.asarray(valid.all(axis=1), dtype=bool)
         u = np.full((n, 3), np.nan)
         h = np.full((n, 3), np.nan)

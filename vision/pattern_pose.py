@@ -166,8 +166,9 @@ def _grey(image: Any) -> np.ndarray:
 def detect_chessboard(image: Any, cols: int, rows: int, *, sector_based: bool = False) -> np.ndarray | None:
     """Inner corners (cols·rows, 2), px, or None when the board is not found.
 
-    Default: ``findChessboardCorners`` then ``cornerSubPix`` (window sized to the squares, at most
-    23×23 px); ``sector_based`` uses
+    Default: ``findChessboardCorners`` (on a 2× enlarged image, then ``findChessboardCornersSB``, when
+    the board is too small) then ``cornerSubPix`` (window sized to the squares, at most 23×23 px);
+    ``sector_based`` uses
     ``findChessboardCornersSB`` (more robust to blur and lighting, its own sub-pixel refinement).
     """
     img = _grey(image)
@@ -180,7 +181,16 @@ def detect_chessboard(image: Any, cols: int, rows: int, *, sector_based: bool = 
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE
     ok, corners = cv2.findChessboardCorners(img, size, flags=flags)
     if not ok:
-        return None
+        # A board seen small (squares of a few px, as on a robot platform): the classic detector's
+        # quad finding needs more pixels; look on a 2× enlarged image, then refine at full size.
+        big = cv2.resize(img, None, fx=2.0, fy=2.0, interpolation=cv2.INTER_CUBIC)
+        ok, corners = cv2.findChessboardCorners(big, size, flags=flags)
+        if ok:
+            corners = (corners.astype(np.float64) + 0.5) / 2.0 - 0.5  # pixel centres at integers
+        else:
+            ok, corners = cv2.findChessboardCornersSB(img, size, flags=cv2.CALIB_CB_EXHAUSTIVE)
+            if not ok:
+                return None
     # The refinement window must stay inside one square: a window wider than the squares converges
     # onto the wrong saddle (boards seen small, as on a robot platform). Half-size = 40 % of the spacing.
     c = corners.reshape(-1, 2).astype(float)
@@ -300,9 +310,7 @@ def solve_pose(
                 raise TrackingLost(
                     f"pattern pose: {np.count_nonzero(bad)} of {len(obj)} points disagree with any pose (occluded?)"
                 )
-            return solve_pose(
-                camera, obj[~bad], img[~bad], method=method, ids=ids, reject_outliers=False
-            )
+            return solve_pose(camera, obj[~bad], img[~bad], method=method, ids=ids, reject_outliers=False)
     rms = float(np.sqrt(np.mean(np.sum(res**2, axis=1))))
     cov = None
     dof = 2 * len(obj) - 6

@@ -147,11 +147,14 @@ def record_through_drives(
             bank.set_velocities(np.zeros(n))
             advance(cycle_s)
 
+    previous: np.ndarray | None = None  # the last configuration reached (None: home, mid-stroke)
     for k, at_max in enumerate(plan):
         name = label(at_max)
         if progress is not None:
             progress(k, total, name)
         qdot = np.where(at_max, speed_si, -speed_si)
+        # Legs already at their target stop just push; only the others move (and must come back).
+        moving = np.ones(n, dtype=bool) if previous is None else at_max != previous
         trend.clear()
         t_start = clock.now()
         reason = ""
@@ -176,10 +179,10 @@ def record_through_drives(
                 break
         moved_s = clock.now() - t_start
         if reason:
-            # Back off along the way we came, for as long as we moved, then leave this one out.
+            # Back off along the way we came: the legs that moved, for as long as they moved.
             t_end = clock.now() + moved_s
             while clock.now() < t_end - 1e-9:
-                bank.set_velocities(-qdot)
+                bank.set_velocities(np.where(moving, -qdot, 0.0))
                 advance(cycle_s)
             stop_for(settle_s)
             skipped.append(f"{name}: {reason}")
@@ -193,6 +196,7 @@ def record_through_drives(
         poses.append(average_poses(shots))
         at_max_rows.append(at_max)
         labels.append(name)
+        previous = at_max
     bank.set_velocities(np.zeros(n))
     if progress is not None:
         progress(total, total, "done")

@@ -154,13 +154,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=30, help="single-effect trials")
     ap.add_argument("--clean", type=int, default=5, help="clean trials")
     ap.add_argument("--double", type=int, default=8, help="two-effect trials")
+    ap.add_argument("--first", type=int, default=0, help="first seed (trials use first … first + count − 1)")
     ap.add_argument("--duration", type=float, default=30.0, help="session length, s")
     ap.add_argument("--robot", default="gough_stewart")
     args = ap.parse_args(argv)
     robot = load_robot(args.robot)
     trials: list[Trial] = []
     for kind, count in (("clean", args.clean), ("single", args.seeds), ("double", args.double)):
-        for seed in range(count):
+        for seed in range(args.first, args.first + count):
             tr, _ = run_trial(seed, kind, robot, duration_s=args.duration)
             trials.append(tr)
             hid = ", ".join(f"{s.type}@{s.actuator or 'all'}={s.value:.4g}" for s in tr.hidden) or "none"

@@ -233,6 +233,20 @@ def build_replay(
     notes = list(data.notes)
     t, q, comps, lines = _poses_to_joints(data, robot, notes)
     t_cmd, c = data.t_cmd_s, data.qdot_cmd
+    if t.size < 2 * MIN_WINDOW_SAMPLES:
+        raise DataError(f"{data.source}: only {t.size} poses the robot's IKM can reach, too few to replay")
+
+    # Glitches first: their jumps would spoil the clock check below.
+    qdot_max = np.max(np.abs(c), axis=0)
+    glitch = _glitches(t, q, qdot_max)
+    if np.any(glitch):
+        first = ", ".join(str(int(x)) for x in lines[glitch][:5])
+        notes.append(
+            f"dropped {int(np.sum(glitch))} pose glitches (jumps away from their neighbours; lines {first}"
+            + ("…" if np.sum(glitch) > 5 else "")
+            + ")"
+        )
+    t, q, comps, lines = t[~glitch], q[~glitch], comps[~glitch], lines[~glitch]
 
     # Clocks: poses that lead the commands are a clock offset; shift them onto the command clock.
     lead = _clock_lead(t, q, t_cmd, c)
@@ -250,16 +264,6 @@ def build_replay(
         notes.append(f"dropped {int(np.sum(early))} poses before the first command (t < {t_cmd[0]:.3f} s)")
     t, q, comps, lines = t[~early], q[~early], comps[~early], lines[~early]
 
-    qdot_max = np.max(np.abs(c), axis=0)
-    glitch = _glitches(t, q, qdot_max)
-    if np.any(glitch):
-        first = ", ".join(str(int(x)) for x in lines[glitch][:5])
-        notes.append(
-            f"dropped {int(np.sum(glitch))} pose glitches (jumps away from their neighbours; lines {first}"
-            + ("…" if np.sum(glitch) > 5 else "")
-            + ")"
-        )
-    t, q, comps = t[~glitch], q[~glitch], comps[~glitch]
     if t.size < 2 * MIN_WINDOW_SAMPLES:
         raise DataError(f"{data.source}: only {t.size} usable poses, too few to replay")
 
@@ -273,6 +277,15 @@ def build_replay(
                 f"{big.size} gaps in the commands (longest {dc[big].max():.3f} s at t = "
                 f"{t_cmd[big[np.argmax(dc[big])]]:.3f} s): the last command was held through them"
             )
+
+    # Excitation: an actuator that never moves, or never reverses, hides some effects; say so.
+    for j in range(c.shape[1]):
+        s_j = np.sign(c[:, j])
+        nz = s_j[s_j != 0]
+        if nz.size == 0:
+            notes.append(f"actuator {j + 1} is never commanded: nothing about its effects can be learned")
+        elif np.all(nz == nz[0]):
+            notes.append(f"actuator {j + 1} never reverses: a backlash on it cannot be seen")
 
     # Windows: cut at pose gaps and every window_s.
     dt_pose = float(np.median(np.diff(t)))

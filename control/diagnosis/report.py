@@ -121,17 +121,35 @@ def _reversal_share(replay: Replay, resid: np.ndarray, j: int, horizon_s: float 
     return float((e[near].sum() / e.sum()) / near.mean())
 
 
-def _effect_entries(model: FinalModel) -> list[dict[str, Any]]:
+REVOLUTE_KINDS = ("five_bar", "par4")
+"""Robot kinds whose actuated joints are angles (rad); the others' are lengths (m)."""
+
+
+def unit_of(etype: str, robot: ParallelRobot) -> str:
+    """SI unit of an effect's value on ``robot``'s joints: s, 1, m or rad, m/s or rad/s."""
+    unit = UNITS[etype]
+    return unit.replace("m", "rad") if robot.kind in REVOLUTE_KINDS and unit.startswith("m") else unit
+
+
+def _effect_entries(model: FinalModel, robot: ParallelRobot) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     for (t, v), folds in zip(model.common, model.common_folds):
         out.append(
-            {"type": t, "actuator": None, "value": v, "unit": UNITS[t], "ci95": list(jackknife_ci(v, folds))}
+            {
+                "type": t,
+                "actuator": None,
+                "value": v,
+                "unit": unit_of(t, robot),
+                "ci95": list(jackknife_ci(v, folds)),
+            }
         )
     for j in sorted(model.per):
         types, values = model.per[j]
         for i, (t, v) in enumerate(zip(types, values)):
             ci = jackknife_ci(float(v), model.per_folds[j][:, i])
-            out.append({"type": t, "actuator": j + 1, "value": float(v), "unit": UNITS[t], "ci95": list(ci)})
+            out.append(
+                {"type": t, "actuator": j + 1, "value": float(v), "unit": unit_of(t, robot), "ci95": list(ci)}
+            )
     for j in model.geometric:
         v = model.geometric_rms_m[j]
         out.append(
@@ -139,7 +157,7 @@ def _effect_entries(model: FinalModel) -> list[dict[str, Any]]:
                 "type": GEOMETRIC,
                 "actuator": j + 1,
                 "value": v,
-                "unit": UNITS[GEOMETRIC],
+                "unit": unit_of(GEOMETRIC, robot),
                 "ci95": list(jackknife_ci(v, model.geometric_folds[j])),
                 "note": "RMS joint error linear in the pose (a geometric error): recalibrate, not a sim effect",
                 "slopes_per_pose_component": model.g[j].ravel().tolist(),
@@ -151,7 +169,7 @@ def _effect_entries(model: FinalModel) -> list[dict[str, Any]]:
 def summarize(replay: Replay, model: FinalModel) -> Diagnosis:
     """Numbers and words of a fitted model (module docstring)."""
     n = replay.n
-    effects = _effect_entries(model)
+    effects = _effect_entries(model, replay.robot)
     touched = sorted({e["actuator"] - 1 for e in effects if e["actuator"] is not None})
     scored = list(range(n)) if (model.common or not touched) else touched
     before = binned_rms(replay, model.heldout_before, scored)

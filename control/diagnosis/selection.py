@@ -4,8 +4,9 @@ Method (per actuator first, since the simulator's effects act on each actuator i
 
 1. Start from the nominal model. For every candidate not yet in the model (each effect type of the
    simulator's vocabulary, and the geometric correction), fit it jointly with what is already there
-   on all the data. A candidate whose in-sample error is not at least :data:`MIN_GAIN` lower cannot
-   win out of sample and is skipped (this keeps the run fast).
+   on all the data. A candidate whose coarse start grid does not bring half of :data:`MIN_GAIN`, or
+   whose fitted in-sample error is not :data:`MIN_GAIN` lower, cannot win out of sample and is
+   skipped (this keeps the run fast: on clean data almost nothing is cross-validated).
 2. Cross-validate the survivors over time blocks: each of the K folds (contiguous blocks of replay
    windows) is predicted by the candidate fitted on the other K − 1. The candidate with the lowest
    held-out error wins the round if it beats the current model by :data:`MIN_GAIN` overall and in at

@@ -114,6 +114,10 @@ def _fmt_value(e: dict) -> str:
         return f"{v * 1e3:.4f} mm"
     if u == "m/s":
         return f"{v * 1e3:.3f} mm/s"
+    if u == "rad":
+        return f"{v * 1e3:.4f} mrad"
+    if u == "rad/s":
+        return f"{v * 1e3:.3f} mrad/s"
     return f"{v:.4f}"
 
 
