@@ -912,6 +912,17 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
     # their initial pose guess from the pattern on the first frame (below) and are built again then.
     law = build_law(cfg, robot, setup, target_T, None)
     fps = cfg.fps
+    for name, value in (
+        ("--noise-px", cfg.noise_px),
+        ("--pose-noise", cfg.pose_noise[0] if cfg.pose_noise else 0.0),
+        ("--pose-noise", cfg.pose_noise[1] if cfg.pose_noise else 0.0),
+    ):
+        if not (math.isfinite(value) and value >= 0):
+            raise ConfigError("command line", name, f"expected a finite σ ≥ 0, got {value}")
+    if not (math.isfinite(cfg.duration_s) and cfg.duration_s > 0):
+        raise ConfigError(
+            "command line", "--duration", f"expected a positive number of seconds, got {cfg.duration_s}"
+        )
     noise = GeometricNoise(
         pose_noise_m=cfg.pose_noise[0] if cfg.pose_noise else 0.0,
         pose_noise_rad=cfg.pose_noise[1] if cfg.pose_noise else 0.0,

@@ -134,3 +134,40 @@ def test_card_in_front_of_a_leg_partly_or_wholly(fraction: float) -> None:
     assert baseline.edge_valid is not None
     # The card (three leg widths, nearer than the leg) may also cover a neighbouring leg in the image.
     assert meas.edge_valid[others].sum() >= baseline.edge_valid[others].sum() - 2
+
+
+def test_sequence_tracked_from_its_own_measurements() -> None:
+    """A 16-frame move of the hexapod (the platform travels ~3 px per frame in the image): only the
+    first frame comes from the model, the others from the last measurement. No edge is ever wrong and
+    the legs stay tracked."""
+    robot = load_robot("gough_stewart")
+    setup = default_camera_setup(robot)
+    cam = setup.model
+    renderer = Renderer(setup, robot.leg_radius_m, seed=0)
+    start = robot.components(robot.home_T)
+    goal = start + np.array([0.02, -0.015, 0.01, 0.03, -0.02, 0.04])
+    tracker = LegEdgeTracker(cam, robot.leg_radius_m)
+    rng = np.random.default_rng(5)
+    found = []
+    for k, a in enumerate(np.linspace(0.0, 1.0, 16)):
+        T = robot.pose(start + a * (goal - start))
+        seg = robot.leg_segments(T)
+        cam_T_base = setup.cam_T_base(T)
+        seg_cam = seg @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+        cam_T_pattern = setup.cam_T_pattern(T)
+        plate = np.column_stack([renderer.plate_outline, np.zeros(len(renderer.plate_outline))])
+        plate_cam = plate @ cam_T_pattern[:3, :3].T + cam_T_pattern[:3, 3]
+        img = renderer.render(T, seg, rng)
+        meas = tracker.track(img, k / 30.0, seg_cam if k == 0 else None, occluders_cam=[plate_cam])
+        assert meas.edges is not None and meas.edge_valid is not None
+        ends = cam.project(limb_segments(seg_cam[:, 0], seg_cam[:, 1], robot.leg_radius_m).reshape(-1, 3))
+        line = cam.normal_to_pixel_line(
+            np.where(meas.edge_valid[..., None], meas.edges, np.nan).reshape(-1, 3)
+        )
+        err = np.abs(np.sum(ends.reshape(-1, 2, 2) * line[:, None, :2], -1) + line[:, None, 2]).max(axis=1)
+        if meas.edge_valid.any():
+            assert np.nanmax(err) < 0.3, f"frame {k}: edge error {np.nanmax(err):.3f} px"
+        found.append(int(meas.edge_valid.sum()))
+    assert min(found) >= 10, (
+        f"edges found per frame: {found}"
+    )  # measured: 12 → 10 (a back leg goes behind the plate)

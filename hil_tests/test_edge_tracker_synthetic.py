@@ -235,3 +235,30 @@ def test_same_seed_same_result() -> None:
     b = LegEdgeTracker(cam, RADIUS).track(img, 0.0, legs)
     assert a.edges is not None and b.edges is not None
     np.testing.assert_array_equal(a.edges, b.edges)
+
+
+def test_lsd_fallback_is_rate_limited_for_an_edge_that_stays_hidden() -> None:
+    cam = CameraModel.default()
+    legs = _legs()[:2]
+    px = cam.project(legs[1])
+    lo, hi = px.min(0) - 60, px.max(0) + 60
+    img = render(
+        cam,
+        legs,
+        RADIUS,
+        np.random.default_rng(8),
+        occluders_px=[(int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))],
+    )
+    tracker = LegEdgeTracker(cam, RADIUS, reacquire_every=10)
+    calls: list[int] = []
+    original = tracker.tracker.detect_segments
+
+    def counting(image: np.ndarray) -> np.ndarray:
+        calls.append(1)
+        return original(image)
+
+    tracker.tracker.detect_segments = counting
+    for k in range(25):
+        meas = tracker.track(img, k / 30.0, legs if k == 0 else None)
+        assert meas.edge_valid is not None and meas.edge_valid[0].all() and not meas.edge_valid[1].any()
+    assert len(calls) == 3  # frames 0, 10, 20

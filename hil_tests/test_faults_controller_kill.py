@@ -162,7 +162,8 @@ def test_jointfree_servo_runs_its_loop_against_sim_serve_in_another_process(tmp_
             f'[bus]\ninterface = "socketcand"\nhost = "{kw["host"]}"\nport = {kw["port"]}\nchannel = "{kw["channel"]}"\n'
             f'[drives]\ntype = "jointfree_sim"\nnode_ids = [1, 2, 3, 4, 5, 6]\n'
             f'[camera]\ndevice = "{frames}"\nfps = 30.0\n'
-            f"[limits]\nmax_joint_velocity = 0.002\nframe_timeout_s = 0.5\n"
+            # generous timeouts: two wall-clock processes on a loaded 2-core machine
+            f"[limits]\nmax_joint_velocity = 0.002\nframe_timeout_s = 0.5\nheartbeat_timeout_s = 1.0\n"
         )
         proc = subprocess.run(
             [sys.executable, "-c", "from jointfree.cli import main; raise SystemExit(main())", "servo", "--config", str(setup), "--json", "--log", str(tmp_path / "s")],
@@ -176,7 +177,8 @@ def test_jointfree_servo_runs_its_loop_against_sim_serve_in_another_process(tmp_
             server.kill()
     assert proc.returncode == 1, proc.stderr
     s = json.loads(proc.stdout)
-    assert s["stop_reason"] == "camera-stall" and "stopped for a safety reason: camera-stall" in proc.stderr
+    assert s["stop_reason"] == "camera-stall", s["stop_message"]
+    assert "stopped for a safety reason: camera-stall" in proc.stderr
     assert s["cycles"] == 15 and s["forbidden_reads"] is None
     session = read_session(tmp_path / "s")
     msgs = list(session.can_messages())

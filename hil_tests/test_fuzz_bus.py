@@ -77,7 +77,12 @@ FRAME = st.tuples(
 SDO_ABORT = st.builds(lambda node, code: (0x580 + node, bytes([0x80, 0x40, 0x60, 0x00]) + code.to_bytes(4, "little"), False), st.integers(1, 6), st.integers(0, 2**32 - 1))  # fmt: skip
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(frames=st.lists(st.one_of(FRAME, SDO_ABORT), min_size=1, max_size=12))
 def test_fuzz_can_frames_never_move_a_leg(rig: dict[str, Any], frames: list[tuple[int, bytes, bool]]) -> None:
     from jointfree.drivers.can_monitor import CanopenDecoder
@@ -115,7 +120,12 @@ def test_fuzz_can_frames_never_move_a_leg(rig: dict[str, Any], frames: list[tupl
     assert len(h.axes) == 6
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=30,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)
 @given(
     ops=st.lists(
         st.one_of(

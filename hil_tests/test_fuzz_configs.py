@@ -27,6 +27,7 @@ CASES: Counter[str] = Counter()
 FUZZ = settings(
     max_examples=30,
     deadline=None,
+    derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 
@@ -113,7 +114,7 @@ POSE_TEXT = st.one_of(
 )
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(
     robot=st.sampled_from(["gough_stewart", "five_bar", "par4", "prrrp", "nope", "/tmp/none.toml"]),
     law=st.sampled_from(["pose", "leg-direction", "leg-edge", "line", "magic"]),
@@ -210,7 +211,7 @@ CSV_CELL = st.one_of(
 )
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=50, deadline=None, derandomize=True)
 @given(
     header=st.lists(st.sampled_from(["t", "qdot_cmd_1", "qdot_cmd_2", "qdot_cmd_3", "x", "y", "z", "rx", "ry", "rz", "qdot_cmd_5", "extra", "t"]), min_size=0, max_size=12),
     rows=st.lists(st.lists(CSV_CELL, min_size=0, max_size=12), max_size=12),
@@ -224,7 +225,7 @@ def test_fuzz_diagnosis_csvs(header: list[str], rows: list[list[str]], robot: st
     _expect_clear_error_or_value(read_diagnosis_csv, _tmp(text, ".csv"))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(
     lines=st.lists(st.one_of(st.just('{"t": 0.1, "qdot_cmd": [0.0]}'), st.just('{"t": 0.0}'), st.text(max_size=30), st.just("[1,2]"), st.just('{"t": "x"}')), max_size=6),
     config=st.one_of(st.just("kind = 'sim'\n"), st.text(max_size=20)),

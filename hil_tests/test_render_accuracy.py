@@ -136,6 +136,9 @@ def test_pattern_pose_from_a_rendered_frame_by_solvepnp(seed: int) -> None:
 
 
 def test_apriltag_is_detected_with_its_id_and_corners() -> None:
+    """cv2.aruco finds the tag with its id; its sub-pixel outer corners land within 0.3 px (measured
+    0.18–0.25 px, all outwards: cornerSubPix on an L-shaped corner is biased, which a 4-point pose
+    turns into ~3 mm of depth at 1 m — the chessboard is the accurate pattern)."""
     robot = load_robot("gough_stewart")
     setup = default_camera_setup(robot, pattern_kind="apriltag")
     T = robot.home_T

@@ -132,3 +132,35 @@ def test_non_loopback_bind_needs_an_explicit_flag() -> None:
     add_serve_arguments(p)
     with pytest.raises(ConfigError, match="--host"):
         run_serve(p.parse_args(["--host", "192.168.1.10"]))  # refused before anything is opened
+
+
+def test_served_camera_delivers_rendered_frames_of_the_served_plant_on_loopback(
+    server: tuple[subprocess.Popen[str], dict[str, Any]],
+) -> None:
+    from jointfree.sim_backends.sim_camera import RemoteCamera
+
+    proc, info = server
+    assert info["camera"].startswith("tcp://127.0.0.1:")
+    host, port = info["camera"].removeprefix("tcp://").rsplit(":", 1)
+    camera = RemoteCamera(host, int(port))
+    try:
+        first = camera.read(START_TIMEOUT_S)
+        second = camera.read(START_TIMEOUT_S)
+    finally:
+        camera.close()
+    assert first is not None and second is not None
+    assert first.image is not None and first.image.shape == (768, 1024)
+    assert second.seq > first.seq and second.timestamp_s > first.timestamp_s
+    # A real picture, not a blank: the legs and the pattern make contrast.
+    assert int(first.image.max()) - int(first.image.min()) > 100
+    rc, _err = _stop(proc)
+    assert rc == 0
+
+
+def test_serving_without_a_camera_says_none() -> None:
+    proc, info = _start("--camera", "none")
+    try:
+        assert info["camera"] == "none"
+    finally:
+        rc, _err = _stop(proc)
+    assert rc == 0

@@ -208,7 +208,7 @@ def run_benchmarks(*, quick: bool, as_json: bool, only: list[str]) -> int:
 
 def _fmt(key: str, value: Any) -> str:
     if isinstance(value, float):
-        if key.endswith("_s") or key.endswith("_s_max"):
+        if key.endswith("_s") or "_s_" in key:
             if value != value:  # NaN
                 return "—"
             if value < 1e-3:

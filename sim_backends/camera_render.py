@@ -1,6 +1,6 @@
 """The rendering camera: grey images of the robot's cylindrical legs and its patterned plate.
 
-Per-pixel ray casting, vectorized with numpy over the pixels that an object can cover (a conservative
+Per-pixel evaluation, vectorized with numpy over the pixels that an object can cover (a conservative
 mask drawn with OpenCV from its distorted projection), with a z-buffer so that a leg in front hides the
 one behind (paper 001 §8). Frames: the camera frame (OpenCV axes), metres; pixel centres at integers.
 
@@ -10,7 +10,10 @@ one behind (paper 001 §8). Frames: the camera frame (OpenCV axes), metres; pixe
 * Legs: finite cylinders of radius R. Their silhouette is bounded by the two limb edges of paper 003
   eqs 6–7 (interpretation-plane normals n¹, n²); each pixel's coverage of each limb is the exact area
   of the pixel square on the inner side of the limb line (box filter), so a rendered edge sits where the
-  analytic projection puts it, to a small fraction of a pixel. Shading: Lambert + ambient.
+  analytic projection puts it, to a small fraction of a pixel (measured ≤ 0.035 px). The z-buffer holds
+  each pixel's closest approach of its ray to the leg axis (within R of the surface); shading is
+  Lambert + ambient with the surface normal taken from the pixel's lateral position between the two
+  limbs (exact under orthographic viewing, within 0.002 of N·L at the default views).
 * Plate and pattern: a convex plate in the pattern plane, its outline anti-aliased the same way; the
   print (chessboard or AprilTag 36h11 cells from ``cv2.aruco.generateImageMarker``) is box-filtered
   analytically over each pixel's footprint in the plane (exact for the separable box filter).
@@ -268,6 +271,8 @@ class Renderer:
             cv2.fillPoly(mask, [pts], 1, lineType=cv2.LINE_8, shift=shift)
         cv2.polylines(mask, [pts], closed, 1, thickness=2 * hw + 1, lineType=cv2.LINE_8, shift=shift)
         rr, cc = np.nonzero(mask)
+        if rr.size:
+            self._touched.append((y0, y1, x0, x1))  # the box the lens blur must cover
         return np.asarray((rr + y0) * W + (cc + x0), dtype=np.intp)
 
     def _line_distance(
@@ -423,19 +428,13 @@ class Renderer:
         color: np.ndarray,
         depth: np.ndarray,
     ) -> None:
-        """Over-composite ``value`` with coverage ``cov`` where the surface (depth ``t``) is in front."""
-        front = (t > 0) & (t < depth[idx]) & (cov > 0)
-        if not np.any(front):
-            return
-        i = idx[front]
-        c = cov[front]
-        W = self.shape[1]
-        rows = (int(i[0]) // W, int(i[-1]) // W)  # idx is sorted (row-major masks)
-        cols = i % W
-        self._touched.append((rows[0], rows[1], int(cols.min()), int(cols.max())))
-        color[i] = c * value[front] + (1.0 - c) * color[i]
-        solid = c >= 0.5
-        depth[i[solid]] = t[front][solid]
+        """Over-composite ``value`` with coverage ``cov`` where the surface (depth ``t``) is in front; a
+        pixel it covers at least half becomes that surface's depth in the z-buffer."""
+        dz = depth[idx]
+        front = (t > 0) & (t < dz)
+        old = color[idx]
+        color[idx] = np.where(front, old + cov * (value - old), old)
+        depth[idx] = np.where(front & (cov >= 0.5), t, dz)
 
     def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
         Rm, O = cam_T_pattern[:3, :3], cam_T_pattern[:3, 3]
@@ -572,6 +571,9 @@ class Renderer:
         mask = np.zeros(self.shape, dtype=np.uint8)
         cv2.fillConvexPoly(mask, np.round(px * 16).astype(np.int32), 255, lineType=cv2.LINE_AA, shift=4)
         idx = np.flatnonzero(mask)
+        if idx.size:
+            ys, xs = idx // self.shape[1], idx % self.shape[1]
+            self._touched.append((int(ys.min()), int(ys.max()), int(xs.min()), int(xs.max())))
         cov = mask.ravel()[idx].astype(np.float32) / 255.0
         t = np.full(idx.size, float(np.mean(V[:, 2])), np.float32)
         self._composite(idx, cov, np.full(idx.size, self.options.occluder_dn, np.float32), t, color, depth)

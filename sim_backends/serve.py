@@ -9,12 +9,14 @@ dependency, no multicast (python-can's ``udp_multicast`` is not used), no addres
 The first line on stdout is one JSON object telling how to reach it::
 
     {"can": {"interface": "socketcand", "host": "127.0.0.1", "port": 41234, "channel": "can0"},
-     "nodes": [1, 2, 3, 4, 5, 6], "camera": "none", "robot": "gough_stewart",
+     "nodes": [1, 2, 3, 4, 5, 6], "camera": "tcp://127.0.0.1:41235", "robot": "gough_stewart",
      "drive_type": "jointfree_sim", "pid": 12345}
 
 so that ``can.Bus(**info["can"])`` (or ``canopen.Network().connect(**info["can"])``) talks to the
 drives exactly as to hardware. It then runs the world on the wall clock until SIGINT or SIGTERM and
-shuts down cleanly (exit code 0). The simulated camera is not served yet (``"camera": "none"``).
+shuts down cleanly (exit code 0). The simulated camera (``--camera``, rendered by default) is served
+on loopback TCP at ``"camera": "tcp://127.0.0.1:PORT"``; read it with
+``jointfree.sim_backends.sim_camera.RemoteCamera(host, port)`` (``"none"`` with ``--camera none``).
 
 Protocol (socketcand, raw mode): server ``< hi >``; client ``< open CHANNEL >`` → ``< ok >``;
 client ``< rawmode >`` → ``< ok >``; then client ``< send ID DLC B0 B1 … >`` (hex) and server
@@ -237,7 +239,19 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--eds-dir", action="append", default=[], metavar="DIR", help="where vendor EDS/DCF files are"
     )
-    p.add_argument("--seed", type=int, default=0, help="random seed (frame loss)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (frame loss, camera noise)")
+    p.add_argument(
+        "--camera",
+        default="default",
+        metavar="NAME|FILE|none",
+        help="simulated camera served on loopback TCP (configs/cameras/ name or TOML; 'none': no camera)",
+    )
+    p.add_argument(
+        "--camera-mode",
+        choices=("geometric", "rendered"),
+        default="rendered",
+        help="rendered grey images (default) or geometric features",
+    )
     p.add_argument("--rate-hz", type=float, default=1000.0, help="plant step rate, Hz (default 1000)")
     p.add_argument("--host", default=DEFAULT_HOST, help="bind address (default 127.0.0.1)")
     p.add_argument(
@@ -282,6 +296,7 @@ def run_serve(args: argparse.Namespace) -> int:
     )
     stop = threading.Event()
     server: SocketcandServer | None = None
+    frame_server: Any = None
     previous: dict[signal.Signals, Any] = {}
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
@@ -290,12 +305,27 @@ def run_serve(args: argparse.Namespace) -> int:
     try:
         server = SocketcandServer(channel, host, args.port)
         server.start()
+        camera_info = "none"
+        if args.camera != "none":
+            # Imported here: a served bus without a camera must not need the renderer.
+            from jointfree.sim_backends.sim_camera import FrameServer, make_sim_camera
+
+            camera = make_sim_camera(
+                world.plant.truth,
+                lambda: (world.t_s, world.true_pose()),
+                clock,
+                camera=None if args.camera == "default" else args.camera,
+                mode=args.camera_mode,
+                seed=args.seed,
+            )
+            frame_server = FrameServer(camera, host)
+            camera_info = f"tcp://{frame_server.address[0]}:{frame_server.address[1]}"
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, on_signal)
         info = {
             "can": server.can_kwargs,
             "nodes": world.nodes,
-            "camera": "none",
+            "camera": camera_info,
             "robot": world.robot.name,
             "drive_type": world.axes[0].drive.name,
             "pid": os.getpid(),
@@ -306,6 +336,8 @@ def run_serve(args: argparse.Namespace) -> int:
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if frame_server is not None:
+            frame_server.close()
         if server is not None:
             server.close()
         world.close()

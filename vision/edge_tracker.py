@@ -176,6 +176,7 @@ _WIN = 4  # half-window of the step model, samples
 # σ of the edge blur in a profile, px: the pixel box ⊗ bilinear sampling alone give ≈ 0.55; a real lens
 # (or the simulator's optics) adds 0.5–1 px. Each edge picks the σ that fits its sites best.
 _BLURS_PX = (0.55, 0.9, 1.4)
+_BLUR_REFRESH = 30  # frames between full blur choices
 
 
 def _step_grid(step_px: float) -> np.ndarray:
@@ -231,6 +232,8 @@ class EdgeTracker:
         self.params = params or EdgeTrackerParams()
         self._rng = np.random.default_rng(self.params.seed)
         self._polarity: np.ndarray | None = None  # (m, K) in {-1, 0, +1}
+        self._blur_edge: np.ndarray | None = None  # (m,) index into _BLURS_PX chosen per edge
+        self._blur_age = 0
         s = self.params.search_px
         self._set_steps(s)
         self._lsd: Any = None
@@ -248,8 +251,9 @@ class EdgeTracker:
             self._step_QT = np.ascontiguousarray(self._step_Q.transpose(0, 1, 3, 2))
 
     def reset(self) -> None:
-        """Forget the learned polarities (e.g. after re-initializing from the model)."""
+        """Forget the learned polarities and blurs (e.g. after re-initializing from the model)."""
         self._polarity = None
+        self._blur_edge = None
 
     # -- sampling -----------------------------------------------------------------------------
     def _sites(self, normals: np.ndarray, extents_xy: np.ndarray | None) -> tuple[np.ndarray, ...]:
@@ -410,17 +414,35 @@ class EdgeTracker:
         win = prof[rows[..., None], j0[..., None] + offs]  # (M, C, 2W+1)
         Bn, G = self._step_Q.shape[:2]
         M_, C_, L_ = win.shape
-        # Residuals for every blur and offset: win @ Qᵀ, (B, G, M·C, 2W+1) → squared norms (B, G, M, C).
-        r = np.matmul(win.reshape(1, 1, M_ * C_, L_), self._step_QT)
-        res = np.einsum("bgni,bgni->bgn", r, r).reshape(Bn, G, M_, C_)
-        # One blur per edge (the optics blur is shared along an edge): the best summed fit of its sites.
         K = self.params.sites_per_edge
-        best_fit = res.min(axis=1)  # (B, M, C)
-        per_edge = np.nan_to_num(best_fit, nan=np.inf).reshape(Bn, M_ // K, K, C_).sum(axis=(2, 3))
-        b_edge = np.argmin(per_edge, axis=0)  # (m,)
-        b_site = np.repeat(b_edge, K)[:, None].repeat(C_, axis=1)  # (M, C)
-        mi, ci = np.indices((M_, C_))
-        curve = res[b_site, :, mi, ci]  # (M, C, G)
+        m = M_ // K
+        cached = (
+            self._blur_edge is not None and self._blur_edge.shape == (m,) and self._blur_age < _BLUR_REFRESH
+        )
+        if not cached:
+            # Residuals for every blur and offset: win @ Qᵀ, (B, G, M·C, 2W+1) → squared norms.
+            r = np.matmul(win.reshape(1, 1, M_ * C_, L_), self._step_QT)
+            res = np.einsum("bgni,bgni->bgn", r, r).reshape(Bn, G, M_, C_)
+            # One blur per edge (the optics blur is shared along an edge): its sites' best summed fit.
+            best_fit = res.min(axis=1)  # (B, M, C)
+            per_edge = np.nan_to_num(best_fit, nan=np.inf).reshape(Bn, m, K, C_).sum(axis=(2, 3))
+            b_edge = np.argmin(per_edge, axis=0)  # (m,)
+            b_site = np.repeat(b_edge, K)[:, None].repeat(C_, axis=1)  # (M, C)
+            mi, ci = np.indices((M_, C_))
+            curve = res[b_site, :, mi, ci]  # (M, C, G)
+            self._blur_edge, self._blur_age = b_edge, 0
+        else:
+            # The blur does not change from frame to frame: only the chosen one, refreshed now and then.
+            assert self._blur_edge is not None
+            self._blur_age += 1
+            b_flat = np.repeat(self._blur_edge, K * C_)
+            flat = win.reshape(M_ * C_, L_)
+            curve_flat = np.empty((M_ * C_, G), dtype=np.float32)
+            for b in np.unique(b_flat):
+                sel = np.flatnonzero(b_flat == b)
+                r = np.matmul(flat[sel][None], self._step_QT[b])  # (G, n_sel, 2W+1)
+                curve_flat[sel] = np.einsum("gni,gni->ng", r, r)
+            curve = curve_flat.reshape(M_, C_, G)
         k = np.clip(np.argmin(curve, axis=-1), 1, G - 2)
         r0 = np.take_along_axis(curve, k[..., None], -1)[..., 0]
         rm = np.take_along_axis(curve, k[..., None] - 1, -1)[..., 0]
@@ -739,6 +761,7 @@ class LegEdgeTracker:
         params: moving-edge tuning.
         trim: fraction of each leg's length left out at both ends (joints and end caps are not limbs).
         reacquire: use the LSD fallback for lost edges.
+        reacquire_every: at most one LSD search per this many frames (the first right away).
     """
 
     def __init__(
@@ -749,6 +772,7 @@ class LegEdgeTracker:
         *,
         trim: float = 0.08,
         reacquire: bool = True,
+        reacquire_every: int = 10,
     ) -> None:
         if not 0.0 <= trim < 0.5:
             raise ValueError(f"LegEdgeTracker: trim must be in [0, 0.5), got {trim}")
@@ -764,6 +788,10 @@ class LegEdgeTracker:
         self._segments: np.ndarray | None = None  # (n, 2, 3) model axis segments, camera frame
         self._confirmed: np.ndarray | None = None  # (n, 2) the last frame measured this edge
         self.lonely_jump_px = 1.5
+        # The full-frame LSD costs ~50 ms at 1024×768: for an edge that stays hidden it runs at most
+        # every ``reacquire_every`` frames, not every frame.
+        self.reacquire_every = reacquire_every
+        self._frames_since_lsd = reacquire_every
         self.last_result: EdgeTrackResult | None = None
 
     def _occlusion_mask(self) -> np.ndarray | None:
@@ -940,6 +968,7 @@ class LegEdgeTracker:
         self._edges, self._extents = self.predict_from_segments(segments_cam)
         self._segments = np.asarray(segments_cam, dtype=float).reshape(-1, 2, 3).copy()
         self._confirmed = None
+        self._frames_since_lsd = self.reacquire_every
         self.tracker.reset()
 
     def track(
@@ -974,9 +1003,11 @@ class LegEdgeTracker:
             )
             for i in np.flatnonzero(res.valid & again.valid):
                 _copy_row(res, again, int(i))
-        if self.use_reacquire and not res.valid.all():
+        self._frames_since_lsd += 1
+        if self.use_reacquire and not res.valid.all() and self._frames_since_lsd >= self.reacquire_every:
             lost = ~res.valid & np.all(np.isfinite(pred), axis=1)
             if lost.any():
+                self._frames_since_lsd = 0
                 again = self.tracker.reacquire(
                     image, np.where(lost[:, None], pred, np.nan), ext, lost, limit_px=limit, site_mask=mask
                 )

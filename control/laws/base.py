@@ -36,6 +36,8 @@ import numpy as np
 
 from jointfree.control.kinematics.base import ParallelRobot, inverse_pose
 from jointfree.control.laws.conditioning import ConditioningMonitor
+from jointfree.control.laws.fastpath import lsq_twist, measurement_finite, square_solve
+from jointfree.control.laws.fastpath import matrix_cond as fast_matrix_cond
 from jointfree.control.laws.gains import ConstantGain, Gain
 from jointfree.control.laws.limits import Limits
 from jointfree.errors import ConfigError, KinematicsError
@@ -196,27 +198,17 @@ class StepFailure(Exception):
 
 def solve_twist(N: np.ndarray, e: np.ndarray, *, square: bool = False) -> tuple[np.ndarray, float]:
     """(N⁺e (dof,), cond(N)). Via the small NᵀN (dof×dof) eigen-decomposition; rank-deficient
-    directions (eigenvalue below 1e-12 of the largest) are left out, as a pseudo-inverse would."""
+    directions (eigenvalue below 1e-12 of the largest) are left out, as a pseudo-inverse would.
+    ``square``: N is square and invertible by construction — solved by LU, cond from its singular
+    values (zeros and inf when singular). LAPACK is called directly (see :mod:`.fastpath`)."""
     if square:
-        sv = np.linalg.svd(N, compute_uv=False)
-        cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
-        return np.linalg.solve(N, e) if math.isfinite(cond) else np.zeros(N.shape[1]), cond
-    A = N.T @ N
-    w, V = np.linalg.eigh(A)
-    wmax = float(w[-1])
-    if wmax <= 0:
-        return np.zeros(N.shape[1]), math.inf
-    wmin = float(w[0])
-    cond = math.sqrt(wmax / wmin) if wmin > 0 else math.inf
-    keep = w > 1e-12 * wmax
-    inv = np.where(keep, 1.0 / np.where(keep, w, 1.0), 0.0)
-    return V @ (inv * (V.T @ (N.T @ e))), cond
+        return square_solve(N, e)
+    return lsq_twist(N, e)
 
 
 def matrix_cond(D: np.ndarray) -> float:
     """Condition number of a (n, dof) matrix from its singular values (inf when rank deficient)."""
-    sv = np.linalg.svd(D, compute_uv=False)
-    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+    return fast_matrix_cond(D)
 
 
 class Law(ABC):
@@ -254,6 +246,7 @@ class Law(ABC):
         self.monitor = monitor if monitor is not None else self.default_monitor(robot)
         self._qdot_prev = np.zeros(robot.n_legs)
         self._t_prev: float | None = None
+        self._twist_axes = list(robot.twist_axes)
         self.set_target(base_T_target)
 
     # -- interface -------------------------------------------------------------------------------
@@ -307,7 +300,8 @@ class Law(ABC):
     def compute(self, measurement: Measurement) -> LawOutput:
         """One control cycle: measurement → twist, q̇ (never raises on a runtime condition)."""
         try:
-            if not measurement.is_finite():
+            m = measurement
+            if not measurement_finite(m.cam_T_pattern, m.edges, m.directions, m.moments):
                 raise StepFailure(STOP_BAD_MEASUREMENT, "the measurement holds NaN or inf")
             step = self._step(measurement)
         except StepFailure as exc:
@@ -315,7 +309,7 @@ class Law(ABC):
         except KinematicsError as exc:
             return self._stopped(STOP_KINEMATICS, str(exc), np.zeros(0), None)
         e = step.error
-        err_norm = float(np.linalg.norm(e))
+        err_norm = math.sqrt(float(e @ e))
         tau0, cond_n = solve_twist(step.N, e, square=step.square)
         try:
             D = self.robot.dinv(step.base_T_platform)
@@ -328,18 +322,27 @@ class Law(ABC):
         lam = self.gain(err_norm)
         twist = -lam * tau0
         qdot = D @ twist
-        full = np.zeros(6)
-        full[list(self.robot.twist_axes)] = twist
+        limits = self.limits
+        s = 1.0
+        if (
+            limits.max_joint_velocity is not None
+            or limits.max_linear_velocity_m_s is not None
+            or limits.max_angular_velocity_rad_s is not None
+        ):
+            full = np.zeros(6)
+            full[self._twist_axes] = twist
+            s = limits.velocity_scale(qdot, full)
         # The slowdown applies after the velocity limit: near a singularity N⁺e grows and the limit
         # alone would keep the robot at full speed; the monitor must actually slow it down.
-        s = self.limits.velocity_scale(qdot, full) * slowdown
+        s *= slowdown
         lam *= slowdown
-        if self.limits.max_joint_acceleration is not None:
+        if limits.max_joint_acceleration is not None:
             # From rest the first frame has no period to scale by: it commands nothing and starts
             # the ramp (the acceleration limit would otherwise be skipped exactly when it matters).
             dt = 0.0 if self._t_prev is None else measurement.timestamp_s - self._t_prev
-            s = s * self.limits.acceleration_scale(s * qdot, self._qdot_prev, dt) if dt > 0 else 0.0
-        twist, qdot = twist * s, qdot * s
+            s = s * limits.acceleration_scale(s * qdot, self._qdot_prev, dt) if dt > 0 else 0.0
+        if s != 1.0:
+            twist, qdot = twist * s, qdot * s
         self._qdot_prev, self._t_prev = qdot, measurement.timestamp_s
         return LawOutput(
             twist=twist,

@@ -1,0 +1,321 @@
+"""Fused per-frame kernels of the laws: the same mathematics as :mod:`.interaction` and :mod:`.base`,
+written with few numpy calls on small arrays (issue 11: each law step ≤ 100 µs).
+
+A law step works on a handful of 3-vectors per leg, where numpy's per-call overhead (≈1 µs, far more
+for ``np.cross``, ``np.linalg.*`` wrappers or ``np.stack``) dominates the arithmetic. So here:
+
+- linear algebra calls LAPACK directly (``scipy.linalg.lapack``): the least-squares twist N⁺e through
+  the eigen-decomposition of the small NᵀN (``dsyevd``, the routine ``numpy.linalg.eigh`` calls, lower
+  triangle: bitwise the same eigenpairs), Gauss–Newton steps by Cholesky when NᵀN is provably far
+  from rank deficient, condition numbers from singular values (``dgesdd``);
+- cross products and skew matrices are one ``einsum`` against the Levi-Civita tensor, or one matmul;
+- the legs are observed straight in the camera frame (camera-frame Plücker lines and their interaction
+  matrices from the camera-frame joint points, no base-frame detour), and the limb-edge interaction is
+  differentiated through (ρ, ĥ, sinθ, cosθ, u × ĥ) by the chain rule, batched over the legs;
+- SE(3) exponentials are closed form on Python floats (one array built).
+
+``hil_tests/test_laws_fast_path_equivalence.py`` checks every law against a straightforward
+implementation (per-leg loops, ``numpy.linalg.pinv``) to ~1e-9 relative.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.linalg import lapack
+
+from jointfree.control.kinematics.base import ParallelRobot
+from jointfree.control.kinematics.distance_leg import DistanceLegRobot
+from jointfree.control.kinematics.par4 import Par4Robot
+from jointfree.control.kinematics.planar_two_leg import PlanarTwoLegRobot
+from jointfree.errors import KinematicsError
+
+# Levi-Civita ε_ijk: (a × b)_i = ε_ijk a_j b_k, and [a]× = ε_ijk a_j (one einsum or one matmul).
+EPS3 = np.zeros((3, 3, 3))
+EPS3[0, 1, 2] = EPS3[1, 2, 0] = EPS3[2, 0, 1] = 1.0
+EPS3[0, 2, 1] = EPS3[2, 1, 0] = EPS3[1, 0, 2] = -1.0
+# [a]× flattened row-major = a @ _SKEW9: (…, 3) → (…, 9)
+_SKEW9 = np.ascontiguousarray(np.transpose(EPS3, (1, 0, 2)).reshape(3, 9))
+_I3 = np.eye(3)
+# Cholesky is used for a Gauss–Newton step only when cond(NᵀN) ≤ this bound, proven below; the
+# pseudo-inverse drops directions under 1e-12 of the largest eigenvalue, far beyond it.
+_CHOLESKY_COND_MAX = 1e10
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b for row-stacked 3-vectors (..., 3) (one einsum; ``np.cross`` costs ~10 calls)."""
+    return np.einsum("ijk,...j,...k->...i", EPS3, a, b)
+
+
+def skew(a: np.ndarray) -> np.ndarray:
+    """[a]× (..., 3, 3) of row-stacked 3-vectors a (..., 3)."""
+    return (a @ _SKEW9).reshape(*a.shape[:-1], 3, 3)
+
+
+# -- small linear algebra -----------------------------------------------------------------------
+
+
+def lsq_twist(N: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, float]:
+    """(N⁺e (dof,), cond(N)) for N (k, dof): the eigen-decomposition of NᵀN, rank-deficient directions
+    (eigenvalue ≤ 1e-12 of the largest) left out as a pseudo-inverse would (see base.solve_twist)."""
+    w, V, _ = lapack.dsyevd(N.T @ N, lower=1)
+    wmax = float(w[-1])
+    if not wmax > 0:
+        return np.zeros(N.shape[1]), math.inf
+    wmin = float(w[0])
+    cond = math.sqrt(wmax / wmin) if wmin > 0 else math.inf
+    g = V.T @ (N.T @ e)
+    if wmin > 1e-12 * wmax:
+        return V @ (g / w), cond
+    keep = w > 1e-12 * wmax
+    return V @ np.where(keep, g / np.where(keep, w, 1.0), 0.0), cond
+
+
+def gn_step(J: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """J⁺r (dof,) for J (k, dof), as :func:`lsq_twist` without the condition number.
+
+    NᵀN = UᵀU by Cholesky; with λmax ≤ trace and 1/λmin = ‖U⁻¹‖₂² ≤ ‖U⁻¹‖_F², the pseudo-inverse's
+    rank cut (1e-12) provably cannot apply when trace·‖U⁻¹‖_F² ≤ 1e10 — then the normal-equation
+    solution is the pseudo-inverse's (to rounding). Otherwise, or if Cholesky fails: the eigen path."""
+    A = J.T @ J
+    U, info = lapack.dpotrf(A)
+    if info == 0:
+        Ui, info = lapack.dtrtri(U)
+        if info == 0 and float(np.trace(A)) * float(np.vdot(Ui, Ui)) <= _CHOLESKY_COND_MAX:
+            return Ui @ (Ui.T @ (J.T @ r))
+    return lsq_twist(J, r)[0]
+
+
+def square_solve(N: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, float]:
+    """(N⁻¹e, cond(N)) for a square N (zeros and inf when singular), as base.solve_twist(square=True)."""
+    cond = matrix_cond(N)
+    if not math.isfinite(cond):
+        return np.zeros(N.shape[1]), cond
+    _, _, x, info = lapack.dgesv(N, e)
+    if info != 0:
+        return np.zeros(N.shape[1]), math.inf
+    return x, cond
+
+
+def matrix_cond(D: np.ndarray) -> float:
+    """Condition number σmax/σmin of a (n, m) matrix from its singular values (inf when rank deficient)."""
+    _, sv, _, info = lapack.dgesdd(D, compute_uv=0)
+    if info != 0:  # LAPACK did not converge: the numpy wrapper's answer (raises like numpy does)
+        sv = np.linalg.svd(D, compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+
+
+# -- rigid motions --------------------------------------------------------------------------------
+
+
+def move(T: np.ndarray, step: np.ndarray, axes: Sequence[int]) -> np.ndarray:
+    """T·exp(ν̂) for a reduced twist ``step`` over ``axes`` (closed form, as interaction.se3_exp_fast)."""
+    x = [0.0] * 6
+    for k, v in zip(axes, step.tolist()):
+        x[k] = v
+    v0, v1, v2, w0, w1, w2 = x
+    th2 = w0 * w0 + w1 * w1 + w2 * w2
+    if th2 < 1e-16:
+        A, B, C = 1.0, 0.5, 1.0 / 6.0
+    else:
+        th = math.sqrt(th2)
+        sn = math.sin(th)
+        A = sn / th
+        B = (1.0 - math.cos(th)) / th2
+        C = (th - sn) / (th2 * th)
+    # W² = w wᵀ − θ² I
+    s00, s11, s22 = w0 * w0 - th2, w1 * w1 - th2, w2 * w2 - th2
+    s01, s02, s12 = w0 * w1, w0 * w2, w1 * w2
+    r00, r01, r02 = 1.0 + B * s00, -A * w2 + B * s01, A * w1 + B * s02
+    r10, r11, r12 = A * w2 + B * s01, 1.0 + B * s11, -A * w0 + B * s12
+    r20, r21, r22 = -A * w1 + B * s02, A * w0 + B * s12, 1.0 + B * s22
+    # V v with V = I + B W + C W²
+    t0 = (1.0 + C * s00) * v0 + (-B * w2 + C * s01) * v1 + (B * w1 + C * s02) * v2
+    t1 = (B * w2 + C * s01) * v0 + (1.0 + C * s11) * v1 + (-B * w0 + C * s12) * v2
+    t2 = (-B * w1 + C * s02) * v0 + (B * w0 + C * s12) * v1 + (1.0 + C * s22) * v2
+    E = np.array(
+        [[r00, r01, r02, t0], [r10, r11, r12, t1], [r20, r21, r22, t2], [0.0, 0.0, 0.0, 1.0]]
+    )
+    return T @ E
+
+
+# -- legs in the camera frame ---------------------------------------------------------------------
+
+
+class CameraLegModel:
+    """The observed legs as camera-frame Plücker lines (u, h) and their interaction matrices (M_u, M_h)
+    for a mobile-frame twist over ``robot.twist_axes`` — :meth:`.interaction.LineModel.jacobians`
+    followed by :func:`.interaction.transform_lines`/``transform_line_jacobians``, fused.
+
+    Args:
+        robot: the law's model. cam_T_base: (4, 4) fixed camera. legs: observed leg indices.
+    """
+
+    def __init__(self, robot: ParallelRobot, cam_T_base: np.ndarray, legs: np.ndarray) -> None:
+        from jointfree.control.laws.interaction import LineModel
+
+        self.robot = robot
+        self.legs = np.asarray(legs)
+        self.all_legs = bool(len(self.legs) == robot.n_legs and np.all(self.legs == np.arange(robot.n_legs)))
+        self.cam_T_base = np.array(cam_T_base, dtype=float)
+        self.R_cb = np.ascontiguousarray(self.cam_T_base[:3, :3])
+        self.t_cb = self.cam_T_base[:3, 3].copy()
+        self.axes = list(robot.twist_axes)
+        self.dof = len(self.axes)
+        self.kind = "generic"
+        self._generic = LineModel(robot)
+        if isinstance(robot, DistanceLegRobot):
+            self.kind = "distance"
+            idx = self.legs
+            self._b = np.ascontiguousarray(robot.platform_joints_m[idx])
+            A_c = robot.base_joints_m[idx] @ self.R_cb.T + self.t_cb  # fixed joints, camera frame
+            self._A_c = np.ascontiguousarray(A_c)
+            self._A_c_x = skew(self._A_c)  # h = A × u with A fixed
+            # Ḃ_i = R (v + ω × b_i): [I, −[b_i]×] over the controlled axes, (legs, 3, dof)
+            G = np.concatenate([np.broadcast_to(_I3, (len(idx), 3, 3)), -skew(self._b)], axis=2)
+            self._G_m = np.ascontiguousarray(G[:, :, self.axes])
+        elif isinstance(robot, Par4Robot):
+            self.kind = "par4"
+            self._t_cb_x = skew(self.t_cb)
+            self._zhat = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (4, 3))
+        elif isinstance(robot, PlanarTwoLegRobot):
+            self.kind = "planar_two_leg"
+            self._t_cb_x = skew(self.t_cb)
+
+    def jacobians(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(u (legs, 3), h (legs, 3), M_u (legs, 3, dof), M_h (legs, 3, dof)) at T, camera frame."""
+        if self.kind == "distance":
+            return self._distance(T)
+        if self.kind == "par4":
+            u, h, Mu, Mh = self._par4(T)
+        elif self.kind == "planar_two_leg":
+            u, h, Mu, Mh = self._planar_two_leg(T)
+        else:
+            u, h, Mu, Mh = self._generic.jacobians(T)
+            if not self.all_legs:
+                u, h, Mu, Mh = u[self.legs], h[self.legs], Mu[self.legs], Mh[self.legs]
+            return self._to_camera(u, h, Mu, Mh)
+        if not self.all_legs:
+            u, h, Mu, Mh = u[self.legs], h[self.legs], Mu[self.legs], Mh[self.legs]
+        return u, h, Mu, Mh
+
+    def _to_camera(
+        self, u: np.ndarray, h: np.ndarray, Mu: np.ndarray, Mh: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        R, t = self.R_cb, self.t_cb
+        u_c = u @ R.T
+        Mu_c = np.matmul(R, Mu)
+        return u_c, h @ R.T + cross(t, u_c), Mu_c, np.matmul(R, Mh) + np.matmul(skew(t), Mu_c)
+
+    def _distance(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Distance legs A_i → B_i: u = (B − A)/q, u̇ = (I − uuᵀ) Ḃ / q, h = A × u (A fixed)."""
+        R_c = self.R_cb @ T[:3, :3]  # platform orientation seen from the camera
+        d = self._b @ R_c.T + (self.R_cb @ T[:3, 3] + self.t_cb) - self._A_c
+        q = np.sqrt(np.einsum("ij,ij->i", d, d))
+        if q.min() < 1e-9:
+            raise KinematicsError(f"{self.robot.name}: a leg has zero length")
+        u = d / q[:, None]
+        G = np.matmul(R_c, self._G_m)  # Ḃ in the camera frame, (legs, 3, dof)
+        Mu = (G - u[:, :, None] * np.einsum("na,nak->nk", u, G)[:, None, :]) / q[:, None, None]
+        return u, np.einsum("nab,nb->na", self._A_c_x, u), Mu, np.matmul(self._A_c_x, Mu)
+
+    def _par4(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """As interaction.LineModel._par4 (paper 001 §7.3), evaluated in the camera frame."""
+        robot = self.robot
+        assert isinstance(robot, Par4Robot)
+        q = robot.ikm(T)
+        bars = robot.observed_bars(T, q) @ self.R_cb.T + self.t_cb  # (4, 2, 3) camera frame
+        lower, upper = bars[:, 0], bars[:, 1]
+        u = (upper - lower) / robot.forearm_length_m
+        _, y = robot.arm_directions(q)
+        ED = robot.rod_vectors(robot.nacelle_angle(T))
+        G_up = np.empty((4, 3, 4))
+        G_up[:, :, :3] = T[:3, :3]
+        G_up[:, :, 3] = cross(self._zhat, ED) / robot.amplification
+        G_up = np.matmul(self.R_cb, G_up)
+        l_y = (robot.arm_length_m * y) @ self.R_cb.T
+        denom = np.einsum("ij,ij->i", u, l_y)
+        if np.abs(denom).min() < 1e-12:
+            raise KinematicsError(f"{robot.name}: serial singularity (a forearm is aligned with its arm)")
+        D = np.einsum("na,nak->nk", u, G_up) / denom[:, None]
+        X = G_up - l_y[:, :, None] * D[:, None, :]  # Ȧ¹_2 − Ȧ¹_1
+        Mu = (X - u[:, :, None] * np.einsum("na,nak->nk", u, X)[:, None, :]) / robot.forearm_length_m
+        # ḣ = Ȧ¹_1 × u + A¹_1 × u̇ (camera frame: A¹_1 moves with the arm, u̇ from above)
+        Mh = np.matmul(skew(lower), Mu) - cross(u, l_y)[:, :, None] * D[:, None, :]
+        return u, cross(lower, u), Mu, Mh
+
+    def _planar_two_leg(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """As interaction.LineModel._planar_two_leg (paper 003 §3), then to the camera frame."""
+        robot = self.robot
+        assert isinstance(robot, PlanarTwoLegRobot)
+        q = robot.ikm(T)
+        B2 = robot.proximal_points(q)
+        dB2 = robot.proximal_derivatives(q)
+        R2 = T[:2, :2]
+        d2 = T[:2, 3] - B2
+        l2 = np.sqrt(np.einsum("ij,ij->i", d2, d2))
+        u2 = d2 / l2[:, None]
+        denom = np.einsum("ij,ij->i", u2, dB2)
+        if np.abs(denom).min() < 1e-12:
+            raise KinematicsError(f"{robot.name}: Type 1 singularity, D_inv undefined")
+        D = (u2 @ R2) / denom[:, None]
+        X = R2[None, :, :] - dB2[:, :, None] * D[:, None, :]  # Ċ − Ḃ, (2, 2, dof)
+        Mu2 = (X - u2[:, :, None] * np.einsum("na,nak->nk", u2, X)[:, None, :]) / l2[:, None, None]
+        R, t = self.R_cb, self.t_cb
+        # camera frame: the plane's x, y columns of R_cb carry every planar vector
+        R_xy = R[:, :2]
+        u = u2 @ R_xy.T
+        B = B2 @ R_xy.T + t
+        Mu = np.matmul(R_xy, Mu2)
+        # h = B × u and ḣ = Ḃ × u + B × u̇ = −u × Ḃ + B × u̇, camera frame, with Ḃ = B' ⊗ D
+        Mh = np.matmul(skew(B), Mu) - cross(u, dB2 @ R_xy.T)[:, :, None] * D[:, None, :]
+        return u, cross(B, u), Mu, Mh
+
+
+def edge_model(
+    u: np.ndarray, h: np.ndarray, radius: float, Mu: np.ndarray, Mh: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(edges (k, 2, 3), L (k, 2, 3, dof)): limb-edge normals (paper 003 eqs 6–7) and ṅ = L τ,
+    camera frame — :func:`.interaction.edge_jacobians` by the chain rule.
+
+    n¹,² = ∓cosθ ĥ − sinθ w with ρ = ‖h‖, ĥ = h/ρ, sinθ = R/ρ, w = u × ĥ; so ρ̇ = ĥᵀḣ,
+    d ĥ = (ḣ − ĥρ̇)/ρ, d sinθ = −sinθ ρ̇/ρ, d cosθ = −sinθ d sinθ / cosθ, ẇ = u̇ × ĥ + u × dĥ.
+    """
+    rho = np.sqrt(np.einsum("ij,ij->i", h, h))
+    if rho.min() <= radius:
+        raise KinematicsError("a leg axis passes within one radius of the camera centre: no limb edges")
+    inv_rho = 1.0 / rho
+    hh = h * inv_rho[:, None]
+    s = radius * inv_rho
+    c = np.sqrt(1.0 - s * s)
+    w = cross(u, hh)
+    rho_dot = np.einsum("na,nak->nk", hh, Mh)
+    J_hh = (Mh - hh[:, :, None] * rho_dot[:, None, :]) * inv_rho[:, None, None]
+    J_w = np.einsum("ijk,nj,nkd->nid", EPS3, u, J_hh) - np.einsum("ijk,nj,nkd->nid", EPS3, hh, Mu)
+    s_dot = (-s * inv_rho)[:, None] * rho_dot
+    c_dot = (-s / c)[:, None] * s_dot
+    X = hh[:, :, None] * c_dot[:, None, :] + c[:, None, None] * J_hh  # d(cosθ ĥ)
+    Y = w[:, :, None] * s_dot[:, None, :] + s[:, None, None] * J_w  # d(sinθ w)
+    ch = c[:, None] * hh
+    sw = s[:, None] * w
+    edges = np.empty((len(u), 2, 3))
+    np.subtract(-ch, sw, out=edges[:, 0])
+    np.subtract(ch, sw, out=edges[:, 1])
+    L = np.empty((len(u), 2, 3, Mu.shape[-1]))
+    np.subtract(-X, Y, out=L[:, 0])
+    np.subtract(X, Y, out=L[:, 1])
+    return edges, L
+
+
+def measurement_finite(*arrays: np.ndarray | None) -> bool:
+    """True when every given array is finite: a sum is non-finite as soon as one entry is NaN or inf,
+    so one reduction per array decides; a non-finite sum of finite entries (overflow) is re-checked."""
+    for a in arrays:
+        if a is None:
+            continue
+        total = a.sum() if isinstance(a, np.ndarray) else np.sum(a)
+        if not math.isfinite(total) and not bool(np.all(np.isfinite(a))):
+            return False
+    return True
