@@ -84,10 +84,12 @@ def time_stages(
     n: int,
     warmup: int = 5,
     setup: Callable[[], Any] | None = None,
+    samples: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Timing]:
     """Time a pipeline stage by stage: each stage gets the previous one's result (the first gets the
     result of ``setup``, which runs untimed before every pass). Returns one :class:`Timing` per stage
-    and ``"total"`` (the sum per pass, so its median is not the sum of the stage medians)."""
+    and ``"total"`` (the sum per pass, so its median is not the sum of the stage medians). When
+    ``samples`` is given it receives the raw per-pass ``"wall"`` and ``"cpu"`` arrays (n, stages), s."""
     names = [name for name, _ in stages]
     wall = np.empty((n, len(stages)))
     cpu = np.empty((n, len(stages)))
@@ -100,6 +102,8 @@ def time_stages(
             if i >= 0:
                 wall[i, j] = time.perf_counter() - t0
                 cpu[i, j] = time.process_time() - c0
+    if samples is not None:
+        samples["wall"], samples["cpu"] = wall, cpu
     out = {name: _timing(wall[:, j], cpu[:, j]) for j, name in enumerate(names)}
     out["total"] = _timing(wall.sum(axis=1), cpu.sum(axis=1))
     return out

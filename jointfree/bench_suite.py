@@ -184,11 +184,14 @@ def bench_leg_edge_pipeline(quick: bool) -> dict[str, Any]:
         def send(out: Any) -> None:
             bank.set_velocities(zero if out.stop_reason else out.qdot)
 
+        raw: dict[str, np.ndarray] = {}
+        warmup = 3
         t = time_stages(
             [("track", track), ("law", control), ("send", send)],
             n=_n(quick, 40, 400),
-            warmup=3,
+            warmup=warmup,
             setup=next_frame,
+            samples=raw,
         )
     res: dict[str, Any] = {}
     res.update(t["total"].as_dict("leg_edge_pipeline"))
@@ -197,7 +200,14 @@ def bench_leg_edge_pipeline(quick: bool) -> dict[str, Any]:
     res.update(t["send"].as_dict("bank_send"))
     res["leg_edge_pipeline_image"] = f"{setup.model.width}x{setup.model.height}"
     res["leg_edge_pipeline_edges_valid_mean"] = float(np.mean(valid)) if valid else 0.0
-    res["leg_edge_pipeline_reacquire_fraction"] = float(np.mean(reacquired)) if reacquired else 0.0
+    again = np.asarray(reacquired[warmup:], dtype=bool)
+    res["leg_edge_pipeline_reacquire_fraction"] = float(np.mean(again)) if again.size else 0.0
+    # The frames on which every edge was tracked (no full-frame re-acquisition): the tracker's own cost.
+    tracked = ~again
+    for what in ("wall", "cpu"):
+        total = raw[what].sum(axis=1)[tracked]
+        name = "leg_edge_pipeline_all_tracked_" + ("median_s" if what == "wall" else "cpu_median_s")
+        res[name] = float(np.median(total)) if total.size else math.nan
     res["leg_edge_pipeline_law_stops"] = len(stops)
     res["leg_edge_pipeline_max_rate_hz"] = 1.0 / res["leg_edge_pipeline_median_s"]
     return res

@@ -817,17 +817,17 @@ class LegEdgeTracker:
         # Depth of leg i at its sites: interpolated between its axis ends (trim included).
         tt = self.trim + (1.0 - 2.0 * self.trim) * t_site
         z_self = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
-        hidden = np.zeros((n, 2 * K), bool)
-        for j in range(n):
-            others = np.arange(n) != j
-            p = xy[others]  # (n-1, 2K, 2)
-            s1 = (p @ L[j, 0, :2]) + L[j, 0, 2]
-            s2 = (p @ L[j, 1, :2]) + L[j, 1, 2]
-            inside = (s1 < margin) & (s2 < margin)
-            t = np.sum((p - a[j]) * ab[j], axis=-1) / ab2[j]
-            inside &= (t > -0.05) & (t < 1.05)
-            z_j = seg[j, 0, 2] + np.clip(t, 0.0, 1.0) * (seg[j, 1, 2] - seg[j, 0, 2])
-            hidden[others] |= inside & (z_j < z_self[others])
+        # All pairs at once: site s of leg i (axis 0) against leg j (axis 1).
+        s1 = np.einsum("isk,jk->ijs", xy, L[:, 0, :2]) + L[None, :, 0, 2, None]
+        s2 = np.einsum("isk,jk->ijs", xy, L[:, 1, :2]) + L[None, :, 1, 2, None]
+        t = (np.einsum("isk,jk->ijs", xy, ab) - np.sum(a * ab, axis=1)[None, :, None]) / ab2[None, :, None]
+        inside = (s1 < margin) & (s2 < margin) & (t > -0.05) & (t < 1.05)
+        z_j = seg[None, :, 0, 2, None] + np.clip(t, 0.0, 1.0) * (
+            seg[None, :, 1, 2, None] - seg[None, :, 0, 2, None]
+        )
+        nearer = inside & (z_j < z_self[:, None, :])
+        nearer[np.arange(n), np.arange(n)] = False  # a leg does not hide itself
+        hidden = nearer.any(axis=1)
         return ~hidden.reshape(n * 2, K)
 
     def _behind_polygons(self, polygons: Any) -> np.ndarray:

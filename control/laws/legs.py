@@ -26,24 +26,15 @@ from jointfree.control.laws.base import (
     STOP_KINEMATICS,
     STOP_POSE_ESTIMATE,
     STOP_TRACKING,
+    CameraExtrinsics,
     Law,
     Step,
     StepFailure,
-    solve_twist,
 )
 from jointfree.control.laws.conditioning import ConditioningMonitor
+from jointfree.control.laws.fastpath import CameraLegModel, edge_model, gn_step, move, skew
 from jointfree.control.laws.gains import Gain
-from jointfree.control.laws.interaction import (
-    LineModel,
-    cross_rows,
-    edge_jacobians,
-    edges_to_image,
-    lines_from_edges,
-    se3_exp_fast,
-    skew_batch,
-    transform_line_jacobians,
-    transform_lines,
-)
+from jointfree.control.laws.interaction import LineModel, edges_to_image, lines_from_edges, skew_batch
 from jointfree.control.laws.limits import Limits
 from jointfree.errors import ConfigError, KinematicsError
 from jointfree.vision.features import Measurement
@@ -85,6 +76,11 @@ class LegLaw(Law):
             raise ConfigError(
                 f"law {self.name}", "legs", f"leg indices must lie in 0..{n - 1}, got {list(self.legs)}"
             )
+        self._all_legs = len(self.legs) == n
+        # the camera frame is needed by the model before Law.__init__ computes the desired features
+        extrinsics = CameraExtrinsics.from_setup(camera) if camera is not None else CameraExtrinsics()
+        self.cam_model = CameraLegModel(robot, extrinsics.cam_T_base, self.legs)
+        camera = extrinsics
         self.estimator_iterations = int(estimator_iterations)
         self._initial_guess = np.array(
             robot.home_T if initial_guess_T is None else initial_guess_T, dtype=float
@@ -103,12 +99,8 @@ class LegLaw(Law):
         return self.required_features
 
     def _camera_lines(self, T: np.ndarray) -> tuple[np.ndarray, ...]:
-        u, h, Mu, Mh = self.line_model.jacobians(T)
-        idx = self.legs
-        cam_T_base = self.camera.cam_T_base
-        u_c, h_c = transform_lines(cam_T_base, u[idx], h[idx])
-        Mu_c, Mh_c = transform_line_jacobians(cam_T_base, Mu[idx], Mh[idx])
-        return u_c, h_c, Mu_c, Mh_c
+        """(u, h (legs, 3), M_u, M_h (legs, 3, dof)) of the observed legs at T, camera frame."""
+        return self.cam_model.jacobians(T)
 
     def model_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(s (legs, vectors_per_leg, 3), J (legs, vectors_per_leg, 3, dof)) predicted at pose T, camera frame."""
@@ -120,6 +112,8 @@ class LegLaw(Law):
 
     def _desired(self, base_T_target: np.ndarray) -> np.ndarray:
         s, _ = self.model_features(base_T_target)
+        # e = s × s_d = −[s_d]× s and N = −[s_d]× J: the same matrix every frame, kept
+        self._neg_skew_d = -skew(s) if self.geodesic else None
         return s
 
     def estimator_features(self, m: Measurement) -> tuple[Any, np.ndarray, np.ndarray]:
@@ -150,27 +144,26 @@ class LegLaw(Law):
         # frame costs one model evaluation when the robot is slow, two or three when it is fast.
         max_iter = 50 if cold else 10
         min_iter = 1 if cold else max(1, self.estimator_iterations)
-        target = s_meas.reshape(-1)[rows]
-        axes = list(self.robot.twist_axes)
-        full = np.zeros(6)
-
-        def move(T: np.ndarray, step: np.ndarray) -> np.ndarray:  # robot.move without scipy
-            full[axes] = step
-            return T @ se3_exp_fast(full)
-
+        target = s_meas.reshape(-1) if rows is None else s_meas.reshape(-1)[rows]
+        axes = self._twist_axes
+        dof = len(axes)
         for it in range(max_iter):
             s, J = model(T)
-            r = target - s.reshape(-1)[rows]
-            step, _ = solve_twist(J.reshape(-1, J.shape[-1])[rows], r)
-            norm = float(np.linalg.norm(step))
+            if rows is None:
+                r = target - s.reshape(-1)
+                step = gn_step(J.reshape(-1, dof), r)
+            else:
+                r = target - s.reshape(-1)[rows]
+                step = gn_step(J.reshape(-1, dof)[rows], r)
+            norm = math.sqrt(float(step @ step))
             if norm < 1e-10 or (not cold and it + 1 >= min_iter and norm < 1e-4):
                 if norm >= 1e-10:
-                    T = move(T, step)
+                    T = move(T, step, axes)
                 break
             if norm > 0.1:  # damped: keeps a cold start from jumping to another assembly mode
                 step *= 0.1 / norm
-            T = move(T, step)
-        rms = float(np.sqrt(np.mean(r * r))) if r.size else math.inf
+            T = move(T, step, axes)
+        rms = math.sqrt(float(r @ r) / r.size) if r.size else math.inf
         if not rms <= self.max_estimate_rms:
             self._T_est = None
             raise StepFailure(
@@ -182,16 +175,21 @@ class LegLaw(Law):
 
     def _step(self, measurement: Measurement) -> Step:
         s_meas, valid = self.measured_features(measurement)
-        rows = np.repeat(valid.reshape(-1), 3)
-        legs_seen = int(np.sum(np.any(valid, axis=1)))
-        if np.sum(rows) < self.robot.dof or legs_seen == 0:
-            raise StepFailure(STOP_TRACKING, f"only {legs_seen} of {len(self.legs)} legs measured")
+        dof = self.robot.dof
+        rows: np.ndarray | None = None  # None: every row (all features valid, no fancy indexing)
+        if not valid.all():
+            rows = np.repeat(valid.reshape(-1), 3)
+            legs_seen = int(np.sum(np.any(valid, axis=1)))
+            if np.sum(rows) < dof or legs_seen == 0:
+                raise StepFailure(STOP_TRACKING, f"only {legs_seen} of {len(self.legs)} legs measured")
+        elif 3 * valid.size < dof:
+            raise StepFailure(STOP_TRACKING, f"only {len(self.legs)} of {len(self.legs)} legs measured")
         model, s_est, valid_est = self.estimator_features(measurement)
         try:
             if model == self.model_features:  # bound methods: equal, never identical
                 T_hat, _, J = self.estimate_pose(model, s_est, rows, self.required_features)
             else:
-                rows_est = np.repeat(valid_est.reshape(-1), 3)
+                rows_est = None if valid_est.all() else np.repeat(valid_est.reshape(-1), 3)
                 T_hat, _, J_est = self.estimate_pose(model, s_est, rows_est, "leg lines")
                 J = self._interaction_from_estimator(J_est, T_hat)
         except KinematicsError as exc:
@@ -201,9 +199,15 @@ class LegLaw(Law):
             raise StepFailure(
                 STOP_KINEMATICS, f"the pose estimate reached the workspace boundary: {exc}"
             ) from None
-        s_d = self._desired_features
-        e = cross_rows(s_meas, s_d).reshape(-1) if self.geodesic else (s_meas - s_d).reshape(-1)
-        N = self._interaction(J, s_d)
+        M = self._neg_skew_d
+        if M is not None:  # geodesic: e = s × s_d = −[s_d]× s, N = −[s_d]× J
+            e = np.einsum("...ab,...b->...a", M, s_meas).reshape(-1)
+            N = np.matmul(M, J).reshape(-1, dof)
+        else:
+            e = (s_meas - self._desired_features).reshape(-1)
+            N = J.reshape(-1, dof)
+        if rows is None:
+            return Step(error=e, N=N, base_T_platform=T_hat)
         return Step(error=e[rows], N=N[rows], base_T_platform=T_hat)
 
     def _interaction_from_estimator(self, J_est: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
@@ -218,7 +222,7 @@ class LegLaw(Law):
             raise StepFailure(
                 "bad_measurement", f"{name} has shape {a.shape}, expected {(self.robot.n_legs, *shape_tail)}"
             )
-        return a[self.legs]
+        return a if self._all_legs else a[self.legs]
 
     def _edges_valid(self, m: Measurement) -> np.ndarray:
         if m.edge_valid is None:
@@ -228,7 +232,7 @@ class LegLaw(Law):
             raise StepFailure(
                 "bad_measurement", f"edge_valid has shape {v.shape}, expected {(self.robot.n_legs, 2)}"
             )
-        return v[self.legs]
+        return v if self._all_legs else v[self.legs]
 
 
 class LegDirectionLaw(LegLaw):
@@ -333,7 +337,7 @@ class LegEdgeLaw(LegLaw):
 
     def model_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u_c, h_c, Mu_c, Mh_c = self._camera_lines(T)
-        edges, L = edge_jacobians(u_c, h_c, self.robot.leg_radius_m, Mu_c, Mh_c)
+        edges, L = edge_model(u_c, h_c, self.robot.leg_radius_m, Mu_c, Mh_c)
         if self.image_K is not None:
             n_im, L_im = edges_to_image(self.image_K, edges, L)
             assert L_im is not None
