@@ -767,7 +767,6 @@ class RenderedLegVision:
         self.tracker = EdgeTracker(setup.model)
         self.last: np.ndarray | None = None  # (n, 2, 3) last valid normals
         self.last_valid: np.ndarray | None = None
-        self.predict_from_model = True
 
     def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from jointfree.control.kinematics.base import inverse_pose
@@ -801,10 +800,7 @@ class RenderedLegVision:
         pred = model_n.copy()
         fresh = np.ones((n, 2), dtype=bool)
         if self.last is not None and self.last_valid is not None:
-            if self.predict_from_model:
-                pred = model_n
-            else:
-                pred = np.where(self.last_valid[..., None], align_sign(self.last, model_n), model_n)
+            pred = np.where(self.last_valid[..., None], align_sign(self.last, model_n), model_n)
             fresh = ~self.last_valid
         flat_pred = pred.reshape(-1, 3)
         flat_ext = extents.reshape(-1, 2, 2)

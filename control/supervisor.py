@@ -1,11 +1,17 @@
 """The safety supervisor: it sits beside the loop and can only stop it (or slow and scale its command).
 
-Every cycle the loop asks it, in this order, about the frame (timeout), the measurement (NaN/inf,
-tracking lost), the drives' health (fault, EMCY, heartbeat age, bus errors), the measured pose (workspace
-box, joint limits estimated from the pose through the IKM — there is no encoder) and finally the command
-(NaN, a leg heading into its limit, the conditioning of the law, velocity and acceleration limits). The
-first problem found latches a :class:`StopDecision`; from then on the only thing the loop may send is a
-zero (``halt``) or a quick stop, forever — a stopped loop is restarted only by building a new one.
+Every cycle the loop asks it, in this order, about the frame (timeout), the drives' health (fault, EMCY,
+heartbeat age, bus errors), the measurement (NaN/inf, tracking lost), the measured pose (workspace box,
+joint limits estimated from the pose through the IKM — there is no encoder) and finally the command
+(NaN, conditioning, velocity and acceleration limits, then a leg heading into its limit). The first
+problem latches a :class:`StopDecision`; from then on the only thing the loop may send is a zero
+(``halt``) or a quick stop, forever — a stopped loop is restarted only by building a new one.
+
+Two things are bridged rather than stopped at once, each for at most its timeout: a late frame
+(``frame_timeout_s``) and a frame whose features are lost (``tracking_timeout_s``, default the frame
+timeout: one bad frame is bridged, two are not); meanwhile nothing new is sent. NaN/inf features stop
+at once. The laws have their own conditioning monitor (slow down from cond 200, stop at 2000); the
+supervisor's ``cond_slow``/``cond_stop`` (1e4/1e5 by default) is a backstop behind it.
 
 Reasons are short machine-readable words (they are the ``stop_reason`` of the summary and the CLI):
 ``camera-stall``, ``tracking-lost``, ``nan-features``, ``nan-command``, ``drive-fault``, ``emcy``,

@@ -11,8 +11,9 @@ import math
 import random
 import tempfile
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -83,7 +84,7 @@ def _mutate(text: str, data: st.DataObject) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _expect_clear_error_or_value(fn, *args, **kw):  # type: ignore[no-untyped-def]
+def _expect_clear_error_or_value(fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
     try:
         return fn(*args, **kw)
     except JointfreeError as exc:
@@ -129,8 +130,9 @@ POSE_TEXT = st.one_of(
     limits=st.dictionaries(st.sampled_from(["max_joint_velocity", "joint_margin", "cond_slow", "cond_stop", "bogus"]), st.one_of(st.floats(-1, 1e5), st.text(max_size=3)), max_size=3),
 )  # fmt: skip
 def test_fuzz_simulator_options(
-    robot, law, start, target, gain, adaptive, camera, noise, fps, inject, limits
-) -> None:  # type: ignore[no-untyped-def]
+    robot: str, law: str, start: Any, target: Any, gain: Any, adaptive: Any, camera: str, noise: float, fps: Any,
+    inject: list[str], limits: dict[str, Any],
+) -> None:  # fmt: skip
     CASES["simulator options"] += 1
     try:
         specs = [FaultSpec.parse(s) for s in inject]

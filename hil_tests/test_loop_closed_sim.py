@@ -77,11 +77,11 @@ def test_the_commanded_velocities_drive_the_truth_not_a_shortcut(pose_run: tuple
 
 def test_same_seed_same_run_byte_for_byte(tmp_path: Path) -> None:
     cfg = dict(camera="geometric", duration_s=1.0, pose_noise=(0.0005, 0.001), seed=11, converge_hold_s=None)
-    run_sim(SimConfig(**cfg), session_dir=tmp_path / "a")  # type: ignore[arg-type]
-    run_sim(SimConfig(**cfg), session_dir=tmp_path / "b")  # type: ignore[arg-type]
+    run_sim(SimConfig(**cfg), session_dir=tmp_path / "a")
+    run_sim(SimConfig(**cfg), session_dir=tmp_path / "b")
     for name in ("cycles.jsonl", "can.log", "config.toml"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
-    other = run_sim(SimConfig(**{**cfg, "seed": 12}), session_dir=tmp_path / "c")  # type: ignore[arg-type]
+    other = run_sim(SimConfig(**{**cfg, "seed": 12}), session_dir=tmp_path / "c")
     assert other.summary["cycles"] > 0
     assert (tmp_path / "a" / "cycles.jsonl").read_bytes() != (tmp_path / "c" / "cycles.jsonl").read_bytes()
 

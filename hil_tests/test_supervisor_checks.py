@@ -28,7 +28,7 @@ def _limits(**kw: object) -> SupervisorLimits:
         lookahead_s=0.04,
     )
     base.update(kw)
-    return SupervisorLimits(**base)  # type: ignore[arg-type]
+    return SupervisorLimits(**base)
 
 
 def test_frame_timeout_trips_camera_stall_only_after_the_timeout() -> None:
@@ -51,9 +51,9 @@ def test_stop_is_latched_the_first_reason_wins() -> None:
 def test_nan_features_and_lost_pattern_and_lost_legs() -> None:
     m = Measurement(0.0, cam_T_pattern=np.full((4, 4), np.nan))
     s = Supervisor(_limits())
-    assert s.check_measurement(m, 0.0).reason == "nan-features"  # type: ignore[union-attr]
+    assert s.check_measurement(m, 0.0).reason == "nan-features"
     s = Supervisor(_limits(needs_pattern=True))
-    assert s.check_measurement(Measurement(0.0), 0.0).reason == "tracking-lost"  # type: ignore[union-attr]
+    assert s.check_measurement(Measurement(0.0), 0.0).reason == "tracking-lost"
     ev = np.ones((3, 2), bool)
     ev[1, 0] = False
     tolerant = Supervisor(_limits(max_lost_legs=1))
@@ -69,7 +69,7 @@ def _health(**axis_kw: object) -> BankHealth:
         for i in range(3)
     ]
     a = axes[1]
-    axes[1] = AxisHealth(**{**a.__dict__, **axis_kw})  # type: ignore[arg-type]
+    axes[1] = AxisHealth(**{**a.__dict__, **axis_kw})
     return BankHealth(timestamp_s=1.0, axes=tuple(axes))
 
 
@@ -107,7 +107,7 @@ def test_joint_limit_refused_before_the_limit_and_only_toward_it() -> None:
     assert isinstance(stop, StopDecision) and stop.reason == "joint-limit" and "leg 3" in stop.message
     # and a measured pose already beyond a limit stops at once
     sup2 = Supervisor(_limits())
-    assert sup2.check_pose(None, np.array([0.6, 0.49, 0.6]), 0.0).reason == "joint-limit"  # type: ignore[union-attr]
+    assert sup2.check_pose(None, np.array([0.6, 0.49, 0.6]), 0.0).reason == "joint-limit"
 
 
 def test_velocity_limit_scales_the_whole_command_keeping_its_direction() -> None:

@@ -199,6 +199,62 @@ def select_actuator(replay: Replay, j: int, log: list[str]) -> ModelChoice:
             f"actuator {j + 1}: kept {_name(best)} (held-out error −{100 * (1 - best.cv.sse / current.cv.sse):.1f} %)"
         )
         current = best
+    return _refine(replay, j, current, log)
+
+
+def _refine(replay: Replay, j: int, current: ModelChoice, log: list[str]) -> ModelChoice:
+    """Undo the greed of forward selection on actuator ``j``.
+
+    Forward selection can take a wrong first step that a later one hides: with a backlash and a delay
+    on one leg, a lag fits the first round best, then the backlash joins it. So, until nothing changes:
+    **swap** each kept effect for each other type (kept if the held-out error drops), then **drop**
+    each kept part (an effect or the geometric correction) that no longer brings :data:`MIN_GAIN`.
+    """
+    all_mask = np.ones(replay.q_meas.shape[0], dtype=bool)
+    for _ in range(2 * MAX_EFFECTS):
+        changed = False
+        for i in range(len(current.types)):
+            for t in EFFECT_CANDIDATES:
+                if t in current.types:
+                    continue
+                types = list(current.types)
+                types[i] = t
+                start: list[float | None] = list(current.fit.values.tolist())
+                start[i] = None
+                model = CandidateModel(replay, [j], types, geometric=current.model.geometric)
+                fit = model.fit(all_mask, start)
+                if fit.sse >= current.fit.sse:
+                    continue
+                cand = ModelChoice(model, fit, cross_validate(model, fit))
+                if cand.cv.sse < current.cv.sse:
+                    log.append(f"actuator {j + 1}: swapped {current.types[i]} for {t}: {_name(cand)}")
+                    current, changed = cand, True
+                    break
+            if changed:
+                break
+        if changed:
+            continue
+        parts = [(i, False) for i in range(len(current.types))]
+        if current.model.geometric:
+            parts.append((-1, True))
+        for i, is_geo in parts:
+            types = list(current.types) if is_geo else [t for k, t in enumerate(current.types) if k != i]
+            values = (
+                current.fit.values.tolist()
+                if is_geo
+                else [v for k, v in enumerate(current.fit.values) if k != i]
+            )
+            geo = False if is_geo else current.model.geometric
+            model = CandidateModel(replay, [j], types, geometric=geo)
+            fit = model.fit(all_mask, values) if types else model.fit(all_mask)
+            cand = ModelChoice(model, fit, cross_validate(model, fit))
+            if current.cv.sse > (1.0 - MIN_GAIN) * cand.cv.sse:
+                what = "geometric" if is_geo else current.types[i]
+                log.append(f"actuator {j + 1}: dropped {what}, it no longer pays: {_name(cand)}")
+                current, changed = cand, True
+                break
+        if not changed:
+            break
     return current
 
 
