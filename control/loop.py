@@ -209,6 +209,8 @@ class LoopOptions:
         tail_s: simulation only — the world keeps running this long after a stop (log shows the rest).
         disable_at_end: power the drives off after the final halt.
         keep_alive_s: longest wait for a frame between two calls of ``keep_alive`` (master heartbeat).
+        camera_on_run_clock: frame timestamps are on the run's clock (in-process simulator, OpenCV
+            cameras); False for a camera in another process (its frames are timed on arrival).
     """
 
     period_s: float
@@ -219,6 +221,7 @@ class LoopOptions:
     tail_s: float = 0.2
     disable_at_end: bool = True
     keep_alive_s: float = 0.05
+    camera_on_run_clock: bool = True
 
 
 @dataclass
@@ -473,11 +476,14 @@ class ServoLoop:
             sup.check_frame(None, clock.now())
             self._drain_can()
             return
+        # The frame's time on the run clock: its capture stamp when the camera shares the run's clock,
+        # else (a camera in another process) the time it was received.
+        frame_t = float(frame.timestamp_s) if opt.camera_on_run_clock else now
         if self._last_seq is not None and frame.seq > self._last_seq + 1:
             self.result.frames_dropped += frame.seq - self._last_seq - 1
             self.result.missed_cycles += frame.seq - self._last_seq - 1
         self._last_seq = frame.seq
-        sup.check_frame(frame.timestamp_s, now)
+        sup.check_frame(frame_t, now)
         # 2. Drives, vision, pose.
         health = self._health()
         if sup.stop is None:
@@ -626,7 +632,11 @@ class ServoLoop:
             "cycle": res.cycles,
             "t": now,
             "frame_seq": getattr(frame, "seq", None),
-            "frame_t": getattr(frame, "timestamp_s", None),
+            "frame_t": (
+                getattr(frame, "timestamp_s", None)
+                if self.opt.camera_on_run_clock
+                else (now if frame is not None else None)
+            ),
             "pose": six_components(T_meas) if T_meas is not None else None,
             "q_est": q_est,
             "error": getattr(out, "error", None),

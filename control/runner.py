@@ -444,6 +444,16 @@ def load_setup(path: str, *, eds_dirs: Sequence[str] = ()) -> ServoSetup:
 
     cam = root.section("camera", required=True)
     camera: dict[str, Any] = {"device": cam.string("device")}
+    dev = str(camera["device"])
+    if dev.startswith("tcp://"):
+        host, _, port = dev[len("tcp://") :].rpartition(":")
+        if not port.isdigit() or not 0 < int(port) < 65536:
+            raise cam.error("device", f"expected tcp://HOST:PORT (jointfree sim serve's camera), got {dev!r}")
+        if host not in LOOPBACK_HOSTS:
+            raise cam.error(
+                "device",
+                f"{host!r} is not a loopback address (the simulator's camera is served on 127.0.0.1)",
+            )
     for key in ("width", "height"):
         if cam.has(key):
             camera[key] = cam.integer(key, min_value=1, max_value=20000)
@@ -965,7 +975,7 @@ def run_sim(
     from pathlib import Path
 
     from jointfree.clock import VirtualClock
-    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop
+    from jointfree.control.loop import LoopOptions, ServoLoop
     from jointfree.control.session import SessionWriter
     from jointfree.control.supervisor import Supervisor
     from jointfree.drivers.canopen_bank import CanopenBank
@@ -1057,7 +1067,7 @@ def run_sim(
                 except ConfigError:
                     m0 = None
             if m0 is not None and getattr(m0, "cam_T_pattern", None) is not None:
-                initial_T = PoseEstimator(robot, setup.base_T_cam, setup.platform_T_pattern)(m0)
+                initial_T = pose_estimator(robot, setup)(m0)
         if cfg.law != "pose":
             law = build_law(cfg, robot, setup, target_T, initial_T)
         law_ref.append(law)
@@ -1090,7 +1100,7 @@ def run_sim(
             law=law,
             bank=bank,
             supervisor=sup,
-            pose_of=PoseEstimator(robot, setup.base_T_cam, setup.platform_T_pattern),
+            pose_of=pose_estimator(robot, setup),
             target_T=target_T,
             options=options,
             world=lockstep,
@@ -1124,6 +1134,17 @@ def run_sim(
         if ctrl_bus is not None:
             _close_quietly(ctrl_bus.shutdown)
         _close_quietly(tap.close)
+
+
+def pose_estimator(robot: ParallelRobot, setup: Any) -> Any:
+    """The measured-pose estimator for a camera setup, eye-to-hand or eye-in-hand."""
+    from jointfree.control.loop import PoseEstimator
+
+    if getattr(setup, "mount", "eye_to_hand") == "eye_in_hand":
+        return PoseEstimator(
+            robot, setup.platform_T_cam, np.eye(4), eye_in_hand=True, base_T_pattern=setup.base_T_pattern
+        )
+    return PoseEstimator(robot, setup.base_T_cam, setup.platform_T_pattern)
 
 
 def _close_quietly(close: Callable[[], Any]) -> None:
@@ -1350,7 +1371,7 @@ def run_servo(
 
     from jointfree.clock import WallClock
     from jointfree.control.laws import make_law
-    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop
+    from jointfree.control.loop import LoopOptions, ServoLoop
     from jointfree.control.session import SessionWriter
     from jointfree.control.supervisor import Supervisor
     from jointfree.drivers.canopen_bank import CanopenBank
@@ -1368,7 +1389,14 @@ def run_servo(
     bank = None
     own_camera = camera is None
     try:
-        if camera is None:
+        remote = str(setup.camera["device"]).startswith("tcp://")
+        if camera is None and remote:
+            # `jointfree sim serve`'s camera in another process (loopback only, checked by RemoteCamera)
+            from jointfree.sim_backends.sim_camera import RemoteCamera
+
+            host, _, port = str(setup.camera["device"])[len("tcp://") :].rpartition(":")
+            camera = RemoteCamera(host, int(port))
+        elif camera is None:
             from jointfree.drivers.opencv_camera import OpenCvCamera
 
             cam = setup.camera
@@ -1403,6 +1431,7 @@ def run_servo(
             converge_hold_s=conv["hold_s"],
             tail_s=0.0,
             disable_at_end=True,
+            camera_on_run_clock=not remote,
         )
         loop = ServoLoop(
             robot=robot,
@@ -1412,11 +1441,7 @@ def run_servo(
             law=law,
             bank=bank,
             supervisor=Supervisor(limits),
-            pose_of=PoseEstimator(
-                robot,
-                cs.base_T_cam if cs.base_T_cam is not None else np.eye(4),
-                cs.platform_T_pattern if cs.platform_T_pattern is not None else np.eye(4),
-            ),
+            pose_of=pose_estimator(robot, cs),
             target_T=setup.target_T,
             options=options,
             session=session,

@@ -140,8 +140,8 @@ def test_drive_jog_runs_at_the_commanded_speed_then_stops(sim_bus, capsys) -> No
     )  # fmt: skip
     assert rc == 0
     res = json.loads(out)
-    # 5 mm/s on a 5 mm lead screw = 1 rev/s = 60 r/min at the motor.
-    assert res["drive_raw"] == 60 and 60 in seen
+    # 5 mm/s on a 5 mm lead screw = 1 rev/s = 60 r/min at the screw, × the 26:1 gearhead at the motor.
+    assert res["drive_raw"] == 60 * 26 and 60 * 26 in seen
     assert res["after"]["state"] == "SWITCH_ON_DISABLED" and drives[0].state is State.SWITCH_ON_DISABLED
     assert seen[-1] == 0  # halted before disabling
     # The other node was never started (NMT is per node), so it ignored every SYNC.

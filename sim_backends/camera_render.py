@@ -103,6 +103,24 @@ def _edge_coverage(d: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
     return cov
 
 
+def _box_coverage(d: np.ndarray, ca: np.ndarray | float, cb: np.ndarray | float) -> np.ndarray:
+    """:func:`_edge_coverage` without band selection (dense, for pixel spans of one object): the area of a
+    unit pixel square on the inner side of a line at signed distance ``d`` px from its centre, i.e. the CDF
+    at ``d`` of the square's projection on the line normal (|components| ``ca``, ``cb``) — the
+    convolution of two boxes of widths a = max, b = min, a trapezoid: CDF = ΣQ/(2ab) with Q(x) = max(x, 0)².
+    b is floored at 0.005 (an axis-aligned edge: the same linear ramp within 1e-3) so that 1/(ab) stays
+    finite; d is clipped to ±(a + b)/2 first so that float32 cancellation stays below 1e-4."""
+    a = np.maximum(ca, cb)
+    b = np.maximum(np.minimum(ca, cb), 0.005)
+    full = np.float32(0.5) * (a + b)
+    lin = np.float32(0.5) * (a - b)
+    dc = np.clip(d, -full, full)
+    acc = np.square(dc + full)
+    acc -= np.square(np.maximum(dc + lin, 0.0))
+    acc -= np.square(np.maximum(dc - lin, 0.0))
+    return np.asarray(acc * (np.float32(0.5) / (a * b)), dtype=np.float32)
+
+
 def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a × b for two (3,) vectors in plain floats (np.cross costs ~20 µs a call on 3-vectors)."""
     a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
@@ -295,6 +313,98 @@ class Renderer:
         a = self.options.ambient
         return np.asarray(albedo * (a + (1.0 - a) * np.clip(normal_dot_light, 0.0, 1.0)), dtype=np.float32)
 
+    def _spans(self, cons: np.ndarray, v_lo: float, v_hi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pixels (u, v) with e0·u + e1·v + c ≥ 0 for every row (e0, e1, c) of ``cons`` (k, 3), rows
+        ``v_lo``..``v_hi``: a convex region, one span per image row. Returns flat indices (N,) and the
+        pixels' u, v (N,) float32 — built with one np.repeat, no mask to scan (undistorted camera only)."""
+        H, W = self.shape
+        v0, v1 = max(math.ceil(v_lo), 0), min(math.floor(v_hi), H - 1)
+        empty = (np.zeros(0, np.intp), np.zeros(0, np.float32), np.zeros(0, np.float32))
+        if v1 < v0:
+            return empty
+        rows = np.arange(v0, v1 + 1, dtype=np.float64)
+        e0, e1, c = cons[:, 0:1], cons[:, 1:2], cons[:, 2:3]
+        rhs = -c - e1 * rows  # e0·u ≥ rhs
+        flat = np.abs(e0[:, 0]) < 1e-12
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = rhs / np.where(flat[:, None], 1.0, e0)
+        lo = np.max(np.where(e0 > 1e-12, bound, -np.inf), axis=0, initial=-np.inf)
+        hi = np.min(np.where(e0 < -1e-12, bound, np.inf), axis=0, initial=np.inf)
+        if flat.any():  # a constraint on v alone empties the rows it excludes
+            bad = np.any((rhs > 0) & flat[:, None], axis=0)
+            hi = np.where(bad, -np.inf, hi)
+        ulo = np.ceil(np.clip(lo, -1.0, W)).astype(np.int64)
+        uhi = np.floor(np.clip(hi, -1.0, W)).astype(np.int64)
+        ulo = np.maximum(ulo, 0)
+        uhi = np.minimum(uhi, W - 1)
+        cnt = np.maximum(uhi - ulo + 1, 0)
+        n = int(cnt.sum())
+        if n == 0:
+            return empty
+        rows_i = rows.astype(np.int64)
+        start = np.cumsum(cnt) - cnt
+        u = np.arange(n, dtype=np.int64) + np.repeat(ulo - start, cnt)
+        v = np.repeat(rows_i, cnt)
+        nz = np.flatnonzero(cnt)
+        self._touched.append((int(rows_i[nz[0]]), int(rows_i[nz[-1]]), int(ulo[nz].min()), int(uhi[nz].max())))
+        return v * W + u, u.astype(np.float32), v.astype(np.float32)
+
+    def _plane_line_px(self, n: np.ndarray) -> tuple[float, float, float]:
+        """(a, b, c) of the signed pixel distance a·u + b·v + c (> 0 where n·(x, y, 1) < 0) to the image
+        line of the plane through the camera centre with normal ``n`` (3,) — undistorted camera."""
+        Ki = self.model.K_inv
+        n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+        A = n0 * Ki[0, 0]
+        B = n0 * Ki[0, 1] + n1 * Ki[1, 1]
+        C = n0 * Ki[0, 2] + n1 * Ki[1, 2] + n2
+        g = math.hypot(A, B) + 1e-300
+        return -A / g, -B / g, -C / g
+
+    def _leg_pixels_undistorted(
+        self, P0: np.ndarray, P1: np.ndarray, n: np.ndarray, R: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple, tuple] | None:
+        """Pixels that leg P0→P1 can cover (spans, conservative by 1 px) with their normalized coordinates
+        and the two limbs' signed pixel distances and |normal components| (undistorted camera)."""
+        l1 = self._plane_line_px(n[0])
+        l2 = self._plane_line_px(n[1])
+        grow = 1.0  # the box filter reaches ≤ 0.71 px past a line
+        cons = [(l1[0], l1[1], l1[2] + grow), (l2[0], l2[1], l2[2] + grow)]
+        # The caps: the cylinder lies inside the prism over the squares circumscribing its end discs,
+        # whose projection is the convex hull of the 8 projected square corners.
+        u = (P1 - P0) / _norm3(P1 - P0)
+        e1 = _cross3(u, np.array([1.0, 0.0, 0.0]) if abs(float(u[0])) < 0.9 else np.array([0.0, 1.0, 0.0]))
+        e1 /= _norm3(e1)
+        e2 = _cross3(u, e1)
+        sq = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) * R
+        corners = np.concatenate([P + sq[:, :1] * e1 + sq[:, 1:] * e2 for P in (P0, P1)])
+        H, _ = self.shape
+        v_lo, v_hi = 0.0, float(H - 1)
+        if np.all(corners[:, 2] > 1e-3):
+            px = self.model.project(corners)
+            hull = cv2.convexHull(px.astype(np.float32)).reshape(-1, 2).astype(np.float64)
+            if len(hull) >= 3:
+                centre = hull.mean(axis=0)
+                q = np.roll(hull, -1, axis=0)
+                e = np.column_stack([-(q[:, 1] - hull[:, 1]), q[:, 0] - hull[:, 0]])
+                e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+                e *= np.where(np.sum(e * (centre - hull), axis=1) < 0, -1.0, 1.0)[:, None]  # inward
+                c = -np.sum(e * hull, axis=1) + grow
+                cons.extend(zip(e[:, 0], e[:, 1], c))
+                v_lo, v_hi = float(hull[:, 1].min()) - grow, float(hull[:, 1].max()) + grow
+        idx, uf, vf = self._spans(np.array(cons), v_lo, v_hi)
+        if idx.size == 0:
+            return None
+        Ki = self.model.K_inv
+        x = np.float32(Ki[0, 0]) * uf + np.float32(Ki[0, 1]) * vf + np.float32(Ki[0, 2])
+        y = np.float32(Ki[1, 1]) * vf + np.float32(Ki[1, 2])
+        dists = []
+        for a, b, c in (l1, l2):
+            d = np.float32(a) * uf
+            d += np.float32(b) * vf
+            d += np.float32(c)
+            dists.append((d, np.float32(abs(a)), np.float32(abs(b))))
+        return idx, x, y, dists[0], dists[1]
+
     def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
         R = self.radius_m
         clipped = self._clip_to_frustum(P0, P1, R)
@@ -316,35 +426,37 @@ class Renderer:
         u = np.array([ux, uy, uz])
         h = np.array([hx, hy, hz])
         n = _limb_pair(ux, uy, uz, hx / hn, hy / hn, hz / hn, R / hn)  # paper 003 eqs 6–7, (2, 3)
-        # Conservative mask: the outline of the silhouette (the two limb lines, the axis extended by R
-        # past each end for the caps), sampled so that distortion bends it, grown by 2 px.
-        lam = np.linspace(-R / L, 1.0 + R / L, 9)[:, None]
-        side0 = P0 + R * n[0] + lam * d
-        side1 = P0 + R * n[1] + lam * d
-        outline = np.concatenate([side0, side1[::-1]])
-        if np.any(outline[:, 2] <= 1e-3):
-            outline = np.concatenate([P0 + lam.clip(0, 1) * d])  # hugging the near plane: axis only
-            idx = self._mask_indices(outline, self.model.fx * R / 0.02 + 2.0, closed=False)
+        if not self.model.has_distortion:
+            # Straight limb lines in the image: exact spans, distances affine in the pixel.
+            got = self._leg_pixels_undistorted(P0, P1, n, R)
+            if got is None:
+                return
+            idx, x, y, (d1, ca1, cb1), (d2, ca2, cb2) = got
         else:
-            idx = self._mask_indices(outline, 2.0, closed=True)
-        if idx.size == 0:
-            return
-        x, y = self._x[idx], self._y[idx]
-        d1, ca1, cb1 = self._line_distance(n[0], idx, x, y)
-        d2, ca2, cb2 = self._line_distance(n[1], idx, x, y)
-        cov = _edge_coverage(d1, ca1, cb1) * _edge_coverage(d2, ca2, cb2)
-        keep = np.flatnonzero(cov > 1e-4)
-        if keep.size == 0:
-            return
-        idx, x, y, cov, d1, d2 = idx[keep], x[keep], y[keep], cov[keep], d1[keep], d2[keep]
+            # Conservative mask: the outline of the silhouette (the two limb lines, the axis extended by R
+            # past each end for the caps), sampled so that distortion bends it, grown by 2 px.
+            lam = np.linspace(-R / L, 1.0 + R / L, 9)[:, None]
+            side0 = P0 + R * n[0] + lam * d
+            side1 = P0 + R * n[1] + lam * d
+            outline = np.concatenate([side0, side1[::-1]])
+            if np.any(outline[:, 2] <= 1e-3):
+                outline = np.concatenate([P0 + lam.clip(0, 1) * d])  # hugging the near plane: axis only
+                idx = self._mask_indices(outline, self.model.fx * R / 0.02 + 2.0, closed=False)
+            else:
+                idx = self._mask_indices(outline, 2.0, closed=True)
+            if idx.size == 0:
+                return
+            x, y = self._x[idx], self._y[idx]
+            d1, ca1, cb1 = self._line_distance(n[0], idx, x, y)
+            d2, ca2, cb2 = self._line_distance(n[1], idx, x, y)
+        cov = _box_coverage(d1, ca1, cb1)
+        cov *= _box_coverage(d2, ca2, cb2)
         # Depth: the ray r = (x, y, 1)'s closest approach to the axis (t = depth z; within R of the
         # surface, which is all the z-buffer needs), and the axial coordinate s there.
-        uf = u.astype(np.float32)
-        P0f = P0.astype(np.float32)
         up = np.float32(u @ P0)
-        ru = x * uf[0] + y * uf[1] + uf[2]
-        rr = x * x + y * y + 1.0
-        rp = x * P0f[0] + y * P0f[1] + P0f[2]
+        ru = np.float32(ux) * x + np.float32(uy) * y + np.float32(uz)
+        rr = x * x + y * y + np.float32(1.0)
+        rp = np.float32(px_) * x + np.float32(py_) * y + np.float32(pz_)
         t = (rp - ru * up) / np.maximum(rr - ru * ru, np.float32(1e-12))
         s = t * ru - up
         # End caps: coverage along the axis with about a pixel of ramp, only near the two ends.

@@ -7,9 +7,10 @@ simulated by the simulator's own :func:`jointfree.sim_backends.effects.simulate_
 definition of each effect in the project.
 
 Besides the simulator's vocabulary there is a **geometric** candidate: the nominal IKM is wrong by a
-joint error that varies with the pose. To first order over the recorded workspace that is linear in
-the pose components, ``q_true_i ≈ IKM_i(T) + g_iᵀ (p − p̄)`` (dof parameters per actuator), fitted in
-closed form by linear least squares (variable projection when combined with effects). It is what a
+joint error that varies with the pose, ``q_true_i ≈ IKM_i(T) + g_iᵀ x_i(T)`` with regressors x_i of
+:func:`geometric_regressors` (distance-leg robots: the first-order effect of moving leg i's two joint
+centres; other kinds: linear in the pose components), fitted in closed form by linear least squares
+(variable projection when combined with effects). It is what a
 wrong joint centre or leg offset looks like to the replay; it is reported, not written to a simulator
 effects file (geometry is the calibration's job: ``jointfree calibrate``).
 """
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from jointfree.control.diagnosis.replay import Replay
 from jointfree.sim_backends.effects import EffectSpec
@@ -69,17 +71,36 @@ def scale_for(etype: str, replay: Replay, cols: Sequence[int]) -> Scale:
     raise ValueError(f"no scaling for effect type {etype!r}")
 
 
-def geometric_regressors(replay: Replay, smooth_s: float = 0.25) -> np.ndarray:
-    """Pose components (k, dof), smoothed over ``smooth_s`` and window-demeaned: the geometric regressors.
+def geometric_regressors(replay: Replay, j: int, smooth_s: float = 0.25) -> np.ndarray:
+    """Regressors (k, p) of actuator ``j``'s geometric error, window-demeaned.
 
-    Smoothed because the measured pose carries the camera noise that is also in q_meas = IKM(pose):
-    regressing on the raw pose would "explain" that noise (errors in variables) and the geometric
-    candidate would win on clean data.
+    - Distance-leg robots (hexapod, cable robots): the first-order change of the leg length
+      q_j = |R·B_j + t − A_j| when its joint centres move, ∂q_j/∂A_j = −u_j and ∂q_j/∂B_j = Rᵀu_j
+      (u_j the unit leg vector, fixed frame): 6 parameters per leg, exact in the pose to first
+      order in the error (a constant leg-length offset is the window offset already).
+    - Other kinds: a joint error linear in the pose components (dof parameters).
+
+    Built from poses smoothed over ``smooth_s``: the measured pose carries the camera noise that is
+    also in q_meas = IKM(pose), and regressing on the raw pose would "explain" that noise (errors in
+    variables) so that the geometric candidate won on clean data.
     """
     dt = float(np.median(np.diff(replay.t_pose_s)))
     size = max(1, round(smooth_s / dt) | 1)
     comps = uniform_filter1d(replay.components, size=size, axis=0, mode="nearest")
-    return replay.demean(comps - comps.mean(axis=0))
+    robot = replay.robot
+    A = getattr(robot, "base_joints_m", None)
+    B = getattr(robot, "platform_joints_m", None)
+    if A is None or B is None:
+        return replay.demean(comps - comps.mean(axis=0))
+    full = np.zeros((comps.shape[0], 6))
+    full[:, list(robot.pose_axes)] = comps
+    R = Rotation.from_rotvec(full[:, 3:]).as_matrix()  # (k, 3, 3)
+    L = np.einsum("kab,b->ka", R, B[j]) + full[:, :3] - A[j]
+    u = L / np.linalg.norm(L, axis=1, keepdims=True)
+    u_platform = np.einsum("kba,kb->ka", R, u)  # Rᵀu
+    X = np.hstack([-u, u_platform])
+    keep = np.ptp(X, axis=0) > 1e-9  # a planar robot's z columns are constant: no information
+    return replay.demean(X[:, keep] - X[:, keep].mean(axis=0))
 
 
 def specs_for(
@@ -125,7 +146,9 @@ class CandidateModel:
         self.fixed = list(fixed)
         self.scales = [scale_for(t, replay, self.cols) for t in self.types]
         if geometric:
-            self.X = geometric_regressors(replay)
+            if len(self.cols) != 1:
+                raise ValueError("a geometric correction is per actuator: give one column")
+            self.X = geometric_regressors(replay, self.cols[0])
         self._cache: dict[tuple[float, ...], np.ndarray] = {}
 
     # -- value ↔ solver variable ------------------------------------------------------------------

@@ -362,7 +362,7 @@ def _final(
     """Fit the model on all data, then refit it without each fold to predict that fold."""
     all_mask = np.ones(replay.q_meas.shape[0], dtype=bool)
     common, values, gs, _ = _fit_structure(replay, all_mask, common, per_types, per_values, geometric)
-    X = geometric_regressors(replay)
+    X = {j: geometric_regressors(replay, j) for j in geometric}
     K = replay.n_folds
     sfold = replay.sample_fold
     after = np.zeros_like(replay.q_meas)
@@ -378,8 +378,8 @@ def _final(
         for j in per_types:
             p_folds[j][f] = fv[j]
         for j in geometric:
-            g_folds[j][f] = float(np.sqrt(np.mean((X @ np.asarray(fg[j])) ** 2)))
-    geo_rms = {j: float(np.sqrt(np.mean((X @ np.asarray(gs[j])) ** 2))) for j in geometric}
+            g_folds[j][f] = float(np.sqrt(np.mean((X[j] @ np.asarray(fg[j])) ** 2)))
+    geo_rms = {j: float(np.sqrt(np.mean((X[j] @ np.asarray(gs[j])) ** 2))) for j in geometric}
     before = replay.residual(replay.simulate([]))
     return FinalModel(
         common=common,

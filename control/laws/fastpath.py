@@ -278,35 +278,58 @@ def edge_model(
     u: np.ndarray, h: np.ndarray, radius: float, Mu: np.ndarray, Mh: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(edges (k, 2, 3), L (k, 2, 3, dof)): limb-edge normals (paper 003 eqs 6–7) and ṅ = L τ,
-    camera frame — :func:`.interaction.edge_jacobians` by the chain rule.
+    camera frame — :func:`.interaction.edge_jacobians`, differentiated through (α, β, w).
 
-    n¹,² = ∓cosθ ĥ − sinθ w with ρ = ‖h‖, ĥ = h/ρ, sinθ = R/ρ, w = u × ĥ; so ρ̇ = ĥᵀḣ,
-    d ĥ = (ḣ − ĥρ̇)/ρ, d sinθ = −sinθ ρ̇/ρ, d cosθ = −sinθ d sinθ / cosθ, ẇ = u̇ × ĥ + u × dĥ.
+    With ρ = ‖h‖, cosθ = √(1 − R²/ρ²), α = cosθ/ρ, β = R/ρ², w = u × h: n¹,² = ∓α h − β w, and
+    dα = a hᵀdh with a = (1 − 2cos²θ)/(cosθ ρ³), dβ = b hᵀdh with b = −2R/ρ⁴, dw = u × dh − h × du, so
+    ṅʲ = Mʲ ḣ + β[h]× u̇ with Mʲ = σʲ(α I + a h hᵀ) − b w hᵀ − β[u]×, σ = (−1, +1).
+    The per-leg 3×3 coefficients are Python floats (a dozen numbers per leg: cheaper than numpy
+    calls on 3-vectors); the (k, 3, dof) products are two batched matmuls.
     """
-    rho = np.sqrt(np.einsum("ij,ij->i", h, h))
-    if rho.min() <= radius:
-        raise KinematicsError("a leg axis passes within one radius of the camera centre: no limb edges")
-    inv_rho = 1.0 / rho
-    hh = h * inv_rho[:, None]
-    s = radius * inv_rho
-    c = np.sqrt(1.0 - s * s)
-    w = cross(u, hh)
-    rho_dot = np.einsum("na,nak->nk", hh, Mh)
-    J_hh = (Mh - hh[:, :, None] * rho_dot[:, None, :]) * inv_rho[:, None, None]
-    J_w = np.einsum("ijk,nj,nkd->nid", EPS3, u, J_hh) - np.einsum("ijk,nj,nkd->nid", EPS3, hh, Mu)
-    s_dot = (-s * inv_rho)[:, None] * rho_dot
-    c_dot = (-s / c)[:, None] * s_dot
-    X = hh[:, :, None] * c_dot[:, None, :] + c[:, None, None] * J_hh  # d(cosθ ĥ)
-    Y = w[:, :, None] * s_dot[:, None, :] + s[:, None, None] * J_w  # d(sinθ w)
-    ch = c[:, None] * hh
-    sw = s[:, None] * w
-    edges = np.empty((len(u), 2, 3))
-    np.subtract(-ch, sw, out=edges[:, 0])
-    np.subtract(ch, sw, out=edges[:, 1])
-    L = np.empty((len(u), 2, 3, Mu.shape[-1]))
-    np.subtract(-X, Y, out=L[:, 0])
-    np.subtract(X, Y, out=L[:, 1])
-    return edges, L
+    R = float(radius)
+    R2 = R * R
+    rows: list[list[float]] = []
+    edges: list[list[float]] = []
+    for (u0, u1, u2), (h0, h1, h2) in zip(u.tolist(), h.tolist()):
+        rho2 = h0 * h0 + h1 * h1 + h2 * h2
+        if not rho2 > R2:
+            raise KinematicsError("a leg axis passes within one radius of the camera centre: no limb edges")
+        rho = math.sqrt(rho2)
+        c = math.sqrt(1.0 - R2 / rho2)
+        al = c / rho
+        be = R / rho2
+        a = (1.0 - 2.0 * c * c) / (c * rho2 * rho)
+        b = -2.0 * R / (rho2 * rho2)
+        w0, w1, w2 = u1 * h2 - u2 * h1, u2 * h0 - u0 * h2, u0 * h1 - u1 * h0
+        # E = α I + a h hᵀ (the ± part) and C = −b w hᵀ − β[u]× (the common part)
+        ah0, ah1, ah2 = a * h0, a * h1, a * h2
+        e00, e01, e02 = al + ah0 * h0, ah0 * h1, ah0 * h2
+        e10, e11, e12 = ah1 * h0, al + ah1 * h1, ah1 * h2
+        e20, e21, e22 = ah2 * h0, ah2 * h1, al + ah2 * h2
+        bw0, bw1, bw2 = -b * w0, -b * w1, -b * w2
+        bu0, bu1, bu2 = be * u0, be * u1, be * u2
+        c00, c01, c02 = bw0 * h0, bw0 * h1 + bu2, bw0 * h2 - bu1
+        c10, c11, c12 = bw1 * h0 - bu2, bw1 * h1, bw1 * h2 + bu0
+        c20, c21, c22 = bw2 * h0 + bu1, bw2 * h1 - bu0, bw2 * h2
+        bh0, bh1, bh2 = be * h0, be * h1, be * h2
+        rows.append(
+            [
+                c00 - e00, c01 - e01, c02 - e02, c10 - e10, c11 - e11, c12 - e12,
+                c20 - e20, c21 - e21, c22 - e22,
+                c00 + e00, c01 + e01, c02 + e02, c10 + e10, c11 + e11, c12 + e12,
+                c20 + e20, c21 + e21, c22 + e22,
+                0.0, -bh2, bh1, bh2, 0.0, -bh0, -bh1, bh0, 0.0,
+            ]
+        )  # fmt: skip
+        ah0, ah1, ah2 = al * h0, al * h1, al * h2
+        sw0, sw1, sw2 = be * w0, be * w1, be * w2
+        edges.append([-ah0 - sw0, -ah1 - sw1, -ah2 - sw2, ah0 - sw0, ah1 - sw1, ah2 - sw2])
+    k = len(rows)
+    coef = np.array(rows)
+    M = coef[:, :18].reshape(k, 2, 3, 3)
+    Hx = coef[:, 18:].reshape(k, 1, 3, 3)  # β[h]×
+    L = np.matmul(M, Mh[:, None]) + np.matmul(Hx, Mu[:, None])
+    return np.array(edges).reshape(k, 2, 3), L
 
 
 def measurement_finite(*arrays: np.ndarray | None) -> bool:

@@ -1,0 +1,565 @@
+"""Does calibration pay off? The same servo task on the same TRUE plant, once with the nominal robot
+model in the controller and once with the self-calibrated one (issue 8, acceptance item 4d).
+
+The simulator's truth is the "real" hexapod of ``../shared/data/real/hexapod_geometry.json`` (its joint
+centres are up to about 6 mm from the nominal ones). The hexapod is first self-calibrated from camera
+poses alone (``pairs`` method, paper 000's pose noise 0.5 mm / 1 mrad per frame, the default number
+of frames per configuration) into a temporary calibrated robot TOML — exactly what
+``jointfree calibrate --sim --truth real --method pairs --out FILE`` writes. Then each task (start,
+target, seed) runs twice through the whole closed loop — simulated CiA 402 drives on a python-can
+virtual channel, the production :class:`~jointfree.drivers.canopen_bank.CanopenBank`, the geometric
+simulated camera, :class:`~jointfree.control.loop.ServoLoop` — with only the controller's model
+changed. Everything else is identical in the two runs: the plant (true geometry, nominal hard stops,
+friction deadband), the true start pose, the camera (the nominal robot's default eye-to-hand setup:
+the camera does not move because the leg model changed) and its noise (same seed, frame by frame).
+
+Why not :func:`jointfree.control.runner.run_sim` with the calibrated file as ``robot``: it uses one
+robot for the world and the controller, so the plant's stops, the true start joints (``robot.ikm`` of
+the start) and the default camera placement (computed from the robot's geometry and home pose — the
+calibrated home is 30 mm and 0.1 rad from the nominal one, and the camera swings to another azimuth)
+would all change with the model; and ``truth="real"`` refuses a robot whose joints are not the file's
+nominal ones. This module therefore wires the same parts as ``run_sim`` with the world built from the
+nominal robot and the law, supervisor and pose estimate from the model under test.
+
+What the model decides:
+
+* **leg-edge / leg-direction servoing** (papers 001, 003): the desired features are predicted from
+  the target pose through the model (``LegLaw._desired``); the loop drives the MEASURED (true)
+  features onto them, so the robot lands where the TRUE robot shows the model's target features —
+  off the target by about the model's geometry error. This is where calibration must show.
+* **pose servoing** (paper 000): the desired feature is the pattern pose at the target and the
+  measured one is the pattern pose (camera extrinsics, no leg geometry); the model enters only
+  through D_inv, i.e. the path. With an eye-to-hand camera measuring the pattern pose, its final
+  accuracy does not depend on the leg geometry — measured here, not assumed.
+
+Final errors are measured against the simulator's TRUTH (true platform pose vs target): the final
+cycle's, and the mean true pose over the last ``tail_s`` of the run (the noise-free landing point; the
+per-frame noise moves the final cycle by a fraction of a millimetre).
+
+``python3 -m jointfree.control.calibration.servo_comparison`` prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from jointfree.control.kinematics.base import ParallelRobot
+from jointfree.control.kinematics.distance_leg import DistanceLegRobot
+from jointfree.errors import ConfigError, JointfreeError
+
+#: laws compared by default: the two where the model sets where the robot lands, and pose servoing
+DEFAULT_LAWS = ("leg-edge", "leg-direction", "pose")
+#: λ per law: the runner's defaults (paper 000's λ = 3 for pose servoing; leg laws converge at λ = 2)
+DEFAULT_GAINS = {"pose": 3.0, "leg-edge": 2.0, "leg-direction": 2.0, "line": 2.0}
+#: friction of the velocity drives (the runner's default plant): a deadband, m/s
+DEFAULT_DEADBAND_M_S = 2e-4
+#: border-point noise of the geometric camera's leg edges, px (paper 003 §5's order of magnitude)
+DEFAULT_NOISE_PX = 0.1
+
+
+@dataclass(frozen=True)
+class ServoTask:
+    """One task: start and target pose components (x, y, z m; rx, ry, rz rad, rotation vector) and the
+    seed of the camera noise (the same in the nominal and the calibrated run)."""
+
+    name: str
+    start: tuple[float, ...]
+    target: tuple[float, ...]
+    seed: int
+
+
+#: Default tasks, all inside the nominal stops with ≥ 5 mm of stroke left for the nominal, the
+#: calibrated and the true geometry. "paper": paper 000 Table 1's initial errors (94 mm, 0.31 rad),
+#: the runner's default pair; the others move along other directions of the workspace.
+DEFAULT_TASKS = (
+    ServoTask(
+        "paper",
+        (-0.026, 0.039, 0.559, 0.104, 0.051, 0.104),
+        (0.013, -0.046, 0.569, -0.104, -0.051, -0.104),
+        seed=1,
+    ),
+    ServoTask(
+        "reverse",
+        (0.013, -0.046, 0.569, -0.104, -0.051, -0.104),
+        (-0.026, 0.039, 0.559, 0.104, 0.051, 0.104),
+        seed=2,
+    ),
+    ServoTask(
+        "lift-turn",
+        (0.0, 0.0, 0.545, 0.0, 0.0, 0.0),
+        (0.02, 0.015, 0.585, 0.05, -0.06, 0.12),
+        seed=3,
+    ),
+)
+
+
+@dataclass(frozen=True)
+class Landing:
+    """Where one run ended, against the simulator's truth.
+
+    Attributes:
+        law, model, task: what ran (model ``"nominal"`` or ``"calibrated"``).
+        final_position_error_m / final_orientation_error_rad: true pose of the last cycle vs target.
+        landing_position_error_m / landing_orientation_error_rad: the mean true pose over the last
+            ``tail_s`` vs target (the landing point without the per-frame noise).
+        measured_position_error_m / measured_orientation_error_rad: the last cycle's error as the
+            CONTROLLER saw it (the law's own pose estimate — through the model for the leg laws).
+        converged: the loop's convergence test on that measured pose was met (what the controller
+            believes; compare with the true errors).
+        ran_to_end: the run lasted its whole duration (no supervisor stop); if not, the landing is
+            where it stopped.
+        stop_reason / stop_message: why the loop ended (``duration`` or a supervisor stop).
+        cycles: control cycles run.
+    """
+
+    law: str
+    model: str
+    task: str
+    final_position_error_m: float
+    final_orientation_error_rad: float
+    landing_position_error_m: float
+    landing_orientation_error_rad: float
+    measured_position_error_m: float | None
+    measured_orientation_error_rad: float | None
+    converged: bool
+    ran_to_end: bool
+    stop_reason: str | None
+    stop_message: str | None
+    cycles: int
+
+
+@dataclass
+class Comparison:
+    """The calibration's own figures and every landing (see :func:`compare`)."""
+
+    calibration: dict[str, Any]
+    landings: list[Landing] = field(default_factory=list)
+
+    def landing(self, law: str, model: str, task: str) -> Landing:
+        for r in self.landings:
+            if (r.law, r.model, r.task) == (law, model, task):
+                return r
+        raise KeyError((law, model, task))
+
+    def worst(self, law: str, model: str, what: str = "landing_position_error_m") -> float:
+        """The largest ``what`` of ``law`` with ``model`` over the tasks."""
+        return max(float(getattr(r, what)) for r in self.landings if (r.law, r.model) == (law, model))
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "calibration": self.calibration,
+            "landings": [r.__dict__ for r in self.landings],
+        }
+
+
+# --------------------------------------------------------------------------------------------------
+# Calibration
+# --------------------------------------------------------------------------------------------------
+def calibrate_to_file(
+    nominal: DistanceLegRobot,
+    out_path: Path,
+    *,
+    seed: int = 0,
+    frames: int | None = None,
+    pose_noise: tuple[float, float] | None = None,
+) -> tuple[ParallelRobot, dict[str, Any]]:
+    """Self-calibrate the simulated hexapod with ``--truth real`` (pairs method) into ``out_path``.
+
+    ``frames``/``pose_noise`` default to the calibration's defaults (600 frames per configuration,
+    paper 000's 0.5 mm / 1 mrad per frame). Returns the calibrated robot as ``load_robot`` reads it
+    back, and the calibration report (``max_error_vs_truth_m``, ``nominal_max_error_vs_truth_m``, …).
+    """
+    from jointfree.control.calibration.procedure import DEFAULT_FRAMES, PAPER_POSE_NOISE
+    from jointfree.control.calibration.run import run_calibration
+    from jointfree.robots import load_robot
+
+    run = run_calibration(
+        nominal,
+        "pairs",
+        sim=True,
+        truth="real",
+        pose_noise=PAPER_POSE_NOISE if pose_noise is None else pose_noise,
+        frames=DEFAULT_FRAMES if frames is None else frames,
+        seed=seed,
+        out_path=out_path,
+    )
+    return load_robot(out_path), run.report
+
+
+# --------------------------------------------------------------------------------------------------
+# One closed-loop run: world from the nominal robot + truth, controller from the model under test
+# --------------------------------------------------------------------------------------------------
+def _check_inside(robot: ParallelRobot, T: np.ndarray, what: str, margin_m: float) -> np.ndarray:
+    """Joint values of ``robot`` at ``T`` (n,), ConfigError when outside its limits minus ``margin_m``."""
+    from jointfree.errors import KinematicsError
+
+    try:
+        q = robot.ikm(T)
+    except KinematicsError as exc:
+        raise ConfigError("servo comparison", what, f"outside the workspace of {robot.name}: {exc}") from None
+    inside = robot.within_limits(q, margin_m)
+    if not np.all(inside):
+        i = int(np.flatnonzero(~inside)[0])
+        lo, hi = robot.joint_limits[i]
+        raise ConfigError(
+            "servo comparison",
+            what,
+            f"puts leg {i + 1} of {robot.name} at {q[i]:.4f} m, not inside [{lo:.4f}, {hi:.4f}] "
+            f"with {margin_m * 1e3:g} mm to spare",
+        )
+    return np.asarray(q, dtype=float)
+
+
+def _mean_pose(poses: Sequence[np.ndarray]) -> np.ndarray:
+    """The mean of poses (k, 4, 4): mean translation, chordal mean rotation (scipy)."""
+    P = np.asarray(poses, dtype=float)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_matrix(P[:, :3, :3]).mean().as_matrix()
+    out[:3, 3] = P[:, :3, 3].mean(axis=0)
+    return out
+
+
+def servo_landing(
+    model: ParallelRobot,
+    law_name: str,
+    start_T: np.ndarray,
+    target_T: np.ndarray,
+    *,
+    world_robot: ParallelRobot,
+    truth: str | ParallelRobot = "real",
+    setup: Any = None,
+    duration_s: float = 6.0,
+    tail_s: float = 0.5,
+    seed: int = 0,
+    pose_noise: tuple[float, float] = (5e-4, 1e-3),
+    noise_px: float = DEFAULT_NOISE_PX,
+    gain: float | None = None,
+    deadband_m_s: float = DEFAULT_DEADBAND_M_S,
+    model_label: str = "model",
+    task_label: str = "task",
+) -> Landing:
+    """Servo from ``start_T`` to ``target_T`` (base_T_platform, 4×4) with ``model`` in the controller.
+
+    The world (plant, drives, bus) is built from ``world_robot`` (the nominal robot file: hard stops)
+    with ``truth`` as its true geometry; the true robot starts exactly at ``start_T``. The camera is
+    ``setup`` (default: ``world_robot``'s camera setup) in geometric mode with ``pose_noise`` (σ per
+    frame, m and rad, on the pattern pose) and ``noise_px`` (σ on each edge border point), seeded with
+    ``seed``. The law ``law_name`` (gain ``gain``, default :data:`DEFAULT_GAINS`), the supervisor and
+    the loop's pose estimate use ``model`` only. The loop runs the whole ``duration_s`` (no stop on
+    convergence: both runs are measured at the same time). Raises a JointfreeError naming the problem.
+    """
+    import uuid
+
+    from jointfree.clock import VirtualClock
+    from jointfree.config import Section
+    from jointfree.control.laws import make_law, parse_gain
+    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop, pose_errors
+    from jointfree.control.runner import (
+        ControllerClock,
+        FaultableVirtualBus,
+        LockstepWorld,
+        NotifierBarrier,
+        VirtualCanTap,
+        leg_redundancy,
+        rpdo_stop_frame,
+    )
+    from jointfree.control.supervisor import Supervisor, limits_from_section
+    from jointfree.drivers.canopen_bank import CanopenBank
+    from jointfree.sim_backends.camera_geometric import GeometricNoise
+    from jointfree.sim_backends.effects import EffectSpec
+    from jointfree.sim_backends.hil import HilWorld, resolve_axes
+    from jointfree.sim_backends.plant import truth_robot
+    from jointfree.sim_backends.sim_camera import make_sim_camera, sim_config_for
+    from jointfree.vision.camera_setup import load_camera_setup
+
+    if not (math.isfinite(duration_s) and duration_s > tail_s > 0):
+        raise ConfigError("servo comparison", "duration_s", f"need duration_s > tail_s > 0, got {duration_s}, {tail_s}")
+    if setup is None:
+        setup = load_camera_setup(world_robot)
+    true_robot, _ = truth_robot(world_robot, truth)
+    # The true robot starts AT the start pose (the same true start for every model); it must fit the
+    # plant's hard stops, which are the world robot's limits.
+    q0 = _check_inside(true_robot, start_T, "start", 0.0)
+    lo, hi = np.asarray(world_robot.joint_limits, dtype=float).reshape(-1, 2).T
+    if np.any(q0 < lo) or np.any(q0 > hi):
+        raise ConfigError("servo comparison", "start", f"the true joints {np.round(q0, 4).tolist()} are outside the stops")
+    effects = [EffectSpec("deadband", None, float(deadband_m_s))] if deadband_m_s > 0 else []
+    gain_value = DEFAULT_GAINS.get(law_name, 2.0) if gain is None else float(gain)
+    noise = GeometricNoise(pose_noise_m=pose_noise[0], pose_noise_rad=pose_noise[1], pixel_noise_px=noise_px)
+    period = 1.0 / float(sim_config_for(setup).fps)
+    estimator = PoseEstimator(model, setup.base_T_cam, setup.platform_T_pattern)
+
+    clock = VirtualClock()
+    channel = f"jointfree-servo-cmp-{uuid.uuid4().hex[:12]}"
+    tap = VirtualCanTap(channel)
+    world = None
+    bank = None
+    ctrl_bus = None
+    tail: list[np.ndarray] = []
+    t_tail = duration_s - tail_s
+
+    last: list[np.ndarray] = []
+
+    def on_cycle(rec: dict[str, Any]) -> None:
+        if rec.get("true_pose") is None:
+            return
+        c = np.asarray(rec["true_pose"], dtype=float)  # x, y, z, rotation vector (loop.six_components)
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(c[3:]).as_matrix()
+        T[:3, 3] = c[:3]
+        last[:] = [T]
+        if rec.get("t") is not None and rec["t"] >= t_tail - 1e-9:
+            tail.append(T)
+
+    try:
+        world = HilWorld(world_robot, channel=channel, clock=clock, effects=effects, seed=seed, truth=truth, q0=q0)
+        camera = make_sim_camera(
+            world.plant.truth,
+            lambda: (world.t_s, world.true_pose()),
+            clock,
+            setup=setup,
+            mode="geometric",
+            seed=int(seed) & 0x7FFFFFFF,
+            noise=noise,
+        )
+        ctrl_bus = FaultableVirtualBus(channel)
+        ctrl_clock = ControllerClock(clock)
+        bank = CanopenBank(world.axes, ctrl_clock, bus=ctrl_bus)
+        barrier = NotifierBarrier(bank.network, tap.bus)
+        bank.configure()
+        bank.enable()
+        lockstep = LockstepWorld(world, camera, barrier, lambda f: None, (), tap=tap, controller_clock=ctrl_clock)
+        # The controller's initial pose guess (leg laws' estimator start): the pattern on the first frame.
+        first = camera.read(0.0)
+        initial_T = None
+        if first is not None and first.measurement is not None and first.measurement.cam_T_pattern is not None:
+            initial_T = estimator(first.measurement)
+        options: dict[str, Any] = {"gain": parse_gain(gain_value, None)}
+        if law_name != "pose" and initial_T is not None:
+            options["initial_guess_T"] = initial_T
+        law = make_law(law_name, model, setup, target_T, **options)
+        limits = limits_from_section(
+            Section({}, source="servo comparison", path="limits"),
+            n=model.n_legs,
+            joint_limits=np.asarray(model.joint_limits, dtype=float),
+            frame_period_s=period,
+            dof=model.dof,
+            needs_pattern=law_name == "pose",
+            default_max_lost_legs=model.n_legs if law_name == "pose" else leg_redundancy(law),
+        )
+        hb_ms = max(a.drive.producer_heartbeat_ms for a in resolve_axes(world_robot))
+        if hb_ms > 0:
+            limits.heartbeat_timeout_s = 3.5 * hb_ms / 1000.0  # as the runner: one lost heartbeat tolerated
+        lockstep.step(period)
+
+        def measure(frame: Any) -> Any:
+            return frame.measurement
+
+        loop = ServoLoop(
+            robot=model,
+            clock=ctrl_clock,
+            camera=camera,
+            measure=measure,
+            law=law,
+            bank=bank,
+            supervisor=Supervisor(limits),
+            pose_of=estimator,
+            target_T=target_T,
+            options=LoopOptions(
+                period_s=period,
+                duration_s=duration_s,
+                converge_hold_s=None,
+                tail_s=0.0,
+                disable_at_end=False,
+            ),
+            world=lockstep,
+            truth=world.true_pose,
+            can_tap=lockstep,
+            stop_frame=rpdo_stop_frame(world.nodes),
+            on_cycle=on_cycle,
+            keep_alive=bank.service,
+        )
+        result = loop.run()
+    finally:
+        for close in (
+            bank.close if bank is not None else None,
+            world.close if world is not None else None,
+            ctrl_bus.shutdown if ctrl_bus is not None else None,
+            tap.close,
+        ):
+            if close is not None:
+                try:
+                    close()
+                except Exception:  # cleanup after the run must not hide the run's outcome
+                    pass
+    stop = result.stop
+    if result.final_true_position_error_m is None or result.final_true_orientation_error_rad is None:
+        raise ConfigError("servo comparison", law_name, "the loop ran no cycle (no true pose recorded)")
+    ran_to_end = stop is not None and stop.reason == "duration"
+    if not tail:  # stopped early: the landing is where it stopped
+        tail = last
+    land_pos, land_rot = pose_errors(_mean_pose(tail), target_T)
+    return Landing(
+        law=law_name,
+        model=model_label,
+        task=task_label,
+        final_position_error_m=float(result.final_true_position_error_m),
+        final_orientation_error_rad=float(result.final_true_orientation_error_rad),
+        landing_position_error_m=float(land_pos),
+        landing_orientation_error_rad=float(land_rot),
+        measured_position_error_m=result.final_position_error_m,
+        measured_orientation_error_rad=result.final_orientation_error_rad,
+        converged=bool(result.converged),
+        ran_to_end=ran_to_end,
+        stop_reason=stop.reason if stop is not None else None,
+        stop_message=stop.message if stop is not None else None,
+        cycles=int(result.cycles),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# The comparison
+# --------------------------------------------------------------------------------------------------
+def compare(
+    *,
+    laws: Sequence[str] = DEFAULT_LAWS,
+    tasks: Sequence[ServoTask] = DEFAULT_TASKS,
+    calibration_seed: int = 0,
+    frames: int | None = None,
+    duration_s: float = 6.0,
+    tail_s: float = 0.5,
+    pose_noise: tuple[float, float] = (5e-4, 1e-3),
+    noise_px: float = DEFAULT_NOISE_PX,
+    calibrated_path: Path | None = None,
+) -> Comparison:
+    """Calibrate (into ``calibrated_path``, default a temporary file) and run every law × task twice.
+
+    ``pose_noise`` is the calibration's per-frame pose noise and the servo camera's pattern-pose noise.
+    Raises a JointfreeError naming the problem (real data missing, a task outside the workspace, …).
+    """
+    from jointfree.robots import load_robot
+
+    nominal = load_robot("gough_stewart")
+    if not isinstance(nominal, DistanceLegRobot):
+        raise ConfigError("gough_stewart", "kind", "the shipped hexapod is not a distance-leg robot")
+    with tempfile.TemporaryDirectory(prefix="jointfree-servo-cmp-") as tmp:
+        path = calibrated_path if calibrated_path is not None else Path(tmp) / "gough_stewart_calibrated.toml"
+        calibrated, report = calibrate_to_file(
+            nominal, path, seed=calibration_seed, frames=frames, pose_noise=pose_noise
+        )
+    from jointfree.sim_backends.plant import truth_robot
+    from jointfree.vision.camera_setup import load_camera_setup
+
+    true_robot, _ = truth_robot(nominal, "real")
+    setup = load_camera_setup(nominal)  # one camera for every run (it does not move with the model)
+    out = Comparison(
+        calibration={
+            "method": report["method"],
+            "n_configurations": report["n_configurations"],
+            "frames": report.get("frames"),
+            "pose_noise": report.get("pose_noise"),
+            "max_error_vs_truth_m": report["max_error_vs_truth_m"],
+            "nominal_max_error_vs_truth_m": report["nominal_max_error_vs_truth_m"],
+        }
+    )
+    models = (("nominal", nominal), ("calibrated", calibrated))
+    for task in tasks:
+        start_T, target_T = nominal.pose(task.start), nominal.pose(task.target)
+        for what, T in (("start", start_T), ("target", target_T)):
+            for _, robot in (*models, ("true", true_robot)):
+                _check_inside(robot, T, f"task {task.name} {what}", 0.005)
+        for law_name in laws:
+            for label, model in models:
+                out.landings.append(
+                    servo_landing(
+                        model,
+                        law_name,
+                        start_T,
+                        target_T,
+                        world_robot=nominal,
+                        truth="real",
+                        setup=setup,
+                        duration_s=duration_s,
+                        tail_s=tail_s,
+                        seed=task.seed,
+                        pose_noise=pose_noise,
+                        noise_px=noise_px,
+                        model_label=label,
+                        task_label=task.name,
+                    )
+                )
+    return out
+
+
+def format_table(cmp: Comparison) -> str:
+    """The comparison as text: one row per law × task, nominal vs calibrated, and the ratio."""
+    c = cmp.calibration
+    lines = [
+        f"calibration: {c['method']} from {c['n_configurations']} configurations, "
+        f"{c['frames']} frames each, pose noise {c['pose_noise']} (m, rad) per frame; joint-centre error "
+        f"vs truth: nominal {c['nominal_max_error_vs_truth_m'] * 1e3:.2f} mm, calibrated "
+        f"{c['max_error_vs_truth_m'] * 1e3:.3f} mm (max)",
+        "landing = mean true pose over the run's last 0.5 s vs target; final = last cycle (true pose)",
+        f"{'law':<14}{'task':<11}{'nominal landing':>22}{'calibrated landing':>22}{'ratio pos':>10}"
+        f"{'ratio rot':>10}{'nominal final':>22}{'calibrated final':>22}",
+    ]
+
+    def mm_mrad(p: float, r: float) -> str:
+        return f"{p * 1e3:7.3f} mm {r * 1e3:6.3f} mrad"
+
+    laws = list(dict.fromkeys(r.law for r in cmp.landings))
+    tasks = list(dict.fromkeys(r.task for r in cmp.landings))
+    for law in laws:
+        for task in tasks:
+            n, k = cmp.landing(law, "nominal", task), cmp.landing(law, "calibrated", task)
+            rp = n.landing_position_error_m / max(k.landing_position_error_m, 1e-12)
+            rr = n.landing_orientation_error_rad / max(k.landing_orientation_error_rad, 1e-12)
+            lines.append(
+                f"{law:<14}{task:<11}"
+                f"{mm_mrad(n.landing_position_error_m, n.landing_orientation_error_rad):>22}"
+                f"{mm_mrad(k.landing_position_error_m, k.landing_orientation_error_rad):>22}"
+                f"{rp:>10.1f}{rr:>10.1f}"
+                f"{mm_mrad(n.final_position_error_m, n.final_orientation_error_rad):>22}"
+                f"{mm_mrad(k.final_position_error_m, k.final_orientation_error_rad):>22}"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python3 -m jointfree.control.calibration.servo_comparison [--laws …] [--json]``."""
+    import json
+
+    p = argparse.ArgumentParser(
+        prog="python3 -m jointfree.control.calibration.servo_comparison",
+        description="Servo the 'real' simulated hexapod with the nominal and the self-calibrated model.",
+    )
+    p.add_argument("--laws", default=",".join(DEFAULT_LAWS), help="comma-separated laws (default: %(default)s)")
+    p.add_argument("--duration", type=float, default=6.0, help="seconds per run (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="calibration seed (default: %(default)s)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    args = p.parse_args(argv)
+    try:
+        cmp = compare(
+            laws=[s.strip() for s in args.laws.split(",") if s.strip()],
+            duration_s=args.duration,
+            calibration_seed=args.seed,
+        )
+    except JointfreeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(cmp.to_json(), indent=1) if args.json else format_table(cmp))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
