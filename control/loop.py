@@ -338,8 +338,26 @@ class ServoLoop:
 
     # -- helpers ------------------------------------------------------------------------------------
     def _advance(self, dt_s: float) -> None:
-        if self.world is not None and dt_s > EPS_T:
+        """Simulation: let the world run ``dt_s``. With a keep-alive, in slices of at most
+        ``keep_alive_s`` with the master heartbeat in between — as on hardware, where the loop waits
+        for its next frame in such slices (a slow camera must not starve the drives' heartbeat)."""
+        if self.world is None or dt_s <= EPS_T:
+            return
+        if self.keep_alive is None:
             self.world.step(dt_s)
+            return
+        t_end = self.clock.now() + dt_s
+        while True:
+            remaining = t_end - self.clock.now()
+            if remaining <= EPS_T:
+                return
+            step = min(remaining, self.opt.keep_alive_s)
+            target = self.clock.now() + step
+            self.world.step(step)
+            if self.clock.now() >= t_end - EPS_T or self.clock.now() < target - EPS_T:
+                return  # done, or the world stopped early at the camera's next frame (it snaps to frames)
+            with contextlib.suppress(JointfreeError):
+                self.keep_alive()
 
     def _drain_can(self) -> None:
         if self.can_tap is None:
@@ -515,6 +533,9 @@ class ServoLoop:
                 out = None
         if sup.skip:
             self._pending_events.extend(sup.warnings[-1:])
+            if self.keep_alive is not None:  # nothing is sent this cycle: the heartbeat still is
+                with contextlib.suppress(JointfreeError):
+                    self.keep_alive()
         # 4. The measured pose (the law's own estimate when it has one) and the joints it implies.
         T_meas = q_est = None
         if sup.stop is None and not sup.skip:

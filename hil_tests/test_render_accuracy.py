@@ -170,3 +170,77 @@ def test_renderer_limb_normals_are_the_vision_modules() -> None:
         hn = float(np.linalg.norm(h))
         mine = _limb_pair(*u, *(h / hn), 0.02 / hn)
         np.testing.assert_allclose(mine, limb_normals(u, h, 0.02), atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["gough_stewart", "par4"])
+def test_fast_leg_path_matches_the_general_per_pixel_path(name: str) -> None:
+    """The undistorted camera draws legs from row spans with affine per-pixel quantities; the general
+    path (kept for legs whose end hugs the near plane) evaluates every pixel from its ray. Two
+    independent implementations of the same shading and box-filter coverage: over the middle 20–80 %
+    of every leg (the ends are modelled differently) they agree to 0.05 DN (measured ≤ 0.01)."""
+    robot = load_robot(name)
+    setup = default_camera_setup(robot)
+    T = robot.home_T
+    seg = robot.leg_segments(T)
+    fast = _renderer(robot, setup, FLAT)
+    general = _renderer(robot, setup, FLAT)
+    general._draw_leg_undistorted = lambda *a, **k: False
+    for r in (fast, general):
+        r._draw_plate = lambda *a, **k: None  # legs only
+    a = fast.render_radiance(T, seg)
+    b = general.render_radiance(T, seg)
+    cam_T_base = setup.cam_T_base(T)
+    seg_cam = seg @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+    H, W = a.shape
+    vv, uu = np.mgrid[0:H, 0:W]
+    middles = np.zeros((H, W), dtype=bool)
+    for i in range(len(seg_cam)):
+        p0, p1 = setup.model.project(seg_cam[i])
+        e = (p1 - p0) / np.linalg.norm(p1 - p0)
+        along = (uu - p0[0]) * e[0] + (vv - p0[1]) * e[1]
+        across = np.abs((vv - p0[1]) * e[0] - (uu - p0[0]) * e[1])
+        half_px = setup.model.fx * robot.leg_radius_m / float(seg_cam[i, :, 2].min())
+        length = float(np.linalg.norm(p1 - p0))
+        middles |= (along > 0.2 * length) & (along < 0.8 * length) & (across < half_px + 3.0)
+    assert middles.sum() > 5000
+    diff = np.abs(a - b)[middles]
+    assert float(diff.max()) < 0.05, f"fast and general leg paths differ by {diff.max():.3f} DN"
+    # Both draw something there: the leg, not only background.
+    assert float(np.mean(a[middles] > FLAT.background_dn + 50)) > 0.5
+
+
+def test_a_leg_in_front_hides_the_one_behind_whatever_their_mean_depths() -> None:
+    """Paper 001 §8: where two legs cross in the image, the nearer one hides the other. Here leg A is
+    nearer at the crossing but farther on average than leg B, so that drawing far-to-near by mean depth
+    alone would paint B over A: the z-buffer must keep A in front there, and B visible elsewhere."""
+    robot = load_robot("gough_stewart")
+    setup = default_camera_setup(robot)
+    assert setup.base_T_cam is not None
+    opts = RenderOptions(background="plain", ambient=0.3, sensor_noise_dn=0.0, optics_blur_px=0.0)
+    # Camera frame: A through the optical axis at 0.6 m, receding to 1.6 m; B across it at 0.8 m.
+    a_cam = np.array([[-0.03, 0.0, 0.5], [0.3, 0.0, 1.6]])
+    b_cam = np.array([[0.0, -0.15, 0.8], [0.0, 0.15, 0.8]])
+    assert a_cam[:, 2].mean() > b_cam[:, 2].mean()
+
+    def to_base(p: np.ndarray) -> np.ndarray:
+        return p @ setup.base_T_cam[:3, :3].T + setup.base_T_cam[:3, 3]
+
+    def render(*legs: np.ndarray) -> np.ndarray:
+        r = Renderer(setup, 0.01, options=opts, seed=0)
+        r._draw_plate = lambda *a, **k: None  # legs only
+        return r.render_radiance(robot.home_T, np.array([to_base(leg) for leg in legs]))
+
+    both, only_a, only_b = render(a_cam, b_cam), render(a_cam), render(b_cam)
+    bg = opts.background_dn
+    inside_a = only_a > bg + 1.0
+    inside_b = only_b > bg + 1.0
+    crossing = inside_a & inside_b
+    assert crossing.sum() > 100, "the legs must cross in the image"
+    # The test means something: A and B look different at the crossing.
+    assert float(np.median(np.abs(only_a - only_b)[crossing])) > 5.0
+    # Deep inside A (fully covered) at the crossing: A only; elsewhere on B: B.
+    core_a = cv2.erode(inside_a.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert float(np.abs(both - only_a)[crossing & core_a].max()) < 0.5
+    core_b = cv2.erode(inside_b.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~inside_a
+    assert core_b.sum() > 100
+    assert float(np.abs(both - only_b)[core_b].max()) < 0.5

@@ -1,37 +1,51 @@
 """The rendering camera: grey images of the robot's cylindrical legs and its patterned plate.
 
-Per-pixel evaluation, vectorized with numpy over the pixels that an object can cover (a conservative
-mask drawn with OpenCV from its distorted projection), with a z-buffer so that a leg in front hides the
-one behind (paper 001 §8). Frames: the camera frame (OpenCV axes), metres; pixel centres at integers.
+Frames: the camera frame (OpenCV axes), metres; pixel centres at integers. Every object is drawn at
+native resolution with analytic anti-aliasing (no supersampling), with a z-buffer so that a leg in
+front hides the one behind (paper 001 §8).
 
-* Rays: every pixel's undistorted normalized coordinates (x, y) are computed once per camera
-  (``cv2.undistortPoints``, iterated), so OpenCV's lens distortion is rendered exactly — a straight leg
-  is curved in the image as it is in a real one.
+* Undistorted drawing. On an ideal pinhole, every quantity the renderer needs at a pixel is an affine
+  function of the pixel (u, v), or a ratio of two: the signed distance to a limb line or an outline edge
+  (the image of a plane through the camera centre), the inverse depth of a plane, the plate coordinates
+  (a homography). So objects are drawn with a few whole-array operations on their own pixels only.
+* Lens distortion: the scene is drawn on an undistorted canvas (same K, grown to the undistorted
+  footprint of the image) and bent by one ``cv2.remap`` through a map computed once per camera from
+  ``cv2.undistortPoints`` (iterated), over the box that was drawn only — a straight leg is curved in the
+  image as it is in a real one.
 * Legs: finite cylinders of radius R. Their silhouette is bounded by the two limb edges of paper 003
-  eqs 6–7 (interpretation-plane normals n¹, n²); each pixel's coverage of each limb is the exact area
-  of the pixel square on the inner side of the limb line (box filter), so a rendered edge sits where the
-  analytic projection puts it, to a small fraction of a pixel (measured ≤ 0.035 px). The z-buffer holds
-  each pixel's closest approach of its ray to the leg axis (within R of the surface); shading is
-  Lambert + ambient with the surface normal taken from the pixel's lateral position between the two
-  limbs (exact under orthographic viewing, within 0.002 of N·L at the default views).
-* Plate and pattern: a convex plate in the pattern plane, its outline anti-aliased the same way; the
-  print (chessboard or AprilTag 36h11 cells from ``cv2.aruco.generateImageMarker``) is box-filtered
-  analytically over each pixel's footprint in the plane (exact for the separable box filter).
-* Background: plain or a smooth random texture; optional occluders (a card in front of a leg).
-* Lens: a Gaussian point-spread function (``optics_blur_px``, default 0.7 px).
+  eqs 6–7 (interpretation-plane normals n¹, n²); the pixels are exact row spans of the silhouette (one
+  ``np.repeat``); each pixel's coverage of each limb is the exact area of the pixel square on the inner
+  side of the limb line (box filter), so a rendered edge sits where the analytic projection puts it, to
+  a small fraction of a pixel (the limb-edge test: ≤ 0.3 px; measured ≤ 0.02 px on the hexapod). The ends are the lines
+  through the images of the end points across the axis, with a 1 px ramp. Depth: the plane through the
+  axis facing the camera. Shading is Lambert + ambient with the surface normal taken from the pixel's
+  lateral position between the two limbs (exact under orthographic viewing, within 0.002 of N·L at the
+  default views).
+* Plate and pattern: a convex plate in the pattern plane, its outline anti-aliased from the signed
+  distance to its nearest edge; the print (chessboard or AprilTag 36h11 cells from
+  ``cv2.aruco.generateImageMarker``) is a texture (about 2 texels per pixel, cached per scale) box-filtered
+  over the pixel's footprint on the plate, warped by one ``cv2.warpPerspective``.
+* Background: plain or a smooth random texture (static: made and blurred once); optional occluders (a
+  card in front of a leg).
+* Lens: a Gaussian point-spread function (``optics_blur_px``, default 0.7 px), over the drawn box.
 * Sensor: exposure gain, Gaussian read noise (drawn from a seeded bank of noise fields shifted at random
-  — a full-frame normal draw per frame would cost more than the whole render), rounding to uint8.
+  — a full-frame normal draw per frame would cost more than the whole render), rounding to uint8, in one
+  ``cv2.addWeighted``.
+
+Cost (CPU, 1024×768, median over 50 poses, on a loaded 2-core machine): hexapod ≈ 9 ms per frame
+(18 ms with the former per-pixel path), with the industrial camera's distortion ≈ 9 ms (21–27 ms).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from jointfree.control.kinematics.base import inverse_pose
+from jointfree.vision.camera_model import CameraModel
 from jointfree.vision.camera_setup import CameraSetup
 
 _NOISE_BANK = 4
@@ -78,36 +92,13 @@ class RenderOptions:
             raise ValueError(f"RenderOptions: optics_blur_px must be in [0, 10], got {self.optics_blur_px}")
 
 
-def _edge_coverage(d: np.ndarray, ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
-    """Area of a unit pixel square on the inner side of a line at signed distance ``d`` (px, > 0 inside)
-    from its centre, for a line normal with |components| (ca, cb) (unit vector). Exact box filter;
-    the formula runs only on the band of pixels the line crosses (|d| < 1/√2)."""
-    cov = (d > 0).astype(np.float32)
-    band = np.flatnonzero(np.abs(d) < 0.7072)
-    if band.size == 0:
-        return cov
-    db = d[band]
-    ca_b = ca[band] if np.ndim(ca) else ca
-    cb_b = cb[band] if np.ndim(cb) else cb
-    a = np.maximum(ca_b, cb_b)
-    b = np.minimum(ca_b, cb_b)
-    lin = (a - b) * 0.5
-    full = (a + b) * 0.5
-    ad = np.abs(db)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        corner = np.where(b > 1e-6, (full - ad) ** 2 / (2.0 * a * b), 0.0)
-    inner = np.where(ad <= lin, 0.5 + ad / np.maximum(a, 1e-6), 1.0 - corner)
-    inner = np.where(ad >= full, 1.0, inner)
-    # inner is the coverage for d >= 0; by symmetry 1 - inner for d < 0.
-    cov[band] = np.where(db >= 0, inner, 1.0 - inner)
-    return cov
-
-
-def _box_coverage(d: np.ndarray, ca: np.ndarray | float, cb: np.ndarray | float) -> np.ndarray:
-    """:func:`_edge_coverage` without band selection (dense, for pixel spans of one object): the area of a
-    unit pixel square on the inner side of a line at signed distance ``d`` px from its centre, i.e. the CDF
-    at ``d`` of the square's projection on the line normal (|components| ``ca``, ``cb``) — the
-    convolution of two boxes of widths a = max, b = min, a trapezoid: CDF = ΣQ/(2ab) with Q(x) = max(x, 0)².
+def _box_coverage(
+    d: np.ndarray, ca: np.ndarray | np.floating | float, cb: np.ndarray | np.floating | float
+) -> np.ndarray:
+    """Exact box filter of a straight edge: the area of a unit pixel square on the inner side of a line
+    at signed distance ``d`` px from its centre, i.e. the CDF at ``d`` of the square's projection on
+    the line normal (|components| ``ca``, ``cb``) — the convolution of two boxes of widths a = max,
+    b = min, a trapezoid: CDF = ΣQ/(2ab) with Q(x) = max(x, 0)², dense (no band selection).
     b is floored at 0.005 (an axis-aligned edge: the same linear ramp within 1e-3) so that 1/(ab) stays
     finite; d is clipped to ±(a + b)/2 first so that float32 cancellation stays below 1e-4."""
     a = np.maximum(ca, cb)
@@ -119,6 +110,23 @@ def _box_coverage(d: np.ndarray, ca: np.ndarray | float, cb: np.ndarray | float)
     acc -= np.square(np.maximum(dc + lin, 0.0))
     acc -= np.square(np.maximum(dc - lin, 0.0))
     return np.asarray(acc * (np.float32(0.5) / (a * b)), dtype=np.float32)
+
+
+def _psf_ksize(sigma: float) -> int:
+    """Odd kernel size of the lens PSF: out to 3σ (the outer pixel reaching r + ½), a truncated mass
+    below 0.3 % — OpenCV's own choice for float images (8σ + 1) costs 40 % more for nothing visible."""
+    return 2 * max(math.ceil(3.0 * sigma - 0.5), 1) + 1
+
+
+def _box_kernel(width: float) -> np.ndarray:
+    """(n, 1) float32 kernel of a box ``width`` samples wide (≥ 1), centred: n odd, the two end taps
+    carry the fractional part — sepFilter2D with it is an exact box filter of a non-integer width."""
+    if width <= 1.0:
+        return np.ones((1, 1), np.float32)
+    n = 2 * math.ceil((width - 1.0) / 2.0) + 1
+    k = np.ones(n, np.float64)
+    k[0] = k[-1] = (width - (n - 2)) / 2.0
+    return (k / k.sum()).astype(np.float32).reshape(-1, 1)
 
 
 def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -212,7 +220,8 @@ class Renderer:
         rng = np.random.default_rng(seed)
         self._background = self._make_background(rng)
         if self.options.optics_blur_px > 0:
-            self._background = cv2.GaussianBlur(self._background, (0, 0), self.options.optics_blur_px)
+            ks = _psf_ksize(self.options.optics_blur_px)
+            self._background = cv2.GaussianBlur(self._background, (ks, ks), self.options.optics_blur_px)
         self._touched: list[tuple[int, int, int, int]] = []  # boxes drawn in the current frame
         self._noise_bank = rng.standard_normal(
             (_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32
@@ -226,6 +235,10 @@ class Renderer:
         hull = cv2.convexHull(np.asarray(plate_outline_pattern, dtype=np.float32)).reshape(-1, 2)
         self.plate_outline = hull.astype(np.float64)
         self._grid, self._cell_m, self._grid_origin = self._make_print_grid()
+        self._tex_cache: dict[tuple[int, float, float], np.ndarray] = {}  # print textures by texels per cell
+        self._canvas: Renderer | None = None
+        if self.model.has_distortion:
+            self._make_canvas(seed)
 
     # -- static parts ---------------------------------------------------------------------------
     def _make_background(self, rng: np.random.Generator) -> np.ndarray:
@@ -346,7 +359,9 @@ class Renderer:
         u = np.arange(n, dtype=np.int64) + np.repeat(ulo - start, cnt)
         v = np.repeat(rows_i, cnt)
         nz = np.flatnonzero(cnt)
-        self._touched.append((int(rows_i[nz[0]]), int(rows_i[nz[-1]]), int(ulo[nz].min()), int(uhi[nz].max())))
+        self._touched.append(
+            (int(rows_i[nz[0]]), int(rows_i[nz[-1]]), int(ulo[nz].min()), int(uhi[nz].max()))
+        )
         return v * W + u, u.astype(np.float32), v.astype(np.float32)
 
     def _plane_line_px(self, n: np.ndarray) -> tuple[float, float, float]:
@@ -360,50 +375,102 @@ class Renderer:
         g = math.hypot(A, B) + 1e-300
         return -A / g, -B / g, -C / g
 
-    def _leg_pixels_undistorted(
-        self, P0: np.ndarray, P1: np.ndarray, n: np.ndarray, R: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple, tuple] | None:
-        """Pixels that leg P0→P1 can cover (spans, conservative by 1 px) with their normalized coordinates
-        and the two limbs' signed pixel distances and |normal components| (undistorted camera)."""
+    def _affine_px(self, n: np.ndarray, scale: float) -> tuple[float, float, float]:
+        """(a, b, c) with a·u + b·v + c = scale·(n·(x, y, 1)) for an undistorted camera (x, y: the
+        pixel's normalized coordinates), so that every plane-through-the-centre quantity is affine."""
+        Ki = self.model.K_inv
+        n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
+        return (
+            scale * n0 * Ki[0, 0],
+            scale * (n0 * Ki[0, 1] + n1 * Ki[1, 1]),
+            scale * (n0 * Ki[0, 2] + n1 * Ki[1, 2] + n2),
+        )
+
+    def _draw_leg_undistorted(
+        self,
+        P0: np.ndarray,
+        P1: np.ndarray,
+        n: np.ndarray,
+        h_unit: np.ndarray,
+        hn: float,
+        color: np.ndarray,
+        depth: np.ndarray,
+    ) -> bool:
+        """The leg P0→P1 (camera frame, limb normals ``n`` (2, 3)) on an undistorted camera: its pixels
+        as exact row spans, and every per-pixel quantity an affine function of the pixel (u, v) or a
+        ratio of two — the limb distances (straight limb lines), the end lines, the inverse depth of the
+        plane through the axis facing the camera. False when an end hugs the near plane (the caller
+        then draws it by the general path)."""
+        R = self.radius_m
+        d = P1 - P0
+        L = _norm3(d)
+        u = d / L
         l1 = self._plane_line_px(n[0])
         l2 = self._plane_line_px(n[1])
         grow = 1.0  # the box filter reaches ≤ 0.71 px past a line
         cons = [(l1[0], l1[1], l1[2] + grow), (l2[0], l2[1], l2[2] + grow)]
-        # The caps: the cylinder lies inside the prism over the squares circumscribing its end discs,
-        # whose projection is the convex hull of the 8 projected square corners.
-        u = (P1 - P0) / _norm3(P1 - P0)
+        # The ends: lines through the images of P0 and P1, images of the planes through the camera
+        # centre most across the axis; inside towards the other end; a 1 px coverage ramp.
+        ends = []
+        for Pa, Pb in ((P0, P1), (P1, P0)):
+            pa = Pa / _norm3(Pa)
+            nc = float(u @ pa) * pa - u
+            if _norm3(nc) < 1e-9:
+                continue  # seen end-on
+            if float(nc @ Pb) > 0:
+                nc = -nc
+            e = self._plane_line_px(nc)
+            ends.append(e)
+            cons.append((e[0], e[1], e[2] + grow))
+        # Rows: the projection of the prism over the squares circumscribing the end discs.
         e1 = _cross3(u, np.array([1.0, 0.0, 0.0]) if abs(float(u[0])) < 0.9 else np.array([0.0, 1.0, 0.0]))
         e1 /= _norm3(e1)
         e2 = _cross3(u, e1)
-        sq = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) * R
-        corners = np.concatenate([P + sq[:, :1] * e1 + sq[:, 1:] * e2 for P in (P0, P1)])
-        H, _ = self.shape
-        v_lo, v_hi = 0.0, float(H - 1)
-        if np.all(corners[:, 2] > 1e-3):
-            px = self.model.project(corners)
-            hull = cv2.convexHull(px.astype(np.float32)).reshape(-1, 2).astype(np.float64)
-            if len(hull) >= 3:
-                centre = hull.mean(axis=0)
-                q = np.roll(hull, -1, axis=0)
-                e = np.column_stack([-(q[:, 1] - hull[:, 1]), q[:, 0] - hull[:, 0]])
-                e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
-                e *= np.where(np.sum(e * (centre - hull), axis=1) < 0, -1.0, 1.0)[:, None]  # inward
-                c = -np.sum(e * hull, axis=1) + grow
-                cons.extend(zip(e[:, 0], e[:, 1], c))
-                v_lo, v_hi = float(hull[:, 1].min()) - grow, float(hull[:, 1].max()) + grow
-        idx, uf, vf = self._spans(np.array(cons), v_lo, v_hi)
+        corners = np.array(
+            [P + a * e1 + b * e2 for P in (P0, P1) for a, b in ((R, R), (R, -R), (-R, R), (-R, -R))]
+        )
+        if not np.all(corners[:, 2] > 1e-3):
+            return False
+        vpx = self.model.project(corners)[:, 1]
+        idx, uf, vf = self._spans(np.array(cons), float(vpx.min()) - grow, float(vpx.max()) + grow)
         if idx.size == 0:
-            return None
-        Ki = self.model.K_inv
-        x = np.float32(Ki[0, 0]) * uf + np.float32(Ki[0, 1]) * vf + np.float32(Ki[0, 2])
-        y = np.float32(Ki[1, 1]) * vf + np.float32(Ki[1, 2])
-        dists = []
-        for a, b, c in (l1, l2):
-            d = np.float32(a) * uf
-            d += np.float32(b) * vf
-            d += np.float32(c)
-            dists.append((d, np.float32(abs(a)), np.float32(abs(b))))
-        return idx, x, y, dists[0], dists[1]
+            return True
+        d1 = np.float32(l1[0]) * uf
+        d1 += np.float32(l1[1]) * vf
+        d1 += np.float32(l1[2])
+        d2 = np.float32(l2[0]) * uf
+        d2 += np.float32(l2[1]) * vf
+        d2 += np.float32(l2[2])
+        cov = _box_coverage(d1, np.float32(abs(l1[0])), np.float32(abs(l1[1])))
+        cov *= _box_coverage(d2, np.float32(abs(l2[0])), np.float32(abs(l2[1])))
+        for a, b, c in ends:
+            de = np.float32(a) * uf
+            de += np.float32(b) * vf
+            de += np.float32(c + 0.5)
+            np.clip(de, 0.0, 1.0, out=de)
+            cov *= de
+        # Depth z of the plane through the axis facing the camera (w·X = w·P0): 1/z is affine.
+        w = _cross3(u, h_unit)  # D/‖D‖: from the camera to the axis' closest point
+        a, b, c = self._affine_px(w, 1.0 / float(w @ P0))
+        iz = np.float32(a) * uf
+        iz += np.float32(b) * vf
+        iz += np.float32(c)
+        t = np.divide(np.float32(1.0), iz)
+        # Shading as the general path: sin ψ = (d² − d¹)/(d¹ + d²)·cosθ, Lambert + ambient.
+        cos_t = math.sqrt(max(1.0 - (R / hn) ** 2, 0.0))
+        lat = d2 - d1
+        lat /= np.maximum(d1 + d2, np.float32(1e-3))
+        lat *= np.float32(cos_t)
+        np.clip(lat, -1.0, 1.0, out=lat)
+        lt = self._light
+        ndl = np.square(lat)
+        np.subtract(np.float32(1.0), ndl, out=ndl)
+        np.sqrt(ndl, out=ndl)
+        ndl *= np.float32(-w @ lt)
+        lat *= np.float32(-h_unit @ lt)
+        ndl += lat
+        self._composite(idx, cov, self._shade(ndl, self.options.leg_albedo_dn), t, color, depth)
+        return True
 
     def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
         R = self.radius_m
@@ -426,29 +493,24 @@ class Renderer:
         u = np.array([ux, uy, uz])
         h = np.array([hx, hy, hz])
         n = _limb_pair(ux, uy, uz, hx / hn, hy / hn, hz / hn, R / hn)  # paper 003 eqs 6–7, (2, 3)
-        if not self.model.has_distortion:
-            # Straight limb lines in the image: exact spans, distances affine in the pixel.
-            got = self._leg_pixels_undistorted(P0, P1, n, R)
-            if got is None:
-                return
-            idx, x, y, (d1, ca1, cb1), (d2, ca2, cb2) = got
+        if not self.model.has_distortion and self._draw_leg_undistorted(P0, P1, n, h / hn, hn, color, depth):
+            return
+        # Conservative mask: the outline of the silhouette (the two limb lines, the axis extended by R
+        # past each end for the caps), sampled so that distortion bends it, grown by 2 px.
+        lam = np.linspace(-R / L, 1.0 + R / L, 9)[:, None]
+        side0 = P0 + R * n[0] + lam * d
+        side1 = P0 + R * n[1] + lam * d
+        outline = np.concatenate([side0, side1[::-1]])
+        if np.any(outline[:, 2] <= 1e-3):
+            outline = np.concatenate([P0 + lam.clip(0, 1) * d])  # hugging the near plane: axis only
+            idx = self._mask_indices(outline, self.model.fx * R / 0.02 + 2.0, closed=False)
         else:
-            # Conservative mask: the outline of the silhouette (the two limb lines, the axis extended by R
-            # past each end for the caps), sampled so that distortion bends it, grown by 2 px.
-            lam = np.linspace(-R / L, 1.0 + R / L, 9)[:, None]
-            side0 = P0 + R * n[0] + lam * d
-            side1 = P0 + R * n[1] + lam * d
-            outline = np.concatenate([side0, side1[::-1]])
-            if np.any(outline[:, 2] <= 1e-3):
-                outline = np.concatenate([P0 + lam.clip(0, 1) * d])  # hugging the near plane: axis only
-                idx = self._mask_indices(outline, self.model.fx * R / 0.02 + 2.0, closed=False)
-            else:
-                idx = self._mask_indices(outline, 2.0, closed=True)
-            if idx.size == 0:
-                return
-            x, y = self._x[idx], self._y[idx]
-            d1, ca1, cb1 = self._line_distance(n[0], idx, x, y)
-            d2, ca2, cb2 = self._line_distance(n[1], idx, x, y)
+            idx = self._mask_indices(outline, 2.0, closed=True)
+        if idx.size == 0:
+            return
+        x, y = self._x[idx], self._y[idx]
+        d1, ca1, cb1 = self._line_distance(n[0], idx, x, y)
+        d2, ca2, cb2 = self._line_distance(n[1], idx, x, y)
         cov = _box_coverage(d1, ca1, cb1)
         cov *= _box_coverage(d2, ca2, cb2)
         # Depth: the ray r = (x, y, 1)'s closest approach to the axis (t = depth z; within R of the
@@ -548,6 +610,115 @@ class Renderer:
         color[idx] = np.where(front, old + cov * (value - old), old)
         depth[idx] = np.where(front & (cov >= 0.5), t, dz)
 
+    def _print_texture(
+        self, texels_per_cell: float, box_cells: tuple[float, float]
+    ) -> tuple[np.ndarray, int]:
+        """The print as a texture for :meth:`_draw_plate_undistorted`: k texels per cell (k ≈
+        ``texels_per_cell`` quantized in 10 % steps), box-filtered over ``box_cells`` (the pixel's
+        footprint along the plate's x and y, in cells, as the general path's footprint) with fractional
+        box kernels — the pixel's own box filter, done once per scale (cached) instead of per pixel.
+        Returns (texture, k)."""
+        g = self._grid
+        ny, nx = g.shape
+        k = round(1.1 ** round(math.log(max(texels_per_cell, 1.0)) / math.log(1.1)))
+        k = int(np.clip(k, 1, max(1, 3000 // max(nx, ny))))  # at most ~3000 texels across
+        # The footprint in texels, in quarter-texel steps (at most one cell, as the general path).
+        wx, wy = (round(4.0 * float(np.clip(b, 1e-3, 1.0)) * k) / 4.0 for b in box_cells)
+        key = (k, wx, wy)
+        tex = self._tex_cache.get(key)
+        if tex is None:
+            tex = np.repeat(np.repeat(g, k, axis=0), k, axis=1)
+            tex = cv2.sepFilter2D(tex, -1, _box_kernel(wx), _box_kernel(wy), borderType=cv2.BORDER_REPLICATE)
+            if len(self._tex_cache) >= 8:
+                self._tex_cache.pop(next(iter(self._tex_cache)))
+            self._tex_cache[key] = tex
+        return tex, k
+
+    def _draw_plate_undistorted(
+        self, Rm: np.ndarray, O: np.ndarray, V: np.ndarray, color: np.ndarray, depth: np.ndarray
+    ) -> None:
+        """The plate on an undistorted camera, dense over its bounding box: the coverage of its outline
+        from the signed distance to its nearest edge (affine per edge), the print by one
+        ``cv2.warpPerspective`` of the cached prefiltered texture (the plane → image map is a
+        homography), the exact depth of the plane (1/z affine in the pixel). ``V`` (m, 3): the outline
+        in the camera frame. (``cv2.fillConvexPoly`` with LINE_AA was tried for the outline: it grows
+        the polygon by about half a pixel, 45 DN steps along the outline against the exact path.)"""
+        H, W = self.shape
+        px = self.model.project(V)
+        u0 = max(math.floor(float(px[:, 0].min())) - 1, 0)
+        u1 = min(math.ceil(float(px[:, 0].max())) + 1, W - 1)
+        v0 = max(math.floor(float(px[:, 1].min())) - 1, 0)
+        v1 = min(math.ceil(float(px[:, 1].max())) + 1, H - 1)
+        if u1 < u0 or v1 < v0:
+            return
+        tw, th = u1 - u0 + 1, v1 - v0 + 1
+        self._touched.append((v0, v1, u0, u1))
+        N = Rm[:, 2]
+        NO = float(N @ O)
+        # Box pixel (i, j) → ray r = K⁻¹(u0 + i, v0 + j, 1) → plane point t·r, t = N·O / N·r → pattern
+        # (x, y) = Rᵀ(t r − O): homogeneous rows (N·O) Rᵀ − (RᵀO) Nᵀ over Nᵀ.
+        RtO = Rm.T @ O
+        Hq = np.vstack([NO * Rm.T[:2] - np.outer(RtO[:2], N), N])
+        shift = np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
+        Hq = Hq @ self.model.K_inv @ shift
+        # The pixel's footprint on the plate at its centre (as the general path, per pixel there):
+        # |∂q/∂u| + |∂q/∂v| along the plate's x and y, from the homography, m.
+        cell = self._cell_m
+        pc = self.model.project(O[None])[0] - [u0, v0]
+        q3 = np.column_stack([[pc[0], pc[0] + 1.0, pc[0]], [pc[1], pc[1], pc[1] + 1.0], np.ones(3)]) @ Hq.T
+        q = q3[:, :2] / q3[:, 2:]
+        foot = np.abs(q[1] - q[0]) + np.abs(q[2] - q[0])
+        # About 2 texels per pixel along the finer axis (the bilinear tent adds ½ px; 2, 4 and 8
+        # texels/px give the same solvePnP errors over 12 poses as the per-pixel path, 2 the smallest).
+        tex, k = self._print_texture(
+            2.0 * cell / max(float(foot.min()), 1e-9), (foot[0] / cell, foot[1] / cell)
+        )
+        tau = cell / k
+        ox, oy = float(self._grid_origin[0]), float(self._grid_origin[1])
+        to_tex = np.array(
+            [[1.0 / tau, 0.0, -ox / tau - 0.5], [0.0, 1.0 / tau, -oy / tau - 0.5], [0.0, 0.0, 1.0]]
+        )
+        albedo: np.ndarray = cv2.warpPerspective(
+            tex,
+            to_tex @ Hq,
+            (tw, th),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=float(self.options.plate_albedo_dn),
+        )
+        light = float(self._shade(np.array([float(-N @ self._light)], np.float32), 1.0)[0])
+        # 1/z = N·r / N·O, affine in the pixel.
+        a, b, c = self._affine_px(N, 1.0 / NO)
+        iz = (np.float32(a) * np.arange(u0, u1 + 1, dtype=np.float32))[None, :] + (
+            np.float32(c) + np.float32(b) * np.arange(v0, v1 + 1, dtype=np.float32)
+        )[:, None]
+        t = np.divide(np.float32(1.0), iz)
+        ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
+        zt = depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
+        # Coverage of the outline: the signed distance to the nearest edge (the edges are planes
+        # through the camera centre: affine in the pixel), a 1 px ramp (the box filter of an
+        # axis-aligned edge, symmetric for any: the outline stays where the geometry puts it).
+        cu = np.arange(u0, u1 + 1, dtype=np.float32)
+        cv_ = np.arange(v0, v1 + 1, dtype=np.float32)
+        centre = V.mean(axis=0)
+        cov = None
+        m = len(V)
+        for i in range(m):
+            ne = _cross3(V[i], V[(i + 1) % m])
+            if float(ne @ centre) > 0:
+                ne = -ne  # inside on the negative side
+            la, lb, lc = self._plane_line_px(ne)
+            de = (np.float32(la) * cu)[None, :] + (np.float32(lc + 0.5) + np.float32(lb) * cv_)[:, None]
+            cov = de if cov is None else np.minimum(cov, de, out=cov)
+        assert cov is not None
+        np.clip(cov, 0.0, 1.0, out=cov)
+        cov *= ((t > 0) & (t < zt)).astype(np.float32)
+        albedo *= light
+        albedo -= ct
+        albedo *= cov
+        ct += albedo
+        np.copyto(zt, t, where=cov >= 0.5)
+
     def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
         Rm, O = cam_T_pattern[:3, :3], cam_T_pattern[:3, 3]
         N = Rm[:, 2]  # plate normal (into the plate, away from the printed face)
@@ -557,111 +728,8 @@ class Renderer:
         V = outline @ Rm.T + O  # (m, 3) camera frame
         if np.any(V[:, 2] <= 1e-3):
             return
-        m = len(V)
-        dense = np.concatenate(
-            [V[i] + np.linspace(0, 1, 8, endpoint=False)[:, None] * (V[(i + 1) % m] - V[i]) for i in range(m)]
-        )
-        idx = self._mask_indices(dense, 2.0, closed=True)
-        if idx.size == 0:
-            return
-        x, y = self._x[idx], self._y[idx]
-        # The outline's edges: planes through the camera centre; orient so that the plate's centre
-        # (inside) lies on the negative side.
-        centre = V.mean(axis=0)
-        dists = []
-        for i in range(m):
-            ne = _cross3(V[i], V[(i + 1) % m])
-            ne /= _norm3(ne)
-            if ne @ centre > 0:
-                ne = -ne
-            dists.append(self._line_distance(ne, idx, x, y))
-        # Inside every edge → covered; the box-filter coverage only where an edge crosses the pixel.
-        dmin = dists[0][0]
-        for di, _, _ in dists[1:]:
-            dmin = np.minimum(dmin, di)
-        cov = (dmin > 0).astype(np.float32)
-        band = np.flatnonzero(np.abs(dmin) < 1.5)
-        if band.size:
-            cb_ = np.ones(band.size, dtype=np.float32)
-            for di, ca, cb in dists:
-                cb_ *= _edge_coverage(di[band], _sub(ca, band), _sub(cb, band))
-            cov[band] = cb_
-        keep = cov > 1e-4
-        idx, x, y, cov = idx[keep], x[keep], y[keep], cov[keep]
-        if idx.size == 0:
-            return
-        Nf = N.astype(np.float32)
-        den = Nf[0] * x + Nf[1] * y + Nf[2]
-        t = np.float32(N @ O) / den  # depth z of the plane along each ray
-        # Plane coordinates (pattern frame x, y) of the hit points and their footprint per pixel.
-        Xx, Xy, Xz = t * x - np.float32(O[0]), t * y - np.float32(O[1]), t - np.float32(O[2])
-        r0, r1 = Rm[:, 0].astype(np.float32), Rm[:, 1].astype(np.float32)
-        qx = Xx * r0[0] + Xy * r0[1] + Xz * r0[2]
-        qy = Xx * r1[0] + Xy * r1[1] + Xz * r1[2]
-        # d(t r)/dx = t (e_x − r N_x / (N·r)); chain with the pixel→normalized Jacobian (≈ diag(1/fx, 1/fy)).
-        fx, fy = np.float32(self.model.fx), np.float32(self.model.fy)
-        kx, ky = Nf[0] / den, Nf[1] / den
-        # Columns of ∂X/∂x and ∂X/∂y in the camera frame.
-        dXx = (t * (1.0 - x * kx), t * (-y * kx), t * (-kx))
-        dXy = (t * (-x * ky), t * (1.0 - y * ky), t * (-ky))
-        qx_x = dXx[0] * r0[0] + dXx[1] * r0[1] + dXx[2] * r0[2]
-        qx_y = dXy[0] * r0[0] + dXy[1] * r0[1] + dXy[2] * r0[2]
-        qy_x = dXx[0] * r1[0] + dXx[1] * r1[1] + dXx[2] * r1[2]
-        qy_y = dXy[0] * r1[0] + dXy[1] * r1[1] + dXy[2] * r1[2]
-        wx = np.abs(qx_x) / fx + np.abs(qx_y) / fy  # footprint extent along the plane's x, m
-        wy = np.abs(qy_x) / fx + np.abs(qy_y) / fy
-        albedo = self._box_filtered_print(qx, qy, wx, wy)
-        shade = self._shade(np.full(idx.size, float(-N @ self._light), np.float32), 1.0) * albedo
-        self._composite(idx, cov, shade, t, color, depth)
-
-    def _box_filtered_print(
-        self, qx: np.ndarray, qy: np.ndarray, wx: np.ndarray, wy: np.ndarray
-    ) -> np.ndarray:
-        """Print reflectance (DN) averaged over a box footprint (wx × wy, m) centred at (qx, qy) (m).
-
-        The grid is padded with plate cells, so clipped indices land on plate outside the print."""
-        g = self._grid
-        ny, nx = g.shape
-        c = np.float32(self._cell_m)
-        gx = (qx - np.float32(self._grid_origin[0])) / c  # in cells
-        gy = (qy - np.float32(self._grid_origin[1])) / c
-        hx = np.clip(wx / c, 1e-3, 1.0) * 0.5  # half footprints, at most one cell (3 cells per axis)
-        hy = np.clip(wy / c, 1e-3, 1.0) * 0.5
-        out = np.full(qx.shape, self.options.plate_albedo_dn, dtype=np.float32)
-        # Only pixels whose footprint can touch the print (the rest see bare plate).
-        sel = np.flatnonzero((gx + hx > 0) & (gx - hx < nx) & (gy + hy > 0) & (gy - hy < ny))
-        if sel.size == 0:
-            return out
-        gx, gy, hx, hy = gx[sel], gy[sel], hx[sel], hy[sel]
-        ix0 = np.floor(gx - hx).astype(np.int32)
-        iy0 = np.floor(gy - hy).astype(np.int32)
-        flat = g.ravel()
-        # A footprint inside one cell sees that cell's level; only the others need the 3×3 box sum.
-        one = (ix0 == np.floor(gx + hx)) & (iy0 == np.floor(gy + hy))
-        ic = np.clip(iy0, 0, ny - 1) * nx + np.clip(ix0, 0, nx - 1)
-        vals = flat[ic]
-        multi = np.flatnonzero(~one)
-        out[sel] = vals
-        if multi.size == 0:
-            return out
-        sel = sel[multi]
-        gx, gy, hx, hy, ix0, iy0 = gx[multi], gy[multi], hx[multi], hy[multi], ix0[multi], iy0[multi]
-        wxs, wys, ixs, iys = [], [], [], []
-        for k in range(3):
-            lo = ix0 + k
-            wxs.append(np.clip(np.minimum(gx + hx, lo + 1) - np.maximum(gx - hx, lo), 0.0, None))
-            ixs.append(np.clip(lo, 0, nx - 1))
-            lo = iy0 + k
-            wys.append(np.clip(np.minimum(gy + hy, lo + 1) - np.maximum(gy - hy, lo), 0.0, None))
-            iys.append(np.clip(lo, 0, ny - 1) * nx)
-        acc = np.zeros(sel.size, dtype=np.float32)
-        for ky in range(3):
-            row = np.zeros(sel.size, dtype=np.float32)
-            for kx in range(3):
-                row += wxs[kx] * flat[iys[ky] + ixs[kx]]
-            acc += wys[ky] * row
-        out[sel] = acc / (4.0 * hx * hy)
-        return out
+        # A lens with distortion renders on its undistorted canvas (see _make_canvas): never here.
+        self._draw_plate_undistorted(Rm, O, V, color, depth)
 
     def _draw_occluder(
         self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, depth: np.ndarray
@@ -690,6 +758,77 @@ class Renderer:
         t = np.full(idx.size, float(np.mean(V[:, 2])), np.float32)
         self._composite(idx, cov, np.full(idx.size, self.options.occluder_dn, np.float32), t, color, depth)
 
+    def _make_canvas(self, seed: int) -> None:
+        """A lens with distortion: an undistorted renderer (same K, a canvas grown to the undistorted
+        footprint of the image) draws the scene with the fast straight-line paths, and one
+        ``cv2.remap`` through the map computed here (each image pixel's undistorted position, from
+        ``cv2.undistortPoints`` as the per-pixel rays) bends it, over the box that was drawn only. The
+        canvas's background is this image's background undistorted, so that the remapped box joins it."""
+        H, W = self.shape
+        K = self.model.K
+        mu = K[0, 0] * self._x + K[0, 1] * self._y + K[0, 2]
+        mv = K[1, 1] * self._y + K[1, 2]
+        # A canvas at most 3× the image (a wild distortion model far outside its valid domain).
+        mu = np.clip(mu, -W, 2 * W)
+        mv = np.clip(mv, -H, 2 * H)
+        off_u, off_v = math.floor(float(mu.min())) - 2, math.floor(float(mv.min())) - 2
+        Wc, Hc = math.ceil(float(mu.max())) - off_u + 3, math.ceil(float(mv.max())) - off_v + 3
+        Kc = K.copy()
+        Kc[0, 2] -= off_u
+        Kc[1, 2] -= off_v
+        model_c = CameraModel(Kc, np.zeros(5), Wc, Hc)
+        self._map_u = np.asarray(mu - off_u, dtype=np.float32).reshape(H, W)
+        self._map_v = np.asarray(mv - off_v, dtype=np.float32).reshape(H, W)
+        canvas = Renderer(
+            replace(self.setup, model=model_c),
+            self.radius_m,
+            self.plate_outline,
+            replace(self.options, optics_blur_px=0.0, sensor_noise_dn=0.0),
+            seed=seed,
+        )
+        # Canvas pixel → normalized (undistorted) → this camera's (distorted) pixel.
+        uc, vc = np.meshgrid(np.arange(Wc, dtype=np.float64), np.arange(Hc, dtype=np.float64))
+        Kci = model_c.K_inv
+        xn = Kci[0, 0] * uc + Kci[0, 1] * vc + Kci[0, 2]
+        yn = Kci[1, 1] * vc + Kci[1, 2]
+        pd = self.model.project(np.column_stack([xn.ravel(), yn.ravel(), np.ones(xn.size)]))
+        pd = np.where(np.isfinite(pd), pd, -10.0).astype(np.float32)
+        canvas._background = cv2.remap(
+            self._background,
+            pd[:, 0].reshape(Hc, Wc),
+            pd[:, 1].reshape(Hc, Wc),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        self._canvas = canvas
+
+    def _remapped_box(
+        self, touched: list[tuple[int, int, int, int]], margin: int
+    ) -> tuple[int, int, int, int]:
+        """(r0, r1, c0, c1), half-open, of this image that the canvas boxes ``touched`` (inclusive) map
+        to, grown by ``margin`` px: the distorted image of the union box's boundary, sampled."""
+        assert self._canvas is not None
+        H, W = self.shape
+        t = np.array(touched)
+        r0, r1, c0, c1 = int(t[:, 0].min()), int(t[:, 1].max()), int(t[:, 2].min()), int(t[:, 3].max())
+        s = np.linspace(0.0, 1.0, 33)
+        us = np.concatenate([c0 + s * (c1 - c0), np.full(33, c1), c1 - s * (c1 - c0), np.full(33, c0)])
+        vs = np.concatenate([np.full(33, r0), r0 + s * (r1 - r0), np.full(33, r1), r1 - s * (r1 - r0)])
+        Kci = self._canvas.model.K_inv
+        pts = np.column_stack(
+            [Kci[0, 0] * us + Kci[0, 1] * vs + Kci[0, 2], Kci[1, 1] * vs + Kci[1, 2], np.ones(us.size)]
+        )
+        pd = self.model.project(pts)
+        pd = pd[np.all(np.isfinite(pd), axis=1)]
+        if len(pd) == 0:
+            return 0, H, 0, W
+        return (
+            max(math.floor(float(pd[:, 1].min())) - margin, 0),
+            min(math.ceil(float(pd[:, 1].max())) + margin + 1, H),
+            max(math.floor(float(pd[:, 0].min())) - margin, 0),
+            min(math.ceil(float(pd[:, 0].max())) + margin + 1, W),
+        )
+
     def render_radiance(
         self,
         base_T_platform: np.ndarray,
@@ -699,6 +838,28 @@ class Renderer:
         """Noise-free image (H, W) float32 in DN at the TRUE pose, legs ``segments_base`` (n, 2, 3) in the
         base frame (TRUE geometry). ``occluded_legs``: 0-based leg → fraction of its length hidden by a card."""
         H, W = self.shape
+        sigma = self.options.optics_blur_px
+        if self._canvas is not None:
+            # Distortion: draw on the undistorted canvas, remap what was drawn, then the lens blur.
+            canvas_img = self._canvas.render_radiance(base_T_platform, segments_base, occluded_legs)
+            img = self._background.copy()
+            self._touched = []
+            if self._canvas._touched:
+                m = 2 + (int(np.ceil(4.0 * sigma)) + 1 if sigma > 0 else 0)
+                r0, r1, c0, c1 = self._remapped_box(self._canvas._touched, m)
+                self._touched = [(r0, r1 - 1, c0, c1 - 1)]
+                part = cv2.remap(
+                    canvas_img,
+                    self._map_u[r0:r1, c0:c1],
+                    self._map_v[r0:r1, c0:c1],
+                    cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE,
+                )
+                if sigma > 0:
+                    ks = _psf_ksize(sigma)
+                    part = cv2.GaussianBlur(part, (ks, ks), sigma)
+                img[r0:r1, c0:c1] = part
+            return img
         color = self._background.ravel().copy()
         depth = np.full(H * W, np.inf, dtype=np.float32)
         self._touched = []
@@ -718,7 +879,6 @@ class Renderer:
             if 0 <= i < len(seg) and frac > 0:
                 self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, depth)
         img = color.reshape(H, W)
-        sigma = self.options.optics_blur_px
         if sigma > 0 and self._touched:
             # The lens: a symmetric PSF, so edges stay where the geometry puts them. The static
             # background was blurred once; only the box around what was drawn is blurred here.
@@ -726,7 +886,8 @@ class Renderer:
             t = np.array(self._touched)
             r0, r1 = max(int(t[:, 0].min()) - m, 0), min(int(t[:, 1].max()) + m + 1, H)
             c0, c1 = max(int(t[:, 2].min()) - m, 0), min(int(t[:, 3].max()) + m + 1, W)
-            img[r0:r1, c0:c1] = cv2.GaussianBlur(np.ascontiguousarray(img[r0:r1, c0:c1]), (0, 0), sigma)
+            ks = _psf_ksize(sigma)
+            img[r0:r1, c0:c1] = cv2.GaussianBlur(np.ascontiguousarray(img[r0:r1, c0:c1]), (ks, ks), sigma)
         return img
 
     def expose(self, radiance: np.ndarray, rng: np.random.Generator, gain: float = 1.0) -> np.ndarray:
@@ -737,10 +898,10 @@ class Renderer:
             k = int(rng.integers(_NOISE_BANK))
             oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
             noise = self._noise_bank[k, oy : oy + H, ox : ox + W]
-            img = cv2.addWeighted(radiance, float(gain), noise, float(s), 0.0)
-        else:
-            img = radiance * np.float32(gain)
-        # Rounding with saturation at 255; below 0 only noise on near-black pixels, clamped to 0.
+            # One pass: gain, noise, rounding with saturation to [0, 255] (below 0 only noise on
+            # near-black pixels) — OpenCV's saturate_cast, as the separate steps gave.
+            return cv2.addWeighted(radiance, float(gain), noise, float(s), 0.0, dtype=cv2.CV_8U)
+        img = radiance * np.float32(gain)
         np.maximum(img, 0.0, out=img)
         return cv2.convertScaleAbs(img)
 

@@ -42,6 +42,7 @@ per-frame noise moves the final cycle by a fraction of a millimetre).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 import tempfile
@@ -283,7 +284,9 @@ def servo_landing(
     from jointfree.vision.camera_setup import load_camera_setup
 
     if not (math.isfinite(duration_s) and duration_s > tail_s > 0):
-        raise ConfigError("servo comparison", "duration_s", f"need duration_s > tail_s > 0, got {duration_s}, {tail_s}")
+        raise ConfigError(
+            "servo comparison", "duration_s", f"need duration_s > tail_s > 0, got {duration_s}, {tail_s}"
+        )
     if setup is None:
         setup = load_camera_setup(world_robot)
     true_robot, _ = truth_robot(world_robot, truth)
@@ -292,7 +295,9 @@ def servo_landing(
     q0 = _check_inside(true_robot, start_T, "start", 0.0)
     lo, hi = np.asarray(world_robot.joint_limits, dtype=float).reshape(-1, 2).T
     if np.any(q0 < lo) or np.any(q0 > hi):
-        raise ConfigError("servo comparison", "start", f"the true joints {np.round(q0, 4).tolist()} are outside the stops")
+        raise ConfigError(
+            "servo comparison", "start", f"the true joints {np.round(q0, 4).tolist()} are outside the stops"
+        )
     effects = [EffectSpec("deadband", None, float(deadband_m_s))] if deadband_m_s > 0 else []
     gain_value = DEFAULT_GAINS.get(law_name, 2.0) if gain is None else float(gain)
     noise = GeometricNoise(pose_noise_m=pose_noise[0], pose_noise_rad=pose_noise[1], pixel_noise_px=noise_px)
@@ -322,7 +327,9 @@ def servo_landing(
             tail.append(T)
 
     try:
-        world = HilWorld(world_robot, channel=channel, clock=clock, effects=effects, seed=seed, truth=truth, q0=q0)
+        world = HilWorld(
+            world_robot, channel=channel, clock=clock, effects=effects, seed=seed, truth=truth, q0=q0
+        )
         camera = make_sim_camera(
             world.plant.truth,
             lambda: (world.t_s, world.true_pose()),
@@ -338,11 +345,17 @@ def servo_landing(
         barrier = NotifierBarrier(bank.network, tap.bus)
         bank.configure()
         bank.enable()
-        lockstep = LockstepWorld(world, camera, barrier, lambda f: None, (), tap=tap, controller_clock=ctrl_clock)
+        lockstep = LockstepWorld(
+            world, camera, barrier, lambda f: None, (), tap=tap, controller_clock=ctrl_clock
+        )
         # The controller's initial pose guess (leg laws' estimator start): the pattern on the first frame.
         first = camera.read(0.0)
         initial_T = None
-        if first is not None and first.measurement is not None and first.measurement.cam_T_pattern is not None:
+        if (
+            first is not None
+            and first.measurement is not None
+            and first.measurement.cam_T_pattern is not None
+        ):
             initial_T = estimator(first.measurement)
         options: dict[str, Any] = {"gain": parse_gain(gain_value, None)}
         if law_name != "pose" and initial_T is not None:
@@ -397,11 +410,10 @@ def servo_landing(
             ctrl_bus.shutdown if ctrl_bus is not None else None,
             tap.close,
         ):
+            # cleanup after the run must not hide the run's own outcome or error
             if close is not None:
-                try:
+                with contextlib.suppress(Exception):
                     close()
-                except Exception:  # cleanup after the run must not hide the run's outcome
-                    pass
     stop = result.stop
     if result.final_true_position_error_m is None or result.final_true_orientation_error_rad is None:
         raise ConfigError("servo comparison", law_name, "the loop ran no cycle (no true pose recorded)")
@@ -447,8 +459,16 @@ def compare(
     ``pose_noise`` is the calibration's per-frame pose noise and the servo camera's pattern-pose noise.
     Raises a JointfreeError naming the problem (real data missing, a task outside the workspace, …).
     """
+    from jointfree.control.laws import LAWS
     from jointfree.robots import load_robot
 
+    unknown = [name for name in laws if name not in LAWS]
+    if unknown or not laws:
+        raise ConfigError(
+            "servo comparison", "laws", f"unknown law(s) {unknown or laws!r} (known: {', '.join(LAWS)})"
+        )
+    if not tasks:
+        raise ConfigError("servo comparison", "tasks", "no task given")
     nominal = load_robot("gough_stewart")
     if not isinstance(nominal, DistanceLegRobot):
         raise ConfigError("gough_stewart", "kind", "the shipped hexapod is not a distance-leg robot")
@@ -502,36 +522,57 @@ def compare(
 
 
 def format_table(cmp: Comparison) -> str:
-    """The comparison as text: one row per law × task, nominal vs calibrated, and the ratio."""
+    """The comparison as text: one row per law × task, nominal vs calibrated, and the ratio.
+
+    A run the supervisor stopped early shows its stop reason (its landing is where it stopped) and no
+    ratio. "believed" is the controller's own final error estimate for that run.
+    """
     c = cmp.calibration
     lines = [
         f"calibration: {c['method']} from {c['n_configurations']} configurations, "
-        f"{c['frames']} frames each, pose noise {c['pose_noise']} (m, rad) per frame; joint-centre error "
-        f"vs truth: nominal {c['nominal_max_error_vs_truth_m'] * 1e3:.2f} mm, calibrated "
-        f"{c['max_error_vs_truth_m'] * 1e3:.3f} mm (max)",
-        "landing = mean true pose over the run's last 0.5 s vs target; final = last cycle (true pose)",
-        f"{'law':<14}{'task':<11}{'nominal landing':>22}{'calibrated landing':>22}{'ratio pos':>10}"
-        f"{'ratio rot':>10}{'nominal final':>22}{'calibrated final':>22}",
+        f"{c['frames']} frames each, pose noise {c['pose_noise']} (m, rad) per frame; largest joint-centre "
+        f"error vs truth: nominal {c['nominal_max_error_vs_truth_m'] * 1e3:.2f} mm, calibrated "
+        f"{c['max_error_vs_truth_m'] * 1e3:.3f} mm",
+        "landing = mean TRUE pose over the run's last 0.5 s vs target (mm, mrad); final = last cycle's true "
+        "pose; believed = the controller's own final estimate",
+        f"{'law':<14}{'task':<10}{'nominal landing':>20}{'calibrated landing':>20}{'ratio pos':>10}"
+        f"{'ratio rot':>10}{'nominal final':>20}{'calibrated final':>20}"
+        f"{'nominal believed':>20}{'calibrated believed':>20}",
     ]
 
-    def mm_mrad(p: float, r: float) -> str:
-        return f"{p * 1e3:7.3f} mm {r * 1e3:6.3f} mrad"
+    def pair(p: float | None, r: float | None) -> str:
+        if p is None or r is None:
+            return "—"
+        return f"{p * 1e3:7.3f} {r * 1e3:8.3f}"
 
     laws = list(dict.fromkeys(r.law for r in cmp.landings))
     tasks = list(dict.fromkeys(r.task for r in cmp.landings))
+    notes: list[str] = []
     for law in laws:
         for task in tasks:
             n, k = cmp.landing(law, "nominal", task), cmp.landing(law, "calibrated", task)
-            rp = n.landing_position_error_m / max(k.landing_position_error_m, 1e-12)
-            rr = n.landing_orientation_error_rad / max(k.landing_orientation_error_rad, 1e-12)
+            if n.ran_to_end and k.ran_to_end:
+                rp = f"{n.landing_position_error_m / max(k.landing_position_error_m, 1e-12):10.1f}"
+                rr = f"{n.landing_orientation_error_rad / max(k.landing_orientation_error_rad, 1e-12):10.1f}"
+            else:
+                rp = rr = f"{'—':>10}"
+            for r in (n, k):
+                if not r.ran_to_end:
+                    notes.append(
+                        f"  {law} {task} {r.model}: stopped after {r.cycles} cycles ({r.stop_reason}: "
+                        f"{r.stop_message})"
+                    )
             lines.append(
-                f"{law:<14}{task:<11}"
-                f"{mm_mrad(n.landing_position_error_m, n.landing_orientation_error_rad):>22}"
-                f"{mm_mrad(k.landing_position_error_m, k.landing_orientation_error_rad):>22}"
-                f"{rp:>10.1f}{rr:>10.1f}"
-                f"{mm_mrad(n.final_position_error_m, n.final_orientation_error_rad):>22}"
-                f"{mm_mrad(k.final_position_error_m, k.final_orientation_error_rad):>22}"
+                f"{law:<14}{task:<10}"
+                f"{pair(n.landing_position_error_m, n.landing_orientation_error_rad):>20}"
+                f"{pair(k.landing_position_error_m, k.landing_orientation_error_rad):>20}{rp}{rr}"
+                f"{pair(n.final_position_error_m, n.final_orientation_error_rad):>20}"
+                f"{pair(k.final_position_error_m, k.final_orientation_error_rad):>20}"
+                f"{pair(n.measured_position_error_m, n.measured_orientation_error_rad):>20}"
+                f"{pair(k.measured_position_error_m, k.measured_orientation_error_rad):>20}"
             )
+    if notes:
+        lines += ["stopped early (landing = where it stopped):", *notes]
     return "\n".join(lines)
 
 
@@ -543,7 +584,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python3 -m jointfree.control.calibration.servo_comparison",
         description="Servo the 'real' simulated hexapod with the nominal and the self-calibrated model.",
     )
-    p.add_argument("--laws", default=",".join(DEFAULT_LAWS), help="comma-separated laws (default: %(default)s)")
+    p.add_argument(
+        "--laws", default=",".join(DEFAULT_LAWS), help="comma-separated laws (default: %(default)s)"
+    )
     p.add_argument("--duration", type=float, default=6.0, help="seconds per run (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="calibration seed (default: %(default)s)")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")

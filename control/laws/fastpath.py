@@ -83,8 +83,8 @@ def gn_step(J: np.ndarray, r: np.ndarray) -> np.ndarray:
     U, info = lapack.dpotrf(A)
     if info == 0:
         Ui, info = lapack.dtrtri(U)
-        if info == 0 and float(np.trace(A)) * float(np.vdot(Ui, Ui)) <= _CHOLESKY_COND_MAX:
-            return Ui @ (Ui.T @ (J.T @ r))
+        if info == 0 and float(A.trace()) * float(np.vdot(Ui, Ui)) <= _CHOLESKY_COND_MAX:
+            return lapack.dpotrs(U, J.T @ r)[0]
     return lsq_twist(J, r)[0]
 
 
@@ -135,10 +135,31 @@ def move(T: np.ndarray, step: np.ndarray, axes: Sequence[int]) -> np.ndarray:
     t0 = (1.0 + C * s00) * v0 + (-B * w2 + C * s01) * v1 + (B * w1 + C * s02) * v2
     t1 = (B * w2 + C * s01) * v0 + (1.0 + C * s11) * v1 + (-B * w0 + C * s12) * v2
     t2 = (-B * w1 + C * s02) * v0 + (B * w0 + C * s12) * v1 + (1.0 + C * s22) * v2
-    E = np.array(
-        [[r00, r01, r02, t0], [r10, r11, r12, t1], [r20, r21, r22, t2], [0.0, 0.0, 0.0, 1.0]]
+    # T·E on Python floats (the last row of both is 0 0 0 1)
+    (p00, p01, p02, p03), (p10, p11, p12, p13), (p20, p21, p22, p23), _ = T.tolist()
+    return np.array(
+        [
+            [
+                p00 * r00 + p01 * r10 + p02 * r20,
+                p00 * r01 + p01 * r11 + p02 * r21,
+                p00 * r02 + p01 * r12 + p02 * r22,
+                p00 * t0 + p01 * t1 + p02 * t2 + p03,
+            ],
+            [
+                p10 * r00 + p11 * r10 + p12 * r20,
+                p10 * r01 + p11 * r11 + p12 * r21,
+                p10 * r02 + p11 * r12 + p12 * r22,
+                p10 * t0 + p11 * t1 + p12 * t2 + p13,
+            ],
+            [
+                p20 * r00 + p21 * r10 + p22 * r20,
+                p20 * r01 + p21 * r11 + p22 * r21,
+                p20 * r02 + p21 * r12 + p22 * r22,
+                p20 * t0 + p21 * t1 + p22 * t2 + p23,
+            ],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
     )
-    return T @ E
 
 
 # -- legs in the camera frame ---------------------------------------------------------------------
@@ -173,16 +194,21 @@ class CameraLegModel:
             A_c = robot.base_joints_m[idx] @ self.R_cb.T + self.t_cb  # fixed joints, camera frame
             self._A_c = np.ascontiguousarray(A_c)
             self._A_c_x = skew(self._A_c)  # h = A × u with A fixed
+            self._b_list = self._b.tolist()
+            self._A_c_list = self._A_c.tolist()
             # Ḃ_i = R (v + ω × b_i): [I, −[b_i]×] over the controlled axes, (legs, 3, dof)
             G = np.concatenate([np.broadcast_to(_I3, (len(idx), 3, 3)), -skew(self._b)], axis=2)
             self._G_m = np.ascontiguousarray(G[:, :, self.axes])
         elif isinstance(robot, Par4Robot):
             self.kind = "par4"
-            self._t_cb_x = skew(self.t_cb)
             self._zhat = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (4, 3))
+            half = 0.5 * robot.forearm_width_m * robot.motor_axes()
+            self._lower0 = robot.motor_points_m - half
+            self._upper0 = robot.attachments_m - half
         elif isinstance(robot, PlanarTwoLegRobot):
             self.kind = "planar_two_leg"
-            self._t_cb_x = skew(self.t_cb)
+            self._R_xy = self.R_cb[:, :2].tolist()
+            self._t_list = self.t_cb.tolist()
 
     def jacobians(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(u (legs, 3), h (legs, 3), M_u (legs, 3, dof), M_h (legs, 3, dof)) at T, camera frame."""
@@ -210,27 +236,53 @@ class CameraLegModel:
         return u_c, h @ R.T + cross(t, u_c), Mu_c, np.matmul(R, Mh) + np.matmul(skew(t), Mu_c)
 
     def _distance(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Distance legs A_i → B_i: u = (B − A)/q, u̇ = (I − uuᵀ) Ḃ / q, h = A × u (A fixed)."""
+        """Distance legs A_i → B_i: u = (B − A)/q, u̇ = (I − uuᵀ) Ḃ / q, h = A × u (A fixed).
+
+        Ḃ = R_c [I, −[b]×] τ, so u̇ = X G_m τ with X = (I − uuᵀ) R_c / q (3×3 per leg, Python
+        floats) and the constant G_m = [I, −[b]×]; M_u = X G_m and M_h = [A]× M_u are two matmuls."""
         R_c = self.R_cb @ T[:3, :3]  # platform orientation seen from the camera
-        d = self._b @ R_c.T + (self.R_cb @ T[:3, 3] + self.t_cb) - self._A_c
-        q = np.sqrt(np.einsum("ij,ij->i", d, d))
-        if q.min() < 1e-9:
-            raise KinematicsError(f"{self.robot.name}: a leg has zero length")
-        u = d / q[:, None]
-        G = np.matmul(R_c, self._G_m)  # Ḃ in the camera frame, (legs, 3, dof)
-        Mu = (G - u[:, :, None] * np.einsum("na,nak->nk", u, G)[:, None, :]) / q[:, None, None]
-        return u, np.einsum("nab,nb->na", self._A_c_x, u), Mu, np.matmul(self._A_c_x, Mu)
+        t_c = self.R_cb @ T[:3, 3] + self.t_cb
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_c.tolist()
+        t0, t1, t2 = t_c.tolist()
+        lines: list[list[float]] = []
+        xs: list[list[float]] = []
+        for (b0, b1, b2), (a0, a1, a2) in zip(self._b_list, self._A_c_list):
+            d0 = r00 * b0 + r01 * b1 + r02 * b2 + t0 - a0
+            d1 = r10 * b0 + r11 * b1 + r12 * b2 + t1 - a1
+            d2 = r20 * b0 + r21 * b1 + r22 * b2 + t2 - a2
+            q = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if q < 1e-9:
+                raise KinematicsError(f"{self.robot.name}: a leg has zero length")
+            u0, u1, u2 = d0 / q, d1 / q, d2 / q
+            lines.append([u0, u1, u2, a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0])
+            # X = (R_c − u (uᵀR_c)) / q
+            g0 = u0 * r00 + u1 * r10 + u2 * r20
+            g1 = u0 * r01 + u1 * r11 + u2 * r21
+            g2 = u0 * r02 + u1 * r12 + u2 * r22
+            xs.append(
+                [
+                    (r00 - u0 * g0) / q, (r01 - u0 * g1) / q, (r02 - u0 * g2) / q,
+                    (r10 - u1 * g0) / q, (r11 - u1 * g1) / q, (r12 - u1 * g2) / q,
+                    (r20 - u2 * g0) / q, (r21 - u2 * g1) / q, (r22 - u2 * g2) / q,
+                ]
+            )  # fmt: skip
+        n = len(lines)
+        uh = np.array(lines)
+        Mu = np.matmul(np.array(xs).reshape(n, 3, 3), self._G_m)
+        return uh[:, :3], uh[:, 3:], Mu, np.matmul(self._A_c_x, Mu)
 
     def _par4(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """As interaction.LineModel._par4 (paper 001 §7.3), evaluated in the camera frame."""
         robot = self.robot
         assert isinstance(robot, Par4Robot)
         q = robot.ikm(T)
-        bars = robot.observed_bars(T, q) @ self.R_cb.T + self.t_cb  # (4, 2, 3) camera frame
-        lower, upper = bars[:, 0], bars[:, 1]
-        u = (upper - lower) / robot.forearm_length_m
-        _, y = robot.arm_directions(q)
+        x, y = robot.arm_directions(q)
         ED = robot.rod_vectors(robot.nacelle_angle(T))
+        # robot.observed_bars(T, q) without recomputing x, θ and the constant motor axes:
+        # A¹_1 = A_0 + l x − (H/2) z_p0, A¹_2 = N − (H/2) z_p0 with N = E + E D + c (nacelle_points)
+        lower = (self._lower0 + robot.arm_length_m * x) @ self.R_cb.T + self.t_cb
+        upper = (self._upper0 + ED + T[:3, 3]) @ self.R_cb.T + self.t_cb
+        u = (upper - lower) / robot.forearm_length_m
         G_up = np.empty((4, 3, 4))
         G_up[:, :, :3] = T[:3, :3]
         G_up[:, :, 3] = cross(self._zhat, ED) / robot.amplification
@@ -247,31 +299,60 @@ class CameraLegModel:
         return u, cross(lower, u), Mu, Mh
 
     def _planar_two_leg(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """As interaction.LineModel._planar_two_leg (paper 003 §3), then to the camera frame."""
+        """As interaction.LineModel._planar_two_leg (paper 003 §3), in the camera frame, on Python floats
+        (two legs, two DOF: a few dozen numbers). Distal link B_i → C: u̇ = (I − uuᵀ)(Ċ − B_i' q̇_i)/l2_i
+        with q̇_i = u_iᵀĊ/(u_iᵀB_i'), Ċ = R (vx, vy); h = B × u, ḣ = −u × Ḃ + B × u̇."""
         robot = self.robot
         assert isinstance(robot, PlanarTwoLegRobot)
         q = robot.ikm(T)
-        B2 = robot.proximal_points(q)
-        dB2 = robot.proximal_derivatives(q)
-        R2 = T[:2, :2]
-        d2 = T[:2, 3] - B2
-        l2 = np.sqrt(np.einsum("ij,ij->i", d2, d2))
-        u2 = d2 / l2[:, None]
-        denom = np.einsum("ij,ij->i", u2, dB2)
-        if np.abs(denom).min() < 1e-12:
-            raise KinematicsError(f"{robot.name}: Type 1 singularity, D_inv undefined")
-        D = (u2 @ R2) / denom[:, None]
-        X = R2[None, :, :] - dB2[:, :, None] * D[:, None, :]  # Ċ − Ḃ, (2, 2, dof)
-        Mu2 = (X - u2[:, :, None] * np.einsum("na,nak->nk", u2, X)[:, None, :]) / l2[:, None, None]
-        R, t = self.R_cb, self.t_cb
-        # camera frame: the plane's x, y columns of R_cb carry every planar vector
-        R_xy = R[:, :2]
-        u = u2 @ R_xy.T
-        B = B2 @ R_xy.T + t
-        Mu = np.matmul(R_xy, Mu2)
-        # h = B × u and ḣ = Ḃ × u + B × u̇ = −u × Ḃ + B × u̇, camera frame, with Ḃ = B' ⊗ D
-        Mh = np.matmul(skew(B), Mu) - cross(u, dB2 @ R_xy.T)[:, :, None] * D[:, None, :]
-        return u, cross(B, u), Mu, Mh
+        B2 = robot.proximal_points(q).tolist()
+        dB2 = robot.proximal_derivatives(q).tolist()
+        (m00, m01), (m10, m11) = T[:2, :2].tolist()
+        cx, cy = T[0, 3], T[1, 3]
+        (p00, p01), (p10, p11), (p20, p21) = self._R_xy  # camera axes of the plane's x and y
+        t0, t1, t2 = self._t_list
+        out: list[list[float]] = []
+        for (bx, by), (dbx, dby) in zip(B2, dB2):
+            dx, dy = cx - bx, cy - by
+            l2 = math.sqrt(dx * dx + dy * dy)
+            ux, uy = dx / l2, dy / l2
+            denom = ux * dbx + uy * dby
+            if abs(denom) < 1e-12:
+                raise KinematicsError(f"{robot.name}: Type 1 singularity, D_inv undefined")
+            # D row (q̇_i per unit of vx, vy) and the plane's u̇ columns (Ċ − B' D)
+            D0 = (ux * m00 + uy * m10) / denom
+            D1 = (ux * m01 + uy * m11) / denom
+            x00, x01 = m00 - dbx * D0, m01 - dbx * D1
+            x10, x11 = m10 - dby * D0, m11 - dby * D1
+            g0, g1 = ux * x00 + uy * x10, ux * x01 + uy * x11
+            mu00, mu01 = (x00 - ux * g0) / l2, (x01 - ux * g1) / l2
+            mu10, mu11 = (x10 - uy * g0) / l2, (x11 - uy * g1) / l2
+            # to the camera frame: a plane vector (a, b) becomes a·p_x + b·p_y
+            u_c = (p00 * ux + p01 * uy, p10 * ux + p11 * uy, p20 * ux + p21 * uy)
+            B_c = (p00 * bx + p01 * by + t0, p10 * bx + p11 * by + t1, p20 * bx + p21 * by + t2)
+            dB_c = (p00 * dbx + p01 * dby, p10 * dbx + p11 * dby, p20 * dbx + p21 * dby)
+            Mu0 = (p00 * mu00 + p01 * mu10, p10 * mu00 + p11 * mu10, p20 * mu00 + p21 * mu10)
+            Mu1 = (p00 * mu01 + p01 * mu11, p10 * mu01 + p11 * mu11, p20 * mu01 + p21 * mu11)
+            h = _cross3(B_c, u_c)
+            ud = _cross3(u_c, dB_c)  # u × B', times D for u × Ḃ
+            bm0 = _cross3(B_c, Mu0)
+            bm1 = _cross3(B_c, Mu1)
+            out.append(
+                [
+                    *u_c, *h,
+                    Mu0[0], Mu1[0], Mu0[1], Mu1[1], Mu0[2], Mu1[2],
+                    bm0[0] - ud[0] * D0, bm1[0] - ud[0] * D1,
+                    bm0[1] - ud[1] * D0, bm1[1] - ud[1] * D1,
+                    bm0[2] - ud[2] * D0, bm1[2] - ud[2] * D1,
+                ]
+            )  # fmt: skip
+        a = np.array(out)
+        n = len(out)
+        return a[:, :3], a[:, 3:6], a[:, 6:12].reshape(n, 3, 2), a[:, 12:].reshape(n, 3, 2)
+
+
+def _cross3(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 def edge_model(

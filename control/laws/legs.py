@@ -133,9 +133,10 @@ class LegLaw(Law):
         self._T_est = None
 
     def estimate_pose(
-        self, model: Any, s_meas: np.ndarray, rows: np.ndarray, what: str
+        self, model: Any, s_meas: np.ndarray, rows: np.ndarray | None, what: str
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Gauss–Newton fit of ``model(T) → (s, J)`` to measured features; returns (T̂, s(T̂), J(T̂))."""
+        """Gauss–Newton fit of ``model(T) → (s, J)`` to measured features; returns (T̂, s(T̂), J(T̂)).
+        ``rows``: boolean mask of the valid feature rows, or None when every row is valid."""
         cold = self._T_est is None
         T = self._initial_guess.copy() if self._T_est is None else self._T_est
         # Warm: at least ``estimator_iterations`` steps, more (≤ 10) while a step still exceeds
