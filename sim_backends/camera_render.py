@@ -223,8 +223,12 @@ class Renderer:
             ks = _psf_ksize(self.options.optics_blur_px)
             self._background = cv2.GaussianBlur(self._background, (ks, ks), self.options.optics_blur_px)
         self._touched: list[tuple[int, int, int, int]] = []  # boxes drawn in the current frame
-        self._noise_bank = rng.standard_normal(
-            (_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32
+        self._depth = np.full(H * W, np.inf, dtype=np.float32)  # z-buffer (depth z, m), see render_radiance
+        # The noise bank only with noise (the canvas of a distorted camera has none of its own).
+        self._noise_bank = (
+            rng.standard_normal((_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32)
+            if self.options.sensor_noise_dn > 0
+            else np.zeros((0, 0, 0), np.float32)
         )
         pat = setup.pattern
         hx, hy = pat.half_extent_m()
@@ -861,7 +865,12 @@ class Renderer:
                 img[r0:r1, c0:c1] = part
             return img
         color = self._background.ravel().copy()
-        depth = np.full(H * W, np.inf, dtype=np.float32)
+        # The z-buffer persists between frames: only the boxes the last frame drew in are reset (every
+        # depth write lies in a box recorded in _touched before it is made).
+        depth = self._depth
+        d2 = depth.reshape(H, W)
+        for r0, r1, c0, c1 in self._touched:
+            d2[r0 : r1 + 1, c0 : c1 + 1] = np.inf
         self._touched = []
         cam_T_base = self.setup.cam_T_base(base_T_platform)
         seg = segments_base @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]

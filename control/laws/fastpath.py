@@ -244,8 +244,7 @@ class CameraLegModel:
         t_c = self.R_cb @ T[:3, 3] + self.t_cb
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R_c.tolist()
         t0, t1, t2 = t_c.tolist()
-        lines: list[list[float]] = []
-        xs: list[list[float]] = []
+        rows: list[list[float]] = []  # per leg: u, h, X (row-major): one array built
         for (b0, b1, b2), (a0, a1, a2) in zip(self._b_list, self._A_c_list):
             d0 = r00 * b0 + r01 * b1 + r02 * b2 + t0 - a0
             d1 = r10 * b0 + r11 * b1 + r12 * b2 + t1 - a1
@@ -254,22 +253,22 @@ class CameraLegModel:
             if q < 1e-9:
                 raise KinematicsError(f"{self.robot.name}: a leg has zero length")
             u0, u1, u2 = d0 / q, d1 / q, d2 / q
-            lines.append([u0, u1, u2, a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0])
             # X = (R_c − u (uᵀR_c)) / q
             g0 = u0 * r00 + u1 * r10 + u2 * r20
             g1 = u0 * r01 + u1 * r11 + u2 * r21
             g2 = u0 * r02 + u1 * r12 + u2 * r22
-            xs.append(
+            rows.append(
                 [
+                    u0, u1, u2, a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0,
                     (r00 - u0 * g0) / q, (r01 - u0 * g1) / q, (r02 - u0 * g2) / q,
                     (r10 - u1 * g0) / q, (r11 - u1 * g1) / q, (r12 - u1 * g2) / q,
                     (r20 - u2 * g0) / q, (r21 - u2 * g1) / q, (r22 - u2 * g2) / q,
                 ]
             )  # fmt: skip
-        n = len(lines)
-        uh = np.array(lines)
-        Mu = np.matmul(np.array(xs).reshape(n, 3, 3), self._G_m)
-        return uh[:, :3], uh[:, 3:], Mu, np.matmul(self._A_c_x, Mu)
+        n = len(rows)
+        a = np.array(rows)
+        Mu = np.matmul(a[:, 6:].reshape(n, 3, 3), self._G_m)
+        return a[:, :3], a[:, 3:6], Mu, np.matmul(self._A_c_x, Mu)
 
     def _par4(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """As interaction.LineModel._par4 (paper 001 §7.3), evaluated in the camera frame."""
@@ -369,8 +368,7 @@ def edge_model(
     """
     R = float(radius)
     R2 = R * R
-    rows: list[list[float]] = []
-    edges: list[list[float]] = []
+    rows: list[list[float]] = []  # per leg: M¹ M² β[h]× (row-major), n¹ n²: one array built
     for (u0, u1, u2), (h0, h1, h2) in zip(u.tolist(), h.tolist()):
         rho2 = h0 * h0 + h1 * h1 + h2 * h2
         if not rho2 > R2:
@@ -393,6 +391,8 @@ def edge_model(
         c10, c11, c12 = bw1 * h0 - bu2, bw1 * h1, bw1 * h2 + bu0
         c20, c21, c22 = bw2 * h0 + bu1, bw2 * h1 - bu0, bw2 * h2
         bh0, bh1, bh2 = be * h0, be * h1, be * h2
+        ah0, ah1, ah2 = al * h0, al * h1, al * h2
+        sw0, sw1, sw2 = be * w0, be * w1, be * w2
         rows.append(
             [
                 c00 - e00, c01 - e01, c02 - e02, c10 - e10, c11 - e11, c12 - e12,
@@ -400,17 +400,15 @@ def edge_model(
                 c00 + e00, c01 + e01, c02 + e02, c10 + e10, c11 + e11, c12 + e12,
                 c20 + e20, c21 + e21, c22 + e22,
                 0.0, -bh2, bh1, bh2, 0.0, -bh0, -bh1, bh0, 0.0,
+                -ah0 - sw0, -ah1 - sw1, -ah2 - sw2, ah0 - sw0, ah1 - sw1, ah2 - sw2,
             ]
         )  # fmt: skip
-        ah0, ah1, ah2 = al * h0, al * h1, al * h2
-        sw0, sw1, sw2 = be * w0, be * w1, be * w2
-        edges.append([-ah0 - sw0, -ah1 - sw1, -ah2 - sw2, ah0 - sw0, ah1 - sw1, ah2 - sw2])
     k = len(rows)
     coef = np.array(rows)
     M = coef[:, :18].reshape(k, 2, 3, 3)
-    Hx = coef[:, 18:].reshape(k, 1, 3, 3)  # β[h]×
+    Hx = coef[:, 18:27].reshape(k, 1, 3, 3)  # β[h]×
     L = np.matmul(M, Mh[:, None]) + np.matmul(Hx, Mu[:, None])
-    return np.array(edges).reshape(k, 2, 3), L
+    return coef[:, 27:].reshape(k, 2, 3), L
 
 
 def measurement_finite(*arrays: np.ndarray | None) -> bool:
