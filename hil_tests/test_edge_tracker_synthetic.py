@@ -7,6 +7,8 @@ flag (never a wrong line) under full occlusion or a far-off prediction, and LSD 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -253,9 +255,9 @@ def test_lsd_fallback_is_rate_limited_for_an_edge_that_stays_hidden() -> None:
     calls: list[int] = []
     original = tracker.tracker.detect_segments
 
-    def counting(image: np.ndarray) -> np.ndarray:
+    def counting(image: np.ndarray, roi: Any = None) -> np.ndarray:
         calls.append(1)
-        return original(image)
+        return original(image, roi)
 
     tracker.tracker.detect_segments = counting
     for k in range(25):

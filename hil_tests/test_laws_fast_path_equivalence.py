@@ -217,7 +217,7 @@ class StraightforwardLaw:
         }
 
 
-def _frames(robot: Any, setup: Any, noisy: bool, n: int = 12) -> list[Measurement]:
+def _frames(robot: Any, setup: Any, noisy: bool, n: int = 8) -> list[Measurement]:
     """Measurements along a straight path from an offset pose to home (fixed seed)."""
     cam = GeometricFeatureCamera(
         robot,

@@ -12,7 +12,7 @@ from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, se3_l
 from jointfree.robots import load_robot
 from jointfree.sim_backends.camera_render import Renderer, RenderOptions, plate_outline_for
 from jointfree.vision.camera_model import CameraModel
-from jointfree.vision.camera_setup import CameraSetup, default_camera_setup
+from jointfree.vision.camera_setup import CameraSetup, default_camera_setup, load_camera_setup
 from jointfree.vision.lines import limb_segments
 
 FLAT = RenderOptions(background="plain", ambient=1.0, sensor_noise_dn=0.0)
@@ -244,3 +244,18 @@ def test_a_leg_in_front_hides_the_one_behind_whatever_their_mean_depths() -> Non
     core_b = cv2.erode(inside_b.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~inside_a
     assert core_b.sum() > 100
     assert float(np.abs(both - only_b)[core_b].max()) < 0.5
+
+
+@pytest.mark.parametrize("camera", ["default", "industrial_1024"])
+def test_a_frame_does_not_depend_on_the_frames_before_it(camera: str) -> None:
+    """The z-buffer persists between frames (only what the last frame drew is reset) and print textures
+    are cached per scale: neither may leak, so pose A renders the same before and after pose B."""
+    robot = load_robot("gough_stewart")
+    setup = load_camera_setup(robot, camera)
+    r = _renderer(robot, setup, RenderOptions(sensor_noise_dn=0.0))
+    poses = robot.sample_poses(np.random.default_rng(5), 2, spread=0.6)
+    first = r.render_radiance(poses[0], robot.leg_segments(poses[0])).copy()
+    other = r.render_radiance(poses[1], robot.leg_segments(poses[1]))
+    again = r.render_radiance(poses[0], robot.leg_segments(poses[0]))
+    assert float(np.abs(other - first).max()) > 10.0  # the poses differ visibly
+    np.testing.assert_array_equal(again, first)

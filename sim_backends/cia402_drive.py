@@ -34,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import struct
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -834,6 +835,63 @@ class SimulatedCia402Drive:
         if not self.silent and self.nmt_state == NMT_OPERATIONAL:
             self._event_tpdos(now)
         return self.demand_velocity_si
+
+    def quiet_steps(self, times_s: Sequence[float]) -> int:
+        """How many of the next steps, starting at ``times_s`` (clock times, increasing), need no :meth:`step`.
+
+        A step is quiet when it would change nothing and demand the same velocity: no heartbeat to
+        produce or master heartbeat deadline to pass, no event-driven TPDO to check, the demand already
+        at its target (no ramp, no quick stop or fault reaction in progress). The world then holds the
+        demand over those steps without calling :meth:`step`; frames (SYNC, RPDO, NMT, SDO) end a
+        quiet span anyway, since the world only batches steps with no frame to handle.
+        """
+        if not self._demand_settled():
+            return 0
+        limit = len(times_s)
+        if not self.silent:
+            if self.nmt_state == NMT_OPERATIONAL and any(cfg.trans_type >= 254 for _n, cfg in self._pdos()[1]):
+                return 0  # event-driven TPDOs depend on values that change every step
+            deadlines = self._deadlines()
+            if deadlines:
+                for i, now in enumerate(times_s[:limit]):
+                    if any(due(now) for due in deadlines):
+                        limit = i
+                        break
+        return limit
+
+    def _deadlines(self) -> list[Callable[[float], bool]]:
+        """Tests, for a step starting at a time, whether :meth:`_heartbeat_tasks` would act then."""
+        tests: list[Callable[[float], bool]] = []
+        hb_next = self._hb_next
+        if hb_next is not None:
+            tests.append(lambda now: now >= hb_next - 1e-12)
+        if self.nmt_state == NMT_INITIALISING or 0x1016 not in self.od:
+            return tests
+        obj = self.od[0x1016]
+        subs = [s for s in (obj.subindices if not isinstance(obj, odmod.ODVariable) else []) if s > 0]
+        for sub in subs:
+            entry = self.value(0x1016, sub, 0) or 0
+            node, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+            if not node or not ms or node in self._hb_lost:
+                continue
+            seen = self._master_hb_seen.get(node)
+            if seen is not None:
+                timeout = ms / 1000.0 + 1e-12
+                tests.append(lambda now, seen=seen, timeout=timeout: now - seen > timeout)
+        return tests
+
+    def _demand_settled(self) -> bool:
+        """True when :meth:`step` would leave the demanded velocity and the state as they are."""
+        state = self.state
+        if state is State.OPERATION_ENABLED:
+            if self._controlword & 0x0100:  # halt: ramps to 0
+                return self._v_demand == 0.0
+            if self.mode in (MODE_PROFILE_VELOCITY, MODE_CYCLIC_SYNC_VELOCITY):
+                return self._v_demand == self._effective_target()
+            return self._v_demand == 0.0
+        if state in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
+            return False
+        return self._v_demand == 0.0
 
     def _heartbeat_tasks(self, now: float) -> None:
         if self._hb_next is not None and now >= self._hb_next - 1e-12:

@@ -290,6 +290,72 @@ class ActuatorEffects:
         self.joint_m = new_joint
         return qdot
 
+    def snapshot(self) -> tuple[np.ndarray, ...]:
+        """The whole internal state (copies), for :meth:`restore`."""
+        return (self._hist.copy(), np.array(self._head), self._lag_x.copy(), self.motor_m.copy(), self.joint_m.copy())
+
+    def restore(self, state: tuple[np.ndarray, ...]) -> None:
+        """Back to a state taken by :meth:`snapshot`."""
+        hist, head, lag_x, motor, joint = state
+        self._hist, self._head, self._lag_x = hist.copy(), int(head), lag_x.copy()
+        self.motor_m, self.joint_m = motor.copy(), joint.copy()
+
+    def step_many(self, qdot_cmd: np.ndarray, k: int) -> np.ndarray:
+        """``k`` steps with the same command (n,) held → mean joint velocity of each step (k, n).
+
+        The same discrete model as ``k`` calls of :meth:`step`, vectorised over the steps: delay,
+        gain, deadband, saturation, motor integration and backlash give bit-identical results; the lag
+        uses the closed form of its recursion (x_i = aⁱ·x₀ + (1−a)·Σ aⁱ⁻¹⁻ʲ·u_j), equal to rounding.
+        """
+        c = np.asarray(qdot_cmd, dtype=float).reshape(self.n)
+        p = self.params
+        n, dt = self.n, self.dt_s
+        if self._has_delay:
+            L = self._hist_len
+            # The ring buffer oldest → newest, then the k new commands: row L-1+i+1 is step i's newest.
+            order = (self._head + 1 + np.arange(L)) % L
+            seq = np.vstack([self._hist[order], np.broadcast_to(c, (k, n))])
+            newest = L + np.arange(k)[:, None]
+            cols = self._cols[None, :]
+            v = (1.0 - self._delay_f) * seq[newest - self._delay_m, cols]
+            v = v + self._delay_f * seq[newest - self._delay_m - 1, cols]
+            self._hist = seq[-L:].copy()
+            self._head = L - 1
+        else:
+            v = np.broadcast_to(c, (k, n)).copy()
+        if p.lag_s.shape[0]:
+            powers = np.arange(k + 1)[:, None]
+            # W[i, j] = a^(i-1-j) for j < i: the weight of input j in the state after step i.
+            lag_idx = np.arange(k + 1)[:, None] - 1 - np.arange(k)[None, :]
+        for s in range(p.lag_s.shape[0]):
+            a, beta = self._lag_a[s], self._lag_beta[s]
+            x0 = self._lag_x[s]
+            apow = a[None, :] ** powers  # (k+1, n); 0**0 = 1 keeps a = 0 (no lag) exact
+            W = np.where(lag_idx[:, :, None] >= 0, apow[np.maximum(lag_idx, 0)], 0.0)  # (k+1, k, n)
+            x = apow * x0 + (1.0 - a) * np.einsum("ijn,jn->in", W, v)
+            out = beta * x[:k] + (1.0 - beta) * v
+            self._lag_x[s] = x[k]
+            v = out
+        if self._has_pointwise:
+            v = np.clip(_deadband(p.gain * v, p.deadband), -p.saturation, p.saturation)
+        # Sequential sums, in the same order as k single steps: bit-identical motor positions.
+        motor = np.add.accumulate(np.vstack([self.motor_m[None, :], v * dt]), axis=0)
+        joint = motor.copy()
+        joint[0] = self.joint_m
+        if self._has_backlash:
+            half = 0.5 * p.backlash
+            for j in np.flatnonzero(p.backlash > 0):
+                y, h = float(self.joint_m[j]), float(half[j])
+                col = motor[:, j]
+                for i in range(1, k + 1):
+                    m = float(col[i])
+                    y = min(max(y, m - h), m + h)  # = np.clip(y, m − h, m + h)
+                    joint[i, j] = y
+        qdot = np.diff(joint, axis=0) / dt
+        self.motor_m = motor[k].copy()
+        self.joint_m = joint[k].copy()
+        return qdot
+
 
 # -- batch (diagnosis, tests) -------------------------------------------------------------------------
 

@@ -233,6 +233,37 @@ class Plant:
         self.stop_hits.extend(hits)
         return hits
 
+    def step_many(self, qdot_cmd: np.ndarray, k: int) -> int:
+        """Up to ``k`` steps with the same demanded velocities (n,) SI, in one vectorised call.
+
+        Only free motion is batched: it stops just before the first step in which a joint would reach
+        past a hard stop (that step is left to :meth:`step`, which reports the arrival), and takes no
+        step while a joint is held at a stop. Returns how many steps it took (0…k); the state after
+        them is that of as many :meth:`step` calls (joint motion equal to rounding).
+        """
+        if k <= 0 or np.any(self.at_stop):
+            return 0
+        c = np.asarray(qdot_cmd, dtype=float).reshape(self.n)
+        saved = self.effects.snapshot()
+        v = self.effects.step_many(c, k)
+        q = np.add.accumulate(np.vstack([self._q[None, :], v * self.dt_s]), axis=0)  # as k single steps
+        lo, hi = self.limits[:, 0], self.limits[:, 1]
+        out = np.any((q[1:] < lo) | (q[1:] > hi), axis=1)
+        if np.any(out):
+            j = int(np.argmax(out))  # steps before the first one that hits a stop
+            self.effects.restore(saved)
+            if j == 0:
+                return 0
+            v = self.effects.step_many(c, j)
+            q = np.add.accumulate(np.vstack([self._q[None, :], v * self.dt_s]), axis=0)
+            k = j
+        self._steps += k
+        self._qdot = (q[k] - q[k - 1]) / self.dt_s
+        if np.any(q[k] != self._q):
+            self._pose_valid = False
+        self._q = q[k].copy()
+        return k
+
     def run(self, qdot_cmd: np.ndarray, duration_s: float) -> list[StopHit]:
         """Hold ``qdot_cmd`` (n,) for ``duration_s`` (rounded to whole steps). Returns the stop arrivals."""
         hits: list[StopHit] = []

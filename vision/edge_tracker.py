@@ -14,8 +14,8 @@ fit is a straight line in normalized coordinates and its result is directly the 
 normal n (camera frame).
 
 A fit is only reported valid when it is well supported — enough inlier sites, a large enough inlier
-ratio and extent along the edge (both counted against every site in the image, hidden ones
-included), a small residual — and when it stays near the prediction (no jump larger than
+ratio (against the sites predicted visible) and extent along the edge (against every site in
+the image, hidden ones included), a small residual — and when it stays near the prediction (no jump larger than
 ``max_jump_px``). Otherwise the edge is *lost*: its normal is NaN and its valid flag False; a lost
 edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's full-frame line segment
 detector (LSD) to find a lost edge again from segments near its prediction, and re-tracks it.
@@ -62,7 +62,7 @@ class EdgeTrackerParams:
         min_inlier_px: the final refits keep points within 3 σ of the line (σ from the inliers' median
             distance), but never a tighter band than this, px.
         min_inliers: fewest inlier sites for a valid edge.
-        min_inlier_ratio: fewest inlier sites / sites inside the image.
+        min_inlier_ratio: fewest inlier sites / sites inside the image and not masked as hidden.
         min_extent_ratio: smallest span of the inliers along the edge / span of the sites.
         max_residual_px: largest RMS residual of the inliers, px.
         max_jump_px: largest distance between the predicted and the fitted line over the edge, px.
@@ -117,7 +117,7 @@ class EdgeTrackResult:
         valid: (m,) bool.
         n_sites: (m,) sites inside the image.
         n_inliers: (m,) inlier sites of the fit.
-        inlier_ratio: (m,) n_inliers / n_sites.
+        inlier_ratio: (m,) n_inliers / sites inside the image and not masked as hidden.
         residual_px: (m,) RMS distance of the inliers to the fitted line, px.
         jump_px: (m,) largest distance between predicted and fitted line over the edge's extent, px.
         reason: per edge, "" when valid, else why it was lost.
@@ -237,6 +237,11 @@ class EdgeTracker:
         s = self.params.search_px
         self._set_steps(s)
         self._lsd: Any = None
+        # Per-edge LSD back-off (see :meth:`reacquire`): an edge that LSD failed to re-acquire is not
+        # searched with LSD again before ``reacquire_every`` frames (calls of :meth:`track`).
+        self._frame = 0
+        self._lsd_failed: np.ndarray | None = None  # (m,) frame of each edge's last failed LSD search
+        self.reacquire_every = 10
 
     def _set_steps(self, search_px: int) -> None:
         h = self.params.step_px
@@ -542,6 +547,7 @@ class EdgeTracker:
         or scalar: a tighter per-edge search half-range, px. ``site_mask`` (m, K) bool: sites allowed
         (False: known to be hidden, e.g. behind a nearer leg)."""
         img = _check_image(image, self.camera)
+        self._frame += 1
         pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
         m = pred.shape[0]
         p = self.params
@@ -561,8 +567,9 @@ class EdgeTracker:
         try:
             xy_sites, px, nrm, tan, ok = self._sites(pred_safe, ext_safe)
             ok &= have[:, None]
-            # Support is judged against every site in the image, hidden ones included: an edge mostly
-            # behind another leg is lost rather than fitted on a few sites.
+            # The inlier ratio is judged against the sites predicted visible (a leg partly behind a
+            # nearer one is still measured on its visible part); the extent against every site in the
+            # image, so that an edge mostly hidden is lost rather than fitted on a short piece.
             ok_image = ok.copy()
             if site_mask is not None:
                 ok &= np.asarray(site_mask, dtype=bool).reshape(m, K)
@@ -580,7 +587,7 @@ class EdgeTracker:
         cand_ok_f = cand_ok.reshape(m, K * C) & np.all(np.isfinite(xy), axis=-1)
         xy = np.where(cand_ok_f[..., None], xy, 0.0)
         lines, inlier = self._fit(xy, cand_ok_f, K, C)
-        return self._judge(pred, have, lines, inlier, xy, xy_sites, ok_image, cand_px, cand_sign)
+        return self._judge(pred, have, lines, inlier, xy, xy_sites, ok_image, ok, cand_px, cand_sign)
 
     def _judge(
         self,
@@ -591,6 +598,7 @@ class EdgeTracker:
         xy: np.ndarray,
         xy_sites: np.ndarray,
         ok: np.ndarray,
+        ok_visible: np.ndarray,
         cand_px: np.ndarray,
         cand_sign: np.ndarray,
     ) -> EdgeTrackResult:
@@ -600,7 +608,7 @@ class EdgeTracker:
         scale = self.camera.pixel_scale
         n_sites = ok.sum(axis=1)
         n_in = inlier.sum(axis=1)
-        ratio = n_in / np.maximum(n_sites, 1)
+        ratio = n_in / np.maximum(ok_visible.sum(axis=1), 1)
         fitted = np.isfinite(lines[:, 0])
         L = np.where(fitted[:, None], lines, np.array([1.0, 0.0, 0.0]))
         x, y = xy[..., 0], xy[..., 1]
@@ -665,17 +673,45 @@ class EdgeTracker:
         )
 
     # -- re-acquisition -----------------------------------------------------------------------
-    def detect_segments(self, image: Any) -> np.ndarray:
-        """Full-frame line segments (k, 2, 2) in pixels (OpenCV's LSD), for re-acquisition."""
+    def detect_segments(self, image: Any, roi: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """Line segments (k, 2, 2) in pixels (OpenCV's LSD), for re-acquisition: over the full frame,
+        or only inside ``roi`` = (x0, y0, x1, y1) px (end exclusive; coordinates stay full-frame)."""
         img = _check_image(image, self.camera)
         if img.dtype != np.uint8:
             img = np.clip(img, 0, 255).astype(np.uint8)
         if self._lsd is None:
             self._lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
+        x0 = y0 = 0
+        if roi is not None:
+            x0, y0 = max(int(roi[0]), 0), max(int(roi[1]), 0)
+            x1, y1 = min(int(roi[2]), img.shape[1]), min(int(roi[3]), img.shape[0])
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                return np.zeros((0, 2, 2))
+            img = np.ascontiguousarray(img[y0:y1, x0:x1])
         lines = self._lsd.detect(img)[0]
         if lines is None:
             return np.zeros((0, 2, 2))
-        return np.asarray(lines, dtype=float).reshape(-1, 2, 2)
+        out = np.asarray(lines, dtype=float).reshape(-1, 2, 2)
+        out[..., 0] += x0
+        out[..., 1] += y0
+        return out
+
+    def _lsd_roi(self, pred: np.ndarray, ext: np.ndarray | None, which: np.ndarray, window_px: float) -> Any:
+        """Pixel box (x0, y0, x1, y1) around the predicted extents of edges ``which``, grown by
+        ``window_px`` (plus LSD's own margin); None when unknown (then the full frame is searched)."""
+        cam = self.camera
+        if ext is None:
+            return None
+        e = ext[which].reshape(-1, 2)
+        if not np.all(np.isfinite(e)):
+            return None
+        px = cam.denormalize(e)
+        if not np.all(np.isfinite(px)):
+            return None
+        g = window_px + 8.0
+        lo = np.floor(px.min(axis=0) - g)
+        hi = np.ceil(px.max(axis=0) + g) + 1
+        return int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])
 
     def reacquire(
         self,
@@ -700,7 +736,19 @@ class EdgeTracker:
         pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
         m = pred.shape[0]
         lost_mask = np.ones(m, bool) if lost is None else np.asarray(lost, dtype=bool).reshape(m)
-        segs = self.detect_segments(img)
+        ext_all = None if extents_xy is None else np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
+        # Back-off: an edge that LSD failed to re-acquire less than ``reacquire_every`` frames ago (e.g.
+        # one that stays hidden) is only tracked from its prediction this time. LSD runs on a box
+        # around the due edges' predicted extents, not on the whole frame.
+        if self._lsd_failed is None or self._lsd_failed.shape != (m,):
+            self._lsd_failed = np.full(m, -(10**9))
+        due = lost_mask & np.all(np.isfinite(pred), axis=1)
+        due &= (self._frame - self._lsd_failed) >= int(self.reacquire_every)
+        segs = (
+            self.detect_segments(img, self._lsd_roi(pred, ext_all, due, window_px))
+            if due.any()
+            else np.zeros((0, 2, 2))
+        )
         cam = self.camera
         new_pred = pred.copy()
         found = np.zeros(m, bool)
@@ -711,7 +759,7 @@ class EdgeTracker:
         if len(segs):
             seg_xy = cam.normalize(segs.reshape(-1, 2)).reshape(-1, 2, 2)
             seg_n = cam.normal_through(seg_xy[:, 0], seg_xy[:, 1])  # (k, 3)
-            for i in np.flatnonzero(lost_mask & np.all(np.isfinite(pred), axis=1)):
+            for i in np.flatnonzero(due):
                 line = pred[i] / np.linalg.norm(pred[i, :2])
                 d = np.abs(seg_xy @ line[:2] + line[2]) * cam.pixel_scale  # (k, 2) px
                 seg_dir = _unit2(seg_xy[:, 1] - seg_xy[:, 0])
@@ -732,17 +780,23 @@ class EdgeTracker:
                 n_new = seg_n[best]
                 new_pred[i] = n_new * (1.0 if n_new @ pred[i] >= 0 else -1.0)
                 found[i] = True
-        self.reset()  # the polarity learned on the lost line is meaningless now
+        if found.any() and self._polarity is not None and self._polarity.shape[0] == m:
+            # The polarity learned on a lost line is meaningless now; the blur is chosen afresh.
+            self._polarity[found] = 0.0
+            self._blur_age = _BLUR_REFRESH
         # The jump check now applies against the LSD line, itself within window_px of the prediction.
+        # Edges searched by LSD in vain are reported lost; edges not due for LSD are tracked from
+        # their prediction (and judged as usual).
         res = self.track(
             img,
-            np.where(found[:, None] | ~lost_mask[:, None], new_pred, np.nan),
+            np.where((due & ~found)[:, None], np.nan, new_pred),
             extents_xy,
             limit_px=limit_px,
             site_mask=site_mask,
         )
-        for i in np.flatnonzero(lost_mask & ~found):
+        for i in np.flatnonzero(due & ~found):
             res.reason[i] = "not re-acquired: no LSD segment near the prediction"
+        self._lsd_failed[due & ~res.valid] = self._frame
         return res
 
 
@@ -781,6 +835,7 @@ class LegEdgeTracker:
         if np.any(self.radius_m <= 0):
             raise ValueError("LegEdgeTracker: leg radius must be positive")
         self.tracker = EdgeTracker(camera, params)
+        self.tracker.reacquire_every = 0  # this class rate-limits LSD itself (``reacquire_every``)
         self.trim = trim
         self.use_reacquire = reacquire
         self._edges: np.ndarray | None = None  # (n, 2, 3) last good (or model) edges

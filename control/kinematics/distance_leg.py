@@ -47,13 +47,20 @@ class DistanceLegRobot(ParallelRobot):
         return np.linalg.norm(self.leg_vectors(T), axis=1)
 
     def dinv(self, T: np.ndarray) -> np.ndarray:
-        L = self.leg_vectors(T)
-        q = np.linalg.norm(L, axis=1, keepdims=True)
-        if np.any(q < 1e-9):
+        R = T[:3, :3]
+        L = self.platform_joints_m @ R.T + T[:3, 3] - self.base_joints_m
+        q = np.sqrt(np.einsum("ij,ij->i", L, L))
+        if q.min() < 1e-9:
             raise KinematicsError(f"{self.name}: a leg has zero length, D_inv undefined")
-        u_m = (L / q) @ T[:3, :3]  # rows: Rᵀ u_i, the leg directions in the mobile frame
-        full = np.hstack([u_m, np.cross(self.platform_joints_m, u_m)])
-        return full[:, list(self.twist_axes)]
+        u_m = (L / q[:, None]) @ R  # rows: Rᵀ u_i, the leg directions in the mobile frame
+        b = self.platform_joints_m
+        full = np.empty((len(q), 6))
+        full[:, :3] = u_m
+        # B_i × u_i written out: np.cross costs ~10 numpy calls on (n, 3) arrays, and this runs every cycle.
+        full[:, 3] = b[:, 1] * u_m[:, 2] - b[:, 2] * u_m[:, 1]
+        full[:, 4] = b[:, 2] * u_m[:, 0] - b[:, 0] * u_m[:, 2]
+        full[:, 5] = b[:, 0] * u_m[:, 1] - b[:, 1] * u_m[:, 0]
+        return full if len(self.twist_axes) == 6 else full[:, list(self.twist_axes)]
 
     def leg_segments(self, T: np.ndarray) -> np.ndarray:
         B_fixed = (self.platform_joints_m @ T[:3, :3].T) + T[:3, 3]
