@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import heapq
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -448,18 +448,66 @@ class HilWorld:
         n = max(1, round(dt_s / self.dt_s))
         self.step_until(self.t_s + n * self.dt_s)
 
-    def step_until(self, t_s: float) -> None:
+    def step_until(self, t_s: float, on_step: Callable[[float], None] | None = None) -> None:
         """Advance in plant steps until ``t_s`` (the last step may end up to one step past it).
 
         Lock-step (virtual clock): the clock is set to each step's end. Live (wall clock): call this with
-        ``clock.now()`` to catch the plant up with wall time.
+        ``clock.now()`` to catch the plant up with wall time. Runs of steps in which no frame arrives and
+        no drive has anything to do (see :meth:`_quiet_steps`) are integrated in one vectorised call.
+
+        ``on_step(t)``: called after each step, or batch of quiet steps, with the plant time at its start
+        (a batch sends no frame, so a bus tap drained there stamps each frame with the start of the
+        step that sent it, as stepping one at a time would).
         """
         with self.simbus.lock:
             while self.t_s < t_s - 1e-9:
-                self._step_once()
+                t_before = self.t_s
+                handled = self.simbus.pump()
+                k = 0 if handled else self._quiet_steps(t_s)
+                if k < 2 or not self._step_batch(k):
+                    self._step_body()
+                if on_step is not None:
+                    on_step(t_before)
 
-    def _step_once(self) -> None:
-        self.simbus.pump()
+    # Longest run of plant steps batched in one call (bounds the lag's (k+1, k, n) weight array).
+    MAX_BATCH_STEPS = 64
+
+    def _quiet_steps(self, t_s: float) -> int:
+        """How many of the next plant steps (before ``t_s``) can run as one batch: 0 when any can't.
+
+        Only in lock-step, with the clock at the plant's time, no delayed frame or bus recovery waiting,
+        and then as many steps as every drive stays quiet (see
+        :meth:`SimulatedCia402Drive.quiet_steps`): between bus events and drive deadlines nothing but
+        the plant changes, so the steps give the same run as one at a time.
+        """
+        if not self.lockstep or self._recoveries or self.simbus._pending or self.simbus.delay_s > 0:
+            return 0
+        if self.clock.now() != self.t_s:
+            return 0
+        # Start times of the candidate steps, computed exactly as t_s is after each step.
+        times: list[float] = []
+        for i in range(self.MAX_BATCH_STEPS):
+            t = self._t0 + (self._steps + i) * self.dt_s
+            if not t < t_s - 1e-9:
+                break
+            times.append(t)
+        k = len(times)
+        for d in self.drives:
+            if k < 2:
+                return 0
+            k = min(k, d.quiet_steps(times[:k]))
+        return k
+
+    def _step_batch(self, k: int) -> bool:
+        """Up to ``k`` quiet plant steps in one vectorised call; False if none could be taken."""
+        v = np.array([d.demand_velocity_si for d in self.drives])
+        taken = self.plant.step_many(v, k)
+        if taken == 0:
+            return False
+        self._finish_steps(taken)
+        return True
+
+    def _step_body(self) -> None:
         now = self.clock.now()
         for t_rec, node in [r for r in self._recoveries if r[0] <= now + 1e-12]:
             self._recoveries.remove((t_rec, node))
@@ -471,11 +519,15 @@ class HilWorld:
             self.stop_hits.append(hit)
             if hit.speed >= self.stop_fault_speed_si:
                 self.drives[hit.actuator - 1].inject_fault(EMCY_MOTOR_BLOCKED)
+        self._finish_steps(1)
+
+    def _finish_steps(self, n_steps: int) -> None:
+        """After ``n_steps`` plant steps: drives see what the plant did, clock and pending frames follow."""
         q_motor, qdot = self.plant.motor_q, self.plant.qdot
         for j, d in enumerate(self.drives):
             d.at_hard_stop = bool(self.plant.at_stop[j])
             d.set_actual(float(q_motor[j]), float(qdot[j]))
-        self._steps += 1
+        self._steps += n_steps
         if isinstance(self.clock, VirtualClock):
             self.clock.set(max(self.clock.now(), self.t_s))
         self.simbus.pump()  # frames due by the new time (delays) go out now
