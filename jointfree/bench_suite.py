@@ -656,9 +656,11 @@ def bench_calibration(quick: bool) -> dict[str, Any]:
     robot), recorded with the paper's pose noise, then solved; timed: the solve, per method."""
     from jointfree.control.calibration.procedure import make_truth, simulate_limit_recording
     from jointfree.control.calibration.run import LIMIT_METHODS, solve
+    from jointfree.control.kinematics.distance_leg import DistanceLegRobot
     from jointfree.robots import load_robot
 
     robot = load_robot(HEXAPOD)
+    assert isinstance(robot, DistanceLegRobot)  # self-calibration is for distance-leg robots
     truth = make_truth(robot, "real")
     t0 = time.perf_counter()
     rec = simulate_limit_recording(robot, truth, np.random.default_rng(0), frames=_n(quick, 20, 600))

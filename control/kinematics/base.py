@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from jointfree.errors import KinematicsError
@@ -155,7 +156,7 @@ class ParallelRobot(ABC):
     def planar(self) -> bool:
         return 2 not in self.twist_axes
 
-    def pose(self, components: np.ndarray | list[float]) -> np.ndarray:
+    def pose(self, components: ArrayLike) -> np.ndarray:
         """4×4 pose from the robot's pose components (see module docstring), shape (dof,)."""
         c = np.asarray(components, dtype=float).reshape(-1)
         if c.shape != (self.dof,):
