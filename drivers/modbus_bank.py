@@ -151,7 +151,7 @@ class ModbusBank:
         elif transport == "rtu":
             if not serial_port:
                 raise ConfigError("ModbusBank", "serial_port", "required for transport rtu")
-            ser = dict(register_map.serial)
+            ser: dict[str, Any] = dict(register_map.serial)
             self.client = ModbusSerialClient(
                 serial_port,
                 framer=FramerType.RTU,

@@ -100,7 +100,7 @@ def _report(args: argparse.Namespace, out: dict[str, Any], title: str) -> int:
 
 def _health_dict(bank: CanopenBank) -> dict[str, Any]:
     h = bank.health().to_dict()
-    ax = h["axes"][0]
+    ax: dict[str, Any] = h["axes"][0]  # type: ignore[index]
     return {k: ax[k] for k in ("state", "fault", "fault_code", "nmt_state", "heartbeat_age_s", "last_emcy")}
 
 
@@ -135,7 +135,7 @@ def _status(args: argparse.Namespace) -> int:
         if 0x1018 in odict:
             ident = {}
             for sub, name in ((1, "vendor"), (2, "product"), (3, "revision"), (4, "serial")):
-                if sub in odict[0x1018]:
+                if sub in odict[0x1018]:  # type: ignore[operator]
                     ident[name] = f"0x{int(bank.sdo_read(0, 0x1018, sub)):08X}"
             out["identity"] = ident
         return _report(args, out, f"node {args.node} ({bank.axes[0].drive.name})")
