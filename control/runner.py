@@ -282,7 +282,8 @@ class SimConfig:
 
     Attributes mirror the CLI: ``start``/``target`` pose components (comma text or arrays; None =
     :func:`default_start_target`), ``gain`` or ``adaptive`` ("L0,LINF,K"), ``camera`` "geometric" or
-    "rendered", ``noise_px``, ``pose_noise`` (m, rad), ``effects`` (TOML path; None = friction
+    "rendered", ``noise_px`` (rounding grid of the edges' image-border points, px: paper 003 §5.1),
+    ``pixel_noise_px`` (Gaussian σ on those points, px), ``pose_noise`` (m, rad), ``effects`` (TOML path; None = friction
     deadband; "none" or "ideal" = no effect), ``inject`` (fault specs).
     ``fps`` overrides the camera rate; ``converge_*`` the convergence test; ``limits`` a table of
     supervisor limits (see :func:`jointfree.control.supervisor.limits_from_section`).
@@ -297,6 +298,7 @@ class SimConfig:
     duration_s: float = 10.0
     camera: str = "rendered"
     noise_px: float = 0.0
+    pixel_noise_px: float = 0.0
     pose_noise: tuple[float, float] | None = None
     effects: str | None = None
     seed: int = 0
@@ -891,7 +893,7 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
     robot = load_robot(cfg.robot)
     if cfg.camera not in ("geometric", "rendered"):
         raise ConfigError("command line", "--camera", f"expected geometric or rendered, got {cfg.camera!r}")
-    if cfg.camera == "rendered" and (cfg.noise_px or cfg.pose_noise):
+    if cfg.camera == "rendered" and (cfg.noise_px or cfg.pixel_noise_px or cfg.pose_noise):
         raise ConfigError(
             "command line",
             "--noise-px/--pose-noise",
@@ -924,6 +926,7 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
     fps = cfg.fps
     for name, value in (
         ("--noise-px", cfg.noise_px),
+        ("pixel_noise_px", cfg.pixel_noise_px),
         ("--pose-noise", cfg.pose_noise[0] if cfg.pose_noise else 0.0),
         ("--pose-noise", cfg.pose_noise[1] if cfg.pose_noise else 0.0),
     ):
@@ -936,7 +939,10 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
     noise = GeometricNoise(
         pose_noise_m=cfg.pose_noise[0] if cfg.pose_noise else 0.0,
         pose_noise_rad=cfg.pose_noise[1] if cfg.pose_noise else 0.0,
-        pixel_noise_px=cfg.noise_px,
+        # --noise-px is paper 003 §5.1's noise: each edge's two intersections with the image border are
+        # rounded to an N-px grid (N = 1: the paper's 1 px rounding). Gaussian pixel noise: pixel_noise_px.
+        border_round_px=cfg.noise_px,
+        pixel_noise_px=cfg.pixel_noise_px,
     )
     overrides: dict[str, Any] = {"mode": cfg.camera, "seed": int(cfg.seed) & 0x7FFFFFFF, "noise": noise}
     if fps is not None:
@@ -1205,6 +1211,7 @@ def _sim_resolved(
             "mode": cfg.camera,
             "fps": cfg.fps,
             "noise_px": cfg.noise_px,
+            "pixel_noise_px": cfg.pixel_noise_px,
             "pose_noise": list(cfg.pose_noise) if cfg.pose_noise else [0.0, 0.0],
         },
         "effects": {

@@ -88,7 +88,7 @@ def test_same_seed_same_run_byte_for_byte(tmp_path: Path) -> None:
 
 def test_leg_edge_servoing_converges_on_the_geometric_camera(tmp_path: Path) -> None:
     out = run_sim(
-        SimConfig(camera="geometric", law="leg-edge", duration_s=5.0, noise_px=0.1),
+        SimConfig(camera="geometric", law="leg-edge", duration_s=5.0, pixel_noise_px=0.1),
         session_dir=tmp_path / "s",
     )
     s = out.summary

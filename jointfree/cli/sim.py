@@ -104,7 +104,8 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=0.0,
         metavar="N",
-        help="pixel noise (geometric: border points, rendered: sensor), px",
+        help="geometric camera: round each leg edge's two image-border intersections to an N-px grid "
+        "(paper 003 §5.1; 1 = the paper's 1 px rounding)",
     )
     p.add_argument("--pose-noise", metavar="M,RAD", help="pattern-pose noise σ (geometric camera), m and rad")
     p.add_argument(
