@@ -264,3 +264,86 @@ def test_lsd_fallback_is_rate_limited_for_an_edge_that_stays_hidden() -> None:
         meas = tracker.track(img, k / 30.0, legs if k == 0 else None)
         assert meas.edge_valid is not None and meas.edge_valid[0].all() and not meas.edge_valid[1].any()
     assert len(calls) == 3  # frames 0, 10, 20
+
+
+def test_plain_tracker_backs_off_lsd_per_edge_and_searches_only_a_box() -> None:
+    """The loop's way (``reacquire`` every frame for the edges lost last frame): an edge LSD failed to
+    find is not searched again for ``reacquire_every`` frames, and LSD runs on a box around the due
+    edges' predicted extents, not on the whole frame; the visible leg is tracked throughout."""
+    cam = CameraModel.default()
+    legs = _legs()[:2]
+    px = cam.project(legs[1])
+    lo, hi = px.min(0) - 60, px.max(0) + 60
+    img = render(
+        cam,
+        legs,
+        RADIUS,
+        np.random.default_rng(8),
+        occluders_px=[(int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1]))],
+    )
+    edges, ext = LegEdgeTracker(cam, RADIUS).predict_from_segments(legs)
+    pred, ext = edges.reshape(-1, 3), ext.reshape(-1, 2, 2)
+    tracker = EdgeTracker(cam)
+    rois: list[Any] = []
+    original = tracker.detect_segments
+
+    def counting(image: np.ndarray, roi: Any = None) -> np.ndarray:
+        rois.append(roi)
+        return original(image, roi)
+
+    tracker.detect_segments = counting
+    lost = np.ones(4, bool)
+    for _ in range(25):
+        res = tracker.reacquire(img, pred, ext, lost)
+        assert res.valid[:2].all() and not res.valid[2:].any()
+        lost = ~res.valid
+    assert len(rois) == 3  # calls 0, 11, 22: once per reacquire_every frames, not every frame
+    for roi in rois[1:]:  # only the hidden leg is due: a box around it, well inside the frame
+        assert roi is not None
+        x0, y0, x1, y1 = roi
+        assert (x1 - x0) * (y1 - y0) < 0.25 * cam.width * cam.height
+        assert x0 <= lo[0] + 60 and x1 >= hi[0] - 60 and y0 <= lo[1] + 60 and y1 >= hi[1] - 60
+
+
+def test_reacquire_in_a_box_is_as_accurate_as_full_frame() -> None:
+    cam = CameraModel.default()
+    legs = _legs()[:1]
+    img = render(cam, legs, RADIUS, np.random.default_rng(5))
+    true_edges = _truth(legs)[0].reshape(-1, 3)
+    far = legs + np.array([0.0155, 0.0, 0.0])  # ~14 px off: beyond the moving-edge search
+    edges, ext = LegEdgeTracker(cam, RADIUS).predict_from_segments(far)
+    tracker = EdgeTracker(cam)
+    assert not tracker.track(img, edges.reshape(-1, 3), ext.reshape(-1, 2, 2)).valid.any()
+    res = tracker.reacquire(img, edges.reshape(-1, 3), ext.reshape(-1, 2, 2))
+    assert res.valid.all()
+    for j in range(2):
+        assert line_distance_px(cam, res.normals[j], true_edges[j]) < 0.3
+    # The box holds the segments the full frame has near the leg.
+    roi = tracker._lsd_roi(edges.reshape(-1, 3), ext.reshape(-1, 2, 2), np.ones(2, bool), 40.0)
+    assert roi is not None
+    boxed = tracker.detect_segments(img, roi)
+    assert boxed.size and np.all(boxed[..., 0] >= roi[0]) and np.all(boxed[..., 1] >= roi[1])
+    assert tracker.detect_segments(img, (0, 0, 4, 4)).shape == (0, 2, 2)
+
+
+def test_inlier_ratio_counts_only_the_sites_predicted_visible() -> None:
+    """An edge whose middle is hidden by a nearer leg (mask from the model) is measured on its
+    visible ends: 12 of 32 sites visible would fail a ratio counted over all sites (0.375 < 0.4)."""
+    cam = CameraModel.default()
+    legs = _legs()[:1]
+    img = render(cam, legs, RADIUS, np.random.default_rng(9))
+    true_edges = _truth(legs)[0].reshape(-1, 3)
+    edges, ext = LegEdgeTracker(cam, RADIUS).predict_from_segments(legs)
+    K = EdgeTrackerParams().sites_per_edge
+    mask = np.ones((2, K), bool)
+    mask[:, 6:26] = False  # 20 of 32 sites hidden, in the middle
+    res = EdgeTracker(cam).track(img, edges.reshape(-1, 3), ext.reshape(-1, 2, 2), site_mask=mask)
+    assert res.valid.all(), res.reason
+    assert np.all(res.n_inliers <= 12) and np.all(res.inlier_ratio > 0.9)
+    for j in range(2):
+        assert line_distance_px(cam, res.normals[j], true_edges[j]) < 0.3
+    # Mostly hidden at one end: too short an extent, lost (not fitted on a short piece).
+    mask[:] = False
+    mask[:, :10] = True
+    res = EdgeTracker(cam).track(img, edges.reshape(-1, 3), ext.reshape(-1, 2, 2), site_mask=mask)
+    assert not res.valid.any() and all("span" in r for r in res.reason)

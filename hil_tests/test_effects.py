@@ -212,3 +212,29 @@ def test_shipped_examples_load() -> None:
     assert loaded["ideal"] == []
     assert loaded["backlash_leg4"] == [EffectSpec("backlash", 4, 0.0008)]
     assert [s.type for s in loaded["hexapod_paper_5_3"]][:2] == ["delay", "lag"]
+
+
+def test_step_many_is_bit_identical_to_single_steps() -> None:
+    # Every effect at once, a fractional delay and two lag stages on one actuator: k steps in one call
+    # must leave exactly the state and give exactly the velocities of k calls of step().
+    specs = [
+        EffectSpec("delay", None, 0.0045),
+        EffectSpec("lag", None, 0.02),
+        EffectSpec("lag", 2, 0.005),
+        EffectSpec("gain", 3, 0.95),
+        EffectSpec("deadband", None, 0.0005),
+        EffectSpec("saturation", 5, 0.004),
+        EffectSpec("backlash", 4, 0.0008),
+    ]
+    single, many = ActuatorEffects(specs, 6), ActuatorEffects(specs, 6)
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        k = int(rng.integers(1, 30))
+        held = rng.integers(-5, 6, 6) * 0.002
+        cmd = held if rng.random() < 0.5 else rng.integers(-5, 6, (k, 6)) * 0.002  # held or per step
+        per_step = np.broadcast_to(cmd, (k, 6))
+        expected = np.array([single.step(c) for c in per_step])
+        np.testing.assert_array_equal(many.step_many(cmd, k), expected)
+        np.testing.assert_array_equal(many.motor_m, single.motor_m)
+        np.testing.assert_array_equal(many.joint_m, single.joint_m)
+    assert np.any(single.joint_m != single.motor_m)  # the play was exercised

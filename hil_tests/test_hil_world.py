@@ -11,6 +11,7 @@ import itertools
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,7 +19,12 @@ import pytest
 from jointfree.clock import VirtualClock
 from jointfree.drivers.canopen_bank import CanopenBank
 from jointfree.robots import load_robot
-from jointfree.sim_backends.cia402_drive import EMCY_BUS_OFF_RECOVERED, EMCY_GENERIC, EMCY_MOTOR_BLOCKED
+from jointfree.sim_backends.cia402_drive import (
+    EMCY_BUS_OFF_RECOVERED,
+    EMCY_GENERIC,
+    EMCY_HEARTBEAT,
+    EMCY_MOTOR_BLOCKED,
+)
 from jointfree.sim_backends.effects import EffectSpec, simulate_effects
 from jointfree.sim_backends.hil import HilWorld, builtin_drive_type
 
@@ -254,3 +260,55 @@ def test_default_world_uses_the_shipped_drive_type() -> None:
         assert world.nodes == [1, 2, 3, 4, 5, 6]
     finally:
         world.close()
+
+
+def _scripted_run(
+    r: Rig,
+) -> tuple[np.ndarray, list[tuple[float, str, int, bytes]], list[object], list[object]]:
+    """Ramps, a leg into its hard stop at speed, then controller silence (heartbeat loss, quick stop)."""
+    r.world.simbus.trace = []
+    cmds = _commands(np.random.default_rng(5), 30)
+    cmds[20:, 0] = 0.02  # leg 1 to its upper stop at 20 mm/s
+    q = [_run(r, cmds)]
+    for _ in range(300):
+        if r.world.stop_hits:
+            break
+        r.bank.set_velocities(cmds[-1])
+        r.world.step(CYCLE)
+    r.world.step(0.5)  # no SYNC, no master heartbeat: consumer timeout on every drive
+    q.append(r.world.true_joint_positions()[None, :])
+    emcy = [d.emcy_sent for d in r.world.drives]
+    return np.vstack(q), r.world.simbus.trace, emcy, [r.world.stop_hits]
+
+
+def test_batched_quiet_steps_give_the_same_run_as_single_steps(make_rig: Callable[..., Rig]) -> None:
+    # The shipped drive type runs profile velocity: its ramps span several plant steps between SYNCs.
+    specs = [
+        EffectSpec("delay", None, 0.0025),
+        EffectSpec("lag", None, 0.01),
+        EffectSpec("backlash", 4, 0.0008),
+    ]
+    runs: list[tuple[np.ndarray, list[Any], list[Any], list[Any]]] = []
+    plant_steps = []
+    for batch in (True, False):
+        r = make_rig(drive_type="jointfree_sim", effects=specs)
+        if not batch:
+            r.world.MAX_BATCH_STEPS = 1  # every plant step on its own
+        calls = [0]
+
+        def counted(v: np.ndarray, _f: Any = r.world.plant.step, _calls: list[int] = calls) -> Any:
+            _calls[0] += 1
+            return _f(v)
+
+        r.world.plant.step = counted
+        runs.append(_scripted_run(r))
+        plant_steps.append((calls[0], r.world.plant.t_s))
+    (q_b, trace_b, emcy_b, hits_b), (q_s, trace_s, emcy_s, hits_s) = runs
+    np.testing.assert_array_equal(q_b, q_s)
+    assert trace_b == trace_s  # every frame, both ways, at the same virtual time with the same bytes
+    assert emcy_b == emcy_s and hits_b == hits_s and hits_b[0]
+    assert any(code == EMCY_MOTOR_BLOCKED for _t, code, _r in emcy_b[0])
+    assert all(any(code == EMCY_HEARTBEAT for _t, code, _r in e) for e in emcy_b)
+    (single_calls_b, t_b), (single_calls_s, t_s) = plant_steps
+    assert t_b == t_s and single_calls_s == round(t_s / 1e-3)  # one call per step without batching
+    assert single_calls_b < single_calls_s / 3  # most steps really were batched

@@ -108,3 +108,27 @@ def test_same_inputs_same_run(hexapod: ParallelRobot) -> None:
 def test_initial_joints_outside_stops_are_refused(hexapod: ParallelRobot) -> None:
     with pytest.raises(KinematicsError, match="outside the hard stops"):
         Plant(hexapod, q0=np.full(6, 0.7))
+
+
+def test_step_many_equals_single_steps_and_stops_before_a_hard_stop(hexapod: ParallelRobot) -> None:
+    specs = [
+        EffectSpec("delay", None, 0.002),
+        EffectSpec("lag", None, 0.01),
+        EffectSpec("backlash", 2, 0.0005),
+    ]
+    q0 = hexapod.ikm(hexapod.home_T)
+    q0[0] = hexapod.joint_limits[0, 1] - 0.0003  # 0.3 mm below the upper stop
+    single, many = Plant(hexapod, effects=specs, q0=q0), Plant(hexapod, effects=specs, q0=q0)
+    v = np.array([0.01, -0.004, 0.002, 0.0, 0.003, -0.002])
+    taken = many.step_many(v, 60)
+    for _ in range(taken):
+        assert single.step(v) == []
+    # Free motion until the step in which leg 1 would pass its stop: that step is left to step().
+    assert 0 < taken < 60
+    np.testing.assert_array_equal(many.q, single.q)
+    np.testing.assert_array_equal(many.qdot, single.qdot)
+    assert many.t_s == single.t_s
+    hits = many.step(v)
+    assert [h.actuator for h in hits] == [1] and single.step(v) == hits
+    assert many.step_many(v, 10) == 0  # a joint held at its stop: no batching
+    np.testing.assert_allclose(hexapod.ikm(many.true_pose()), many.q, atol=1e-9)

@@ -233,6 +233,7 @@ class SimulatedCia402Drive:
         # cache exact (the write callbacks run before LocalNode stores the value).
         self._var_cache: dict[tuple[int, int], odmod.ODVariable | None] = {}
         self._value_cache: dict[tuple[int, int], int | None] = {}
+        self._consumers_cache: list[tuple[int, int]] | None = None  # 0x1016 entries, cleared with it
         self._local_set_data = self.node.set_data
         self.node.set_data = self._set_data  # type: ignore[method-assign]
         self.network: canopen.Network | None = None
@@ -255,6 +256,7 @@ class SimulatedCia402Drive:
     def _reset_application(self) -> None:
         self.node.data_store.clear()
         self._value_cache.clear()
+        self._consumers_cache = None
         self.nmt_state = NMT_INITIALISING
         self.state = State.NOT_READY_TO_SWITCH_ON
         self._controlword = 0
@@ -271,6 +273,7 @@ class SimulatedCia402Drive:
             if 0x1000 <= index <= 0x1FFF:
                 del self.node.data_store[index]
         self._value_cache.clear()
+        self._consumers_cache = None
         self._pdo_cache: tuple[dict[int, tuple[int, _PdoConfig]], list[tuple[int, _PdoConfig]]] | None = None
         self._rpdo_buffer: dict[int, bytes] = {}
         self._tpdo_sync_counter: dict[int, int] = {}
@@ -348,6 +351,7 @@ class SimulatedCia402Drive:
             self._local_set_data(index, subindex, data, check_writable)
         finally:
             self._value_cache.clear()
+            self._consumers_cache = None
             if 0x1400 <= index <= 0x1BFF:
                 self._pdo_cache = None
 
@@ -836,28 +840,72 @@ class SimulatedCia402Drive:
             self._event_tpdos(now)
         return self.demand_velocity_si
 
-    def quiet_steps(self, times_s: Sequence[float]) -> int:
-        """How many of the next steps, starting at ``times_s`` (clock times, increasing), need no :meth:`step`.
+    def quiet_steps(self, times_s: Sequence[float], dt_s: float) -> list[float]:
+        """The next steps, starting at ``times_s`` (clock times, increasing), that need no :meth:`step`.
 
-        A step is quiet when it would change nothing and demand the same velocity: no heartbeat to
-        produce or master heartbeat deadline to pass, no event-driven TPDO to check, the demand already
-        at its target (no ramp, no quick stop or fault reaction in progress). The world then holds the
-        demand over those steps without calling :meth:`step`; frames (SYNC, RPDO, NMT, SDO) end a
-        quiet span anyway, since the world only batches steps with no frame to handle.
+        Returns the demanded velocity (drive units, at the motor) after each of the leading steps that
+        would change nothing but the demand: no heartbeat to produce or master heartbeat deadline to
+        pass, no event-driven TPDO to check, and the demand at its target or on its profile-velocity
+        ramp (0x6083/0x6084, computed exactly as :meth:`step` does). Empty when the first step is not
+        quiet. The world integrates the plant over them in one call, then :meth:`hold_demand`; frames
+        (SYNC, RPDO, NMT, SDO) end a quiet span anyway, since the world only batches steps with no frame
+        to handle.
         """
-        if not self._demand_settled():
-            return 0
+        ramp = self._quiet_ramp()
+        if ramp is None:
+            return []
         limit = len(times_s)
         if not self.silent:
-            if self.nmt_state == NMT_OPERATIONAL and any(cfg.trans_type >= 254 for _n, cfg in self._pdos()[1]):
-                return 0  # event-driven TPDOs depend on values that change every step
+            if self.nmt_state == NMT_OPERATIONAL and any(
+                cfg.trans_type >= 254 for _n, cfg in self._pdos()[1]
+            ):
+                return []  # event-driven TPDOs depend on values that change every step
             deadlines = self._deadlines()
             if deadlines:
-                for i, now in enumerate(times_s[:limit]):
+                for i, now in enumerate(times_s):
                     if any(due(now) for due in deadlines):
                         limit = i
                         break
-        return limit
+        v = self._v_demand
+        if isinstance(ramp, str):  # "hold"
+            return [v] * limit
+        target, acc, dec = ramp
+        out: list[float] = []
+        for _ in range(limit):
+            # Exactly _ramp() with the rate step() would pick for this step.
+            accel = abs(target) > abs(v) and target * v >= 0
+            rate = acc if accel else dec
+            if rate is None or rate <= 0:
+                v = target
+            else:
+                step = rate * dt_s
+                v = min(v + step, target) if target > v else max(v - step, target)
+            out.append(v)
+        return out
+
+    def hold_demand(self, v_demand: float) -> None:
+        """After quiet steps (see :meth:`quiet_steps`): the demand they ended with, drive units."""
+        self._v_demand = v_demand
+
+    def _quiet_ramp(self) -> str | tuple[float, int | None, int | None] | None:
+        """``"hold"`` when :meth:`step` keeps the demand; (target, accel, decel) on a profile-velocity
+        ramp with nothing else to do; None when a step may change the state (quick stop, fault reaction)."""
+        state = self.state
+        if state is State.OPERATION_ENABLED:
+            if self._controlword & 0x0100:  # halt: ramps to 0
+                return "hold" if self._v_demand == 0.0 else None
+            mode = self.mode
+            if mode == MODE_CYCLIC_SYNC_VELOCITY:
+                return "hold" if self._v_demand == self._effective_target() else None
+            if mode == MODE_PROFILE_VELOCITY:
+                target = self._effective_target()
+                if self._v_demand == target:
+                    return "hold"
+                return target, self.value(0x6083, 0), self.value(0x6084, 0)
+            return "hold" if self._v_demand == 0.0 else None
+        if state in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
+            return None
+        return "hold" if self._v_demand == 0.0 else None
 
     def _deadlines(self) -> list[Callable[[float], bool]]:
         """Tests, for a step starting at a time, whether :meth:`_heartbeat_tasks` would act then."""
@@ -865,33 +913,31 @@ class SimulatedCia402Drive:
         hb_next = self._hb_next
         if hb_next is not None:
             tests.append(lambda now: now >= hb_next - 1e-12)
-        if self.nmt_state == NMT_INITIALISING or 0x1016 not in self.od:
+        if self.nmt_state == NMT_INITIALISING:
             return tests
-        obj = self.od[0x1016]
-        subs = [s for s in (obj.subindices if not isinstance(obj, odmod.ODVariable) else []) if s > 0]
-        for sub in subs:
-            entry = self.value(0x1016, sub, 0) or 0
-            node, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
-            if not node or not ms or node in self._hb_lost:
+        for node, ms in self._consumers():
+            if node in self._hb_lost:
                 continue
             seen = self._master_hb_seen.get(node)
             if seen is not None:
                 timeout = ms / 1000.0 + 1e-12
-                tests.append(lambda now, seen=seen, timeout=timeout: now - seen > timeout)
+                tests.append(_consumer_deadline(seen, timeout))
         return tests
 
-    def _demand_settled(self) -> bool:
-        """True when :meth:`step` would leave the demanded velocity and the state as they are."""
-        state = self.state
-        if state is State.OPERATION_ENABLED:
-            if self._controlword & 0x0100:  # halt: ramps to 0
-                return self._v_demand == 0.0
-            if self.mode in (MODE_PROFILE_VELOCITY, MODE_CYCLIC_SYNC_VELOCITY):
-                return self._v_demand == self._effective_target()
-            return self._v_demand == 0.0
-        if state in (State.QUICK_STOP_ACTIVE, State.FAULT_REACTION_ACTIVE):
-            return False
-        return self._v_demand == 0.0
+    def _consumers(self) -> list[tuple[int, int]]:
+        """(node, time ms) of every active consumer heartbeat entry of 0x1016, cached until a write."""
+        if self._consumers_cache is None:
+            entries: list[tuple[int, int]] = []
+            if 0x1016 in self.od:
+                obj = self.od[0x1016]
+                subs = obj.subindices if not isinstance(obj, odmod.ODVariable) else []
+                for sub in [s for s in subs if s > 0]:
+                    entry = self.value(0x1016, sub, 0) or 0
+                    node, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+                    if node and ms:
+                        entries.append((node, ms))
+            self._consumers_cache = entries
+        return self._consumers_cache
 
     def _heartbeat_tasks(self, now: float) -> None:
         if self._hb_next is not None and now >= self._hb_next - 1e-12:
@@ -904,14 +950,10 @@ class SimulatedCia402Drive:
                     self._hb_next = now + period
             else:
                 self._hb_next = None
-        if self.nmt_state == NMT_INITIALISING or 0x1016 not in self.od:
+        if self.nmt_state == NMT_INITIALISING:
             return
-        obj = self.od[0x1016]
-        subs = [s for s in (obj.subindices if not isinstance(obj, odmod.ODVariable) else []) if s > 0]
-        for sub in subs:
-            entry = self.value(0x1016, sub, 0) or 0
-            node, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
-            if not node or not ms or node in self._hb_lost:
+        for node, ms in self._consumers():
+            if node in self._hb_lost:
                 continue
             seen = self._master_hb_seen.get(node)
             if seen is not None and now - seen > ms / 1000.0 + 1e-12:
@@ -963,6 +1005,11 @@ class SimulatedCia402Drive:
             "target_velocity": self.target_velocity_drive,
             "demand_velocity": self._v_demand,
         }
+
+
+def _consumer_deadline(seen_s: float, timeout_s: float) -> Callable[[float], bool]:
+    """Whether a step starting at ``now`` finds the master heartbeat seen at ``seen_s`` too old."""
+    return lambda now: now - seen_s > timeout_s
 
 
 def decode_emcy(data: bytes) -> tuple[int, int, bytes]:

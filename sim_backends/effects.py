@@ -292,7 +292,13 @@ class ActuatorEffects:
 
     def snapshot(self) -> tuple[np.ndarray, ...]:
         """The whole internal state (copies), for :meth:`restore`."""
-        return (self._hist.copy(), np.array(self._head), self._lag_x.copy(), self.motor_m.copy(), self.joint_m.copy())
+        return (
+            self._hist.copy(),
+            np.array(self._head),
+            self._lag_x.copy(),
+            self.motor_m.copy(),
+            self.joint_m.copy(),
+        )
 
     def restore(self, state: tuple[np.ndarray, ...]) -> None:
         """Back to a state taken by :meth:`snapshot`."""
@@ -301,20 +307,20 @@ class ActuatorEffects:
         self.motor_m, self.joint_m = motor.copy(), joint.copy()
 
     def step_many(self, qdot_cmd: np.ndarray, k: int) -> np.ndarray:
-        """``k`` steps with the same command (n,) held → mean joint velocity of each step (k, n).
+        """``k`` steps with commands (n,) held or (k, n) one per step → mean joint velocity of each step (k, n).
 
         The same discrete model as ``k`` calls of :meth:`step`, vectorised over the steps: delay,
-        gain, deadband, saturation, motor integration and backlash give bit-identical results; the lag
-        uses the closed form of its recursion (x_i = aⁱ·x₀ + (1−a)·Σ aⁱ⁻¹⁻ʲ·u_j), equal to rounding.
+        lag, gain, deadband, saturation, motor integration and backlash give bit-identical results.
         """
-        c = np.asarray(qdot_cmd, dtype=float).reshape(self.n)
-        p = self.params
         n, dt = self.n, self.dt_s
+        c = np.asarray(qdot_cmd, dtype=float)
+        c = np.broadcast_to(c.reshape(n), (k, n)) if c.ndim == 1 else c.reshape(k, n)
+        p = self.params
         if self._has_delay:
             L = self._hist_len
             # The ring buffer oldest → newest, then the k new commands: row L-1+i+1 is step i's newest.
             order = (self._head + 1 + np.arange(L)) % L
-            seq = np.vstack([self._hist[order], np.broadcast_to(c, (k, n))])
+            seq = np.vstack([self._hist[order], c])
             newest = L + np.arange(k)[:, None]
             cols = self._cols[None, :]
             v = (1.0 - self._delay_f) * seq[newest - self._delay_m, cols]
@@ -322,20 +328,18 @@ class ActuatorEffects:
             self._hist = seq[-L:].copy()
             self._head = L - 1
         else:
-            v = np.broadcast_to(c, (k, n)).copy()
-        if p.lag_s.shape[0]:
-            powers = np.arange(k + 1)[:, None]
-            # W[i, j] = a^(i-1-j) for j < i: the weight of input j in the state after step i.
-            lag_idx = np.arange(k + 1)[:, None] - 1 - np.arange(k)[None, :]
+            v = c.copy()
         for s in range(p.lag_s.shape[0]):
-            a, beta = self._lag_a[s], self._lag_beta[s]
-            x0 = self._lag_x[s]
-            apow = a[None, :] ** powers  # (k+1, n); 0**0 = 1 keeps a = 0 (no lag) exact
-            W = np.where(lag_idx[:, :, None] >= 0, apow[np.maximum(lag_idx, 0)], 0.0)  # (k+1, k, n)
-            x = apow * x0 + (1.0 - a) * np.einsum("ijn,jn->in", W, v)
-            out = beta * x[:k] + (1.0 - beta) * v
-            self._lag_x[s] = x[k]
-            v = out
+            # The state recursion is sequential (one small vector update per step, the same operations
+            # as step(), so bit-identical); the step means are then one vectorised expression.
+            a, one_minus_a, beta = self._lag_a[s], 1.0 - self._lag_a[s], self._lag_beta[s]
+            xs = np.empty((k, n))
+            x = self._lag_x[s]
+            for i in range(k):
+                xs[i] = x
+                x = a * x + one_minus_a * v[i]
+            self._lag_x[s] = x
+            v = beta * xs + (1.0 - beta) * v
         if self._has_pointwise:
             v = np.clip(_deadband(p.gain * v, p.deadband), -p.saturation, p.saturation)
         # Sequential sums, in the same order as k single steps: bit-identical motor positions.

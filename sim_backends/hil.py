@@ -491,19 +491,24 @@ class HilWorld:
             if not t < t_s - 1e-9:
                 break
             times.append(t)
-        k = len(times)
+        self._quiet_demands: list[list[float]] = []
         for d in self.drives:
-            if k < 2:
+            if len(times) < 2:
                 return 0
-            k = min(k, d.quiet_steps(times[:k]))
-        return k
+            demands = d.quiet_steps(times, self.dt_s)
+            times = times[: len(demands)]
+            self._quiet_demands.append(demands)
+        return len(times) if len(times) >= 2 else 0
 
     def _step_batch(self, k: int) -> bool:
         """Up to ``k`` quiet plant steps in one vectorised call; False if none could be taken."""
-        v = np.array([d.demand_velocity_si for d in self.drives])
+        raw = np.array([dem[:k] for dem in self._quiet_demands]).T  # (k, n) drive units
+        v = raw / np.array([d._raw_per_si for d in self.drives])  # as demand_velocity_si
         taken = self.plant.step_many(v, k)
         if taken == 0:
             return False
+        for j, d in enumerate(self.drives):
+            d.hold_demand(float(raw[taken - 1, j]))
         self._finish_steps(taken)
         return True
 

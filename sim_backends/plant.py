@@ -234,7 +234,7 @@ class Plant:
         return hits
 
     def step_many(self, qdot_cmd: np.ndarray, k: int) -> int:
-        """Up to ``k`` steps with the same demanded velocities (n,) SI, in one vectorised call.
+        """Up to ``k`` steps with demanded velocities (n,) held or (k, n) one per step, SI, in one call.
 
         Only free motion is batched: it stops just before the first step in which a joint would reach
         past a hard stop (that step is left to :meth:`step`, which reports the arrival), and takes no
@@ -243,7 +243,8 @@ class Plant:
         """
         if k <= 0 or np.any(self.at_stop):
             return 0
-        c = np.asarray(qdot_cmd, dtype=float).reshape(self.n)
+        c = np.asarray(qdot_cmd, dtype=float)
+        c = np.broadcast_to(c.reshape(self.n), (k, self.n)) if c.ndim == 1 else c.reshape(k, self.n)
         saved = self.effects.snapshot()
         v = self.effects.step_many(c, k)
         q = np.add.accumulate(np.vstack([self._q[None, :], v * self.dt_s]), axis=0)  # as k single steps
@@ -254,7 +255,7 @@ class Plant:
             self.effects.restore(saved)
             if j == 0:
                 return 0
-            v = self.effects.step_many(c, j)
+            v = self.effects.step_many(c[:j], j)
             q = np.add.accumulate(np.vstack([self._q[None, :], v * self.dt_s]), axis=0)
             k = j
         self._steps += k

@@ -80,7 +80,7 @@ class EdgeTrackerParams:
     search_px: int = 8
     min_contrast: float = 6.0
     candidates_per_site: int = 1
-    ransac_hypotheses: int = 32
+    ransac_hypotheses: int = 16
     inlier_px: float = 1.0
     min_inlier_px: float = 0.3
     min_inliers: int = 8
@@ -177,8 +177,6 @@ _WIN = 4  # half-window of the step model, samples
 # (or the simulator's optics) adds 0.5–1 px. Each edge picks the σ that fits its sites best.
 _BLURS_PX = (0.55, 0.9, 1.4)
 _BLUR_REFRESH = 30  # frames between full blur choices
-_RANSAC_FIRST = 8  # hypotheses drawn for every edge first
-_RANSAC_ENOUGH = 0.8  # best support / candidates above which the first draw is kept
 
 
 def _step_grid(step_px: float) -> np.ndarray:
@@ -461,22 +459,21 @@ class EdgeTracker:
         return np.asarray(grid[k] + frac * (grid[1] - grid[0]))
 
     # -- fitting ------------------------------------------------------------------------------
-    def _hypotheses(
-        self,
-        x: np.ndarray,
-        y: np.ndarray,
-        ok: np.ndarray,
-        order: np.ndarray,
-        count: np.ndarray,
-        H: int,
-        K: int,
-        C: int,
-        thr: float,
-    ) -> tuple[np.ndarray, ...]:
-        """H random point-pair lines per edge (x, y, ok: (m, N); order: valid candidates first).
-        Returns the best line (a, b, c) of each edge, its score and its support (inlier sites), (m,)."""
-        m, N = x.shape
+    def _fit(self, xy: np.ndarray, ok: np.ndarray, K: int, C: int) -> tuple[np.ndarray, np.ndarray]:
+        """Robust line fits, vectorized over edges.
+
+        Args: xy (m, K*C, 2) normalized candidate points, ok (m, K*C).
+        Returns lines (m, 3) (a, b, c) with (a, b) unit in normalized coordinates (NaN where no fit) and
+        inlier (m, K*C) bool (at most one candidate per site).
+        """
+        p = self.params
+        m, N, _ = xy.shape
+        thr = p.inlier_px / self.camera.pixel_scale
+        H = p.ransac_hypotheses
+        x, y = xy[..., 0], xy[..., 1]
         rows = np.arange(m)[:, None]
+        count = ok.sum(axis=1)
+        order = np.argsort(~ok, axis=1, kind="stable")  # valid candidates first
         pick = (self._rng.random((m, 2 * H)) * count[:, None]).astype(int)
         pick = np.minimum(pick, np.maximum(count - 1, 0)[:, None])
         ids = order[rows, pick]
@@ -495,36 +492,7 @@ class EdgeTracker:
         score = np.where(np.isfinite(score), score, -np.inf)
         best = np.argmax(score, axis=1)
         r1 = np.arange(m)
-        return a[r1, best], b[r1, best], c[r1, best], score[r1, best], support[r1, best]
-
-    def _fit(self, xy: np.ndarray, ok: np.ndarray, K: int, C: int) -> tuple[np.ndarray, np.ndarray]:
-        """Robust line fits, vectorized over edges.
-
-        Args: xy (m, K*C, 2) normalized candidate points, ok (m, K*C).
-        Returns lines (m, 3) (a, b, c) with (a, b) unit in normalized coordinates (NaN where no fit) and
-        inlier (m, K*C) bool (at most one candidate per site).
-        """
-        p = self.params
-        m, N, _ = xy.shape
-        thr = p.inlier_px / self.camera.pixel_scale
-        H = p.ransac_hypotheses
-        x, y = xy[..., 0], xy[..., 1]
-        count = ok.sum(axis=1)
-        order = np.argsort(~ok, axis=1, kind="stable")  # valid candidates first
-        # Adaptive RANSAC: a few hypotheses for every edge; only edges where the best one leaves many
-        # candidates unexplained (clutter, occlusion) get the full ``ransac_hypotheses`` draw.
-        H0 = min(H, _RANSAC_FIRST)
-        la, lb, lc, score, support = self._hypotheses(x, y, ok, order, count, H0, K, C, thr)
-        if H > H0:
-            redo = np.flatnonzero(support < _RANSAC_ENOUGH * count)
-            if redo.size:
-                la2, lb2, lc2, score2, _ = self._hypotheses(
-                    x[redo], y[redo], ok[redo], order[redo], count[redo], H, K, C, thr
-                )
-                better = score2 > score[redo]
-                la[redo] = np.where(better, la2, la[redo])
-                lb[redo] = np.where(better, lb2, lb[redo])
-                lc[redo] = np.where(better, lc2, lc[redo])
+        la, lb, lc = a[r1, best], b[r1, best], c[r1, best]
         inlier = np.zeros((m, N), bool)
         line = np.full((m, 3), np.nan)
         thr_e = np.full((m, 1), thr)

@@ -191,8 +191,14 @@ def detect_chessboard(image: Any, cols: int, rows: int, *, sector_based: bool = 
             ok, corners = cv2.findChessboardCornersSB(img, size, flags=cv2.CALIB_CB_EXHAUSTIVE)
             if not ok:
                 return None
+    return _refine_corners(img, corners, int(cols), int(rows))
+
+
+def _refine_corners(img: np.ndarray, corners: Any, cols: int, rows: int) -> np.ndarray:
+    """``cornerSubPix`` on the full image, window sized to the squares; (cols·rows, 2) px."""
     # The refinement window must stay inside one square: a window wider than the squares converges
     # onto the wrong saddle (boards seen small, as on a robot platform). Half-size = 40 % of the spacing.
+    corners = np.asarray(corners)
     c = corners.reshape(-1, 2).astype(float)
     grid = c.reshape(int(rows), int(cols), 2)
     spacing = min(
@@ -203,6 +209,76 @@ def detect_chessboard(image: Any, cols: int, rows: int, *, sector_based: bool = 
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
     corners = cv2.cornerSubPix(img, corners.astype(np.float32), (half, half), (-1, -1), criteria)
     return np.asarray(corners, dtype=float).reshape(-1, 2)
+
+
+class ChessboardTracker:
+    """Chessboard detection along an image sequence: the board is searched first in a region of
+    interest around its corners in the previous frame (``findChessboardCorners`` on the crop, on a 2×
+    enlarged crop when the squares are small — a full detection, so a board found there is as checked as
+    one found in the whole frame), and only when that fails in the whole image
+    (:func:`detect_chessboard`). The corner order is kept from frame to frame (the detector may list a
+    board from either end). Corners are refined with ``cornerSubPix`` on the full image either way.
+
+    Args:
+        cols, rows: inner corners (OpenCV ``patternSize``).
+        grow: the region of interest is the previous corners' box grown on each side by this fraction of
+            its size plus two squares (the largest motion between frames it follows).
+    """
+
+    def __init__(self, cols: int, rows: int, *, grow: float = 0.5) -> None:
+        self.cols, self.rows = int(cols), int(rows)
+        self.grow = float(grow)
+        self.last: np.ndarray | None = None  # (cols·rows, 2) px, the previous frame's corners
+        self.roi_hits = 0  # frames found in the region of interest (for benchmarks and logs)
+
+    def reset(self) -> None:
+        """Forget the previous corners (the next frame is searched whole)."""
+        self.last = None
+
+    def detect(self, image: Any) -> np.ndarray | None:
+        """Inner corners (cols·rows, 2), px, or None when the board is not found."""
+        img = _grey(image)
+        pts = self._detect_roi(img) if self.last is not None else None
+        if pts is None:
+            pts = detect_chessboard(img, self.cols, self.rows)
+        else:
+            self.roi_hits += 1
+        self.last = pts
+        return pts
+
+    def _detect_roi(self, img: np.ndarray) -> np.ndarray | None:
+        assert self.last is not None
+        size = (self.cols, self.rows)
+        grid = self.last.reshape(self.rows, self.cols, 2)
+        spacing = min(
+            float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))),
+            float(np.median(np.linalg.norm(np.diff(grid, axis=0), axis=2))),
+        )
+        lo, hi = self.last.min(axis=0), self.last.max(axis=0)
+        g = self.grow * (hi - lo) + 2.0 * spacing
+        h, w = img.shape
+        x0, y0 = (int(max(np.floor(v), 0)) for v in lo - g)
+        x1, y1 = int(min(np.ceil(hi[0] + g[0]) + 1, w)), int(min(np.ceil(hi[1] + g[1]) + 1, h))
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return None
+        crop = img[y0:y1, x0:x1]
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH + cv2.CALIB_CB_NORMALIZE_IMAGE
+        ok, corners = cv2.findChessboardCorners(crop, size, flags=flags)
+        if ok:
+            c = corners.reshape(-1, 2).astype(np.float64)
+        else:
+            # Small squares: the quad finder needs more pixels (as in detect_chessboard).
+            big = cv2.resize(crop, None, fx=2.0, fy=2.0, interpolation=cv2.INTER_CUBIC)
+            ok, corners = cv2.findChessboardCorners(big, size, flags=flags)
+            if not ok:
+                return None
+            c = (corners.reshape(-1, 2).astype(np.float64) + 0.5) / 2.0 - 0.5  # pixel centres at integers
+        c += np.array([x0, y0], dtype=np.float64)
+        # Keep the previous frame's corner order: the board listed from the other end is the reversed
+        # list; take the order that moved least.
+        if np.sum((c[::-1] - self.last) ** 2) < np.sum((c - self.last) ** 2):
+            c = c[::-1].copy()
+        return _refine_corners(img, c.astype(np.float32), self.cols, self.rows)
 
 
 def blob_detector_params(
@@ -326,15 +402,26 @@ def solve_pose(
     return PatternPose(T, rms, len(obj), img, obj, cov, list(ids or []))
 
 
-def estimate_pose(image: Any, camera: CameraModel, pattern: Pattern, *, method: str = "ippe") -> PatternPose:
+def estimate_pose(
+    image: Any,
+    camera: CameraModel,
+    pattern: Pattern,
+    *,
+    method: str = "ippe",
+    tracker: ChessboardTracker | None = None,
+) -> PatternPose:
     """Detect ``pattern`` in ``image`` and return its pose; :class:`TrackingLost` when it is not found.
 
     For :class:`AprilTags` with a ``layout``, every visible tag of the layout contributes its four
     corners (one pose of the whole board); without a layout, the largest visible tag is used.
+    ``tracker``: for a :class:`Chessboard` along a sequence, search around the previous corners first.
     """
     _check_size(image, camera)
     if isinstance(pattern, Chessboard):
-        pts = detect_chessboard(image, pattern.cols, pattern.rows)
+        if tracker is not None and (tracker.cols, tracker.rows) == (pattern.cols, pattern.rows):
+            pts = tracker.detect(image)
+        else:
+            pts = detect_chessboard(image, pattern.cols, pattern.rows)
         if pts is None:
             raise TrackingLost(f"chessboard {pattern.cols}×{pattern.rows} not found in the image")
         return solve_pose(camera, pattern.object_points(), pts, method=method)
@@ -370,10 +457,37 @@ def tag_poses(
     return {i: solve_pose(camera, local, c, method=method, ids=[i]) for i, c in sorted(found.items())}
 
 
+# Chessboard trackers of measure_pattern, one per (camera, pattern), with the last frame's timestamp.
+_SEQUENCES: dict[tuple[int, Chessboard], tuple[ChessboardTracker, float]] = {}
+_SEQUENCE_GAP_S = 1.0  # a timestamp going back, or a gap longer than this, starts a new sequence
+
+
+def _sequence_tracker(camera: CameraModel, pattern: Chessboard, timestamp_s: float) -> ChessboardTracker:
+    key = (id(camera), pattern)
+    entry = _SEQUENCES.get(key)
+    if entry is None or entry[0].last is None or not (0.0 < timestamp_s - entry[1] <= _SEQUENCE_GAP_S):
+        if entry is None and len(_SEQUENCES) > 16:
+            _SEQUENCES.clear()
+        tracker = entry[0] if entry is not None else ChessboardTracker(pattern.cols, pattern.rows)
+        tracker.reset()
+    else:
+        tracker = entry[0]
+    _SEQUENCES[key] = (tracker, float(timestamp_s))
+    return tracker
+
+
 def measure_pattern(image: Any, camera: CameraModel, pattern: Pattern, timestamp_s: float) -> Measurement:
-    """A :class:`Measurement` with ``cam_T_pattern`` (None when the pattern is not found — never a guess)."""
+    """A :class:`Measurement` with ``cam_T_pattern`` (None when the pattern is not found — never a guess).
+
+    Successive calls with the same camera and chessboard and increasing timestamps (at most
+    ``_SEQUENCE_GAP_S`` apart) form a sequence: the board is searched around its previous corners
+    first (:class:`ChessboardTracker`), the whole image only when that fails.
+    """
+    tracker = None
+    if isinstance(pattern, Chessboard):
+        tracker = _sequence_tracker(camera, pattern, float(timestamp_s))
     try:
-        return estimate_pose(image, camera, pattern).to_measurement(timestamp_s)
+        return estimate_pose(image, camera, pattern, tracker=tracker).to_measurement(timestamp_s)
     except TrackingLost:
         return Measurement(timestamp_s=float(timestamp_s), quality={"pattern_lost": 1.0})
 

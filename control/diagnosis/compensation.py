@@ -5,17 +5,21 @@ actuator with the identified ``gain``, ``deadband`` and ``backlash`` moves as as
 
 - gain k and deadband v0: send (c + v0·sign(c)) / k (a moving command only: zero stays zero, so a
   halted robot stays halted);
-- backlash b: when a joint's command reverses, the motor must first cross the play: for the next
-  control periods the command carries an extra velocity b / ``take_up_s`` in the new direction (at most
-  ``max_extra`` of the velocity limit), until b has been added.
+- backlash b: the compensator keeps a model of each play (gap = motor − output, in [−b/2, b/2],
+  centred at the start); when a command needs the gap on the other side (a reversal, or the first
+  motion), the command carries an extra velocity (at most b / ``take_up_s``) in the new direction until
+  the modelled output has caught up with the asked ∫q̇. A reversal before the play was fully crossed
+  (dither) owes only what was crossed.
 
 Delay and lag cannot be undone in a velocity command (that needs prediction in the law: the
 prediction side is the control loop's); saturation is a limit, not something to invert. Those specs
 are ignored here and listed in :attr:`Compensator.ignored`.
 
-It is stateful (it remembers each joint's last moving direction and the play still to cross), one
-``step(qdot)`` per control period. Plugging it into the loop needs a command hook there (see the
-report to the lead); :func:`open_loop_error` measures what it brings against a plant with the effect.
+It is stateful (it keeps a model of each joint's motor, play and output), one
+``step(qdot)`` per control period. In the kinematic closed loop it is plugged in as
+``run_closed_loop(..., command_filter=comp.step)`` (measured there by
+:mod:`jointfree.control.diagnosis.closed_loop_gain`); :func:`open_loop_error` measures what it brings
+open loop against a plant with the effect.
 """
 
 from __future__ import annotations
@@ -48,22 +52,27 @@ class Compensator:
         self.backlash = p.backlash
         self.period_s = float(period_s)
         self.take_up_s = float(take_up_s if take_up_s is not None else 2 * period_s)
-        self._direction = np.zeros(n_actuators)  # last nonzero command sign (0: not moved yet)
-        self._owed = np.zeros(n_actuators)  # play still to cross, m or rad
+        # Model of each joint (m or rad, from the start): the motor position and the asked output ∫qdot;
+        # the play is centred at the start (as the simulator's play operator), so an output on the asked
+        # one needs the motor at asked ± b/2 on the side of the motion. Tracking this, rather than
+        # assuming a full crossing at each reversal, keeps noise-driven dither (reversing before the play
+        # is crossed) from being over-compensated.
+        self._motor = np.zeros(n_actuators)
+        self._asked = np.zeros(n_actuators)
 
     def step(self, qdot: np.ndarray) -> np.ndarray:
         """Commands to send (n,) for the asked joint velocities ``qdot`` (n,), held over one period."""
         c = np.asarray(qdot, dtype=float)
         s = np.sign(c)
         moving = s != 0
-        # A reversal (or the very first motion: the play is centred, half of it to cross).
-        rev = moving & (s != self._direction)
-        first = rev & (self._direction == 0)
-        self._owed[rev] = np.where(first[rev], 0.5, 1.0) * self.backlash[rev]
-        self._direction[moving] = s[moving]
-        extra_v = np.minimum(self._owed / self.period_s, self.backlash / self.take_up_s)
-        extra_v = np.where(moving, extra_v, 0.0)
-        self._owed = np.maximum(self._owed - extra_v * self.period_s, 0.0)
+        half = 0.5 * self.backlash
+        dt = self.period_s
+        self._asked = self._asked + c * dt
+        # Motor position that puts the modelled output on the asked one, with the play on the side of
+        # the motion; the extra speed to get there is bounded by b / take_up_s, never against c.
+        need_v = (self._asked + s * half - self._motor) / dt
+        extra_v = np.where(moving, np.clip(s * (need_v - c), 0.0, self.backlash / self.take_up_s), 0.0)
+        self._motor = self._motor + (c + s * extra_v) * dt
         # The plant's motor runs at deadband(k·c'): for c + extra out of it, k·c' = c + sign·(v0 + extra).
         return np.asarray(np.where(moving, (c + s * (self.deadband + extra_v)) / self.gain, 0.0))
 

@@ -17,7 +17,7 @@ Noise models of the geometric camera:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -218,8 +218,15 @@ def run_closed_loop(
     duration_s: float,
     rate_hz: float = 100.0,
     keep_outputs: bool = False,
+    command_filter: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Trace:
-    """Run camera → law → plant at ``rate_hz`` for ``duration_s``; stops (holds) on a law stop."""
+    """Run camera → law → plant at ``rate_hz`` for ``duration_s``; stops (holds) on a law stop.
+
+    ``command_filter`` (optional, default none: the law's q̇ goes to the actuators unchanged) maps the
+    law's joint velocities (n,) to the ones sent to the plant's actuators, once per control period —
+    e.g. a :class:`jointfree.control.diagnosis.compensation.Compensator`'s ``step``. The trace keeps
+    the law's q̇ (what was asked), not the filtered one.
+    """
     n_frames = math.floor(duration_s * rate_hz + 1e-9) + 1
     period = 1.0 / rate_hz
     n, dof = plant.robot.n_legs, law.robot.dof
@@ -245,7 +252,10 @@ def run_closed_loop(
             break
         if k < n_frames - 1:
             try:
-                plant.advance(out.qdot, period)
+                sent = (
+                    out.qdot if command_filter is None else np.asarray(command_filter(out.qdot), dtype=float)
+                )
+                plant.advance(sent, period)
             except KinematicsError as exc:  # the TRUE robot left its workspace: end the run, say why
                 stop_reason, stop_msg, stop_t = "plant", str(exc), tk
                 t, Ts, en, gain, cn, cd, qd, tw = (a[: k + 1] for a in (t, Ts, en, gain, cn, cd, qd, tw))
