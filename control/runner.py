@@ -779,6 +779,17 @@ class RenderedLegVision:
         self.tracker = EdgeTracker(setup.model)
         self.last: np.ndarray | None = None  # (n, 2, 3) last valid normals
         self.last_valid: np.ndarray | None = None
+        # The platform plate hides the legs behind it: its outline (pattern plane) lets the tracker judge
+        # each edge only on the sites the model predicts visible, so a half-hidden edge is reported lost
+        # rather than fitted tilted on a short piece. (The outline's geometry lives with the renderer.)
+        from jointfree.control.kinematics.base import inverse_pose
+        from jointfree.sim_backends.camera_render import plate_outline_for
+
+        seg0 = robot.leg_segments(robot.home_T)
+        inv = inverse_pose(robot.home_T)
+        self.plate_outline = plate_outline_for(
+            setup, seg0[:, 1] @ inv[:3, :3].T + inv[:3, 3], 2.0 * robot.leg_radius_m
+        )
 
     def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from jointfree.control.kinematics.base import inverse_pose
@@ -795,6 +806,18 @@ class RenderedLegVision:
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = limbs[..., :2] / limbs[..., 2:3]
         return normals, xy
+
+    def _visible_sites(self, T: np.ndarray, edges: np.ndarray, extents: np.ndarray) -> np.ndarray:
+        """Tracker sites not hidden by a nearer leg or by the plate, at the pose estimate ``T``."""
+        from jointfree.control.kinematics.base import inverse_pose
+        from jointfree.vision.edge_tracker import visible_site_mask
+
+        cam_T_base = inverse_pose(self.setup.base_T_cam)
+        seg_cam = self.robot.leg_segments(T) @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+        cam_T_pattern = self.setup.cam_T_pattern(T)
+        plate = np.column_stack([self.plate_outline, np.zeros(len(self.plate_outline))])
+        plate_cam = plate @ cam_T_pattern[:3, :3].T + cam_T_pattern[:3, 3]
+        return visible_site_mask(self.setup.model, seg_cam, edges, extents, occluders_cam=[plate_cam])
 
     def __call__(self, frame: Any) -> Any:
         from jointfree.vision.features import Measurement
@@ -816,10 +839,11 @@ class RenderedLegVision:
             fresh = ~self.last_valid
         flat_pred = pred.reshape(-1, 3)
         flat_ext = extents.reshape(-1, 2, 2)
+        mask = self._visible_sites(T, flat_pred, flat_ext)
         if np.any(fresh):
-            res = self.tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1))
+            res = self.tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1), site_mask=mask)
         else:
-            res = self.tracker.track(frame.image, flat_pred, flat_ext)
+            res = self.tracker.track(frame.image, flat_pred, flat_ext, site_mask=mask)
         normals = np.asarray(res.normals, dtype=float).reshape(n, 2, 3)
         valid = np.asarray(res.valid, dtype=bool).reshape(n, 2)
         self.last = np.where(valid[..., None], normals, pred)
@@ -1073,7 +1097,9 @@ def run_sim(
                 except ConfigError:
                     m0 = None
             if m0 is not None and getattr(m0, "cam_T_pattern", None) is not None:
-                initial_T = pose_estimator(robot, setup)(m0)
+                # A measured pose has noise in the axes the robot cannot move (Par4's tilt, a planar
+                # robot's z): keep only the robot's own pose components for the model's first guess.
+                initial_T = robot.pose(robot.components(pose_estimator(robot, setup)(m0)))
         if cfg.law != "pose":
             law = build_law(cfg, robot, setup, target_T, initial_T)
         law_ref.append(law)

@@ -14,7 +14,7 @@ import pytest
 
 from jointfree.errors import CameraError
 from jointfree.vision.camera_model import CameraModel
-from jointfree.vision.edge_tracker import EdgeTracker, EdgeTrackerParams, LegEdgeTracker
+from jointfree.vision.edge_tracker import EdgeTracker, EdgeTrackerParams, LegEdgeTracker, visible_site_mask
 from jointfree.vision.lines import angle_between_normals, limb_normals, line_distance_px, plucker_from_points
 
 SS = 4  # supersampling per axis
@@ -347,3 +347,29 @@ def test_inlier_ratio_counts_only_the_sites_predicted_visible() -> None:
     mask[:, :10] = True
     res = EdgeTracker(cam).track(img, edges.reshape(-1, 3), ext.reshape(-1, 2, 2), site_mask=mask)
     assert not res.valid.any() and all("span" in r for r in res.reason)
+
+
+def test_visible_site_mask_hides_sites_behind_a_nearer_leg_and_a_plate() -> None:
+    """The mask a caller of the plain EdgeTracker passes as ``site_mask``: the same as the leg
+    tracker's own, sites of the far leg behind a crossing nearer leg hidden, and all sites behind a
+    plate in front."""
+    cam = CameraModel.default()
+    far = np.array([[[-0.2, 0.0, 1.2], [0.2, 0.0, 1.2]]])  # horizontal, 1.2 m
+    near = np.array([[[0.0, -0.2, 0.9], [0.0, 0.2, 0.9]]])  # vertical, 0.9 m, crossing it
+    legs = np.concatenate([far, near])
+    lt = LegEdgeTracker(cam, RADIUS, trim=0.0)
+    edges, ext = lt.predict_from_segments(legs)
+    mask = visible_site_mask(cam, legs, edges, ext)
+    lt.initialize(legs)
+    own = lt._occlusion_mask()
+    assert own is not None
+    np.testing.assert_array_equal(mask, own)
+    assert mask[2:].all()  # the near leg is not hidden
+    hidden = ~mask[:2]
+    assert hidden.sum(axis=1).min() >= 2 and hidden.sum(axis=1).max() <= 12  # the crossing only
+    K = hidden.shape[1]
+    assert not hidden[:, : K // 4].any() and not hidden[:, -K // 4 :].any()
+    plate = np.array([[-0.5, -0.5, 0.5], [0.5, -0.5, 0.5], [0.5, 0.5, 0.5], [-0.5, 0.5, 0.5]])
+    assert not visible_site_mask(cam, legs, edges, ext, occluders_cam=[plate]).any()
+    behind = plate + np.array([0.0, 0.0, 1.5])  # a plate behind the legs hides nothing
+    np.testing.assert_array_equal(visible_site_mask(cam, legs, edges, ext, occluders_cam=[behind]), mask)

@@ -17,8 +17,11 @@ A fit is only reported valid when it is well supported — enough inlier sites, 
 ratio (against the sites predicted visible) and extent along the edge (against every site in
 the image, hidden ones included), a small residual — and when it stays near the prediction (no jump larger than
 ``max_jump_px``). Otherwise the edge is *lost*: its normal is NaN and its valid flag False; a lost
-edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's full-frame line segment
-detector (LSD) to find a lost edge again from segments near its prediction, and re-tracks it.
+edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's line segment detector
+(LSD) on a box around the lost edges' predicted extents (the full frame without extents) to find a lost
+edge again from segments near its prediction, and re-tracks it; an edge LSD failed to find is only
+tracked from its prediction for the next ``reacquire_every`` frames (LSD costs ~50 ms full-frame).
+:func:`visible_site_mask` gives the sites the model predicts visible, for ``track``'s ``site_mask``.
 
 :class:`LegEdgeTracker` tracks both limbs of every leg and builds the :class:`Measurement`; from the
 model it also knows which sites a nearer leg (or a given occluder such as the platform plate) hides
@@ -800,6 +803,121 @@ class EdgeTracker:
         return res
 
 
+def _legs_hide(
+    camera: CameraModel, edges: np.ndarray, extents: np.ndarray, segments: np.ndarray, trim: float, K: int
+) -> np.ndarray:
+    """(n·2, K) sites not hidden behind a nearer leg (paper 001 §8: a leg in front hides the one
+    behind). A site is hidden when it lies inside another leg's predicted silhouette grown by the
+    search range and the step window, within that leg's length, and that leg is nearer there."""
+    n = edges.shape[0]
+    margin = (_WIN + 2) / camera.pixel_scale  # normalized units: the step window and a bit
+    xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+    seg = segments
+    with np.errstate(invalid="ignore", divide="ignore"):
+        L = edges / np.linalg.norm(edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
+        a = seg[:, 0, :2] / seg[:, 0, 2:3]  # axis ends, normalized (n, 2)
+        b = seg[:, 1, :2] / seg[:, 1, 2:3]
+    ab = b - a
+    ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    t_site = np.tile((np.arange(K) + 0.5) / K, 2)  # where along its own leg each site sits
+    # Depth of leg i at its sites: interpolated between its axis ends (trim included).
+    tt = trim + (1.0 - 2.0 * trim) * t_site
+    z_self = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
+    # All pairs at once: site s of leg i (axis 0) against leg j (axis 1).
+    s1 = np.einsum("isk,jk->ijs", xy, L[:, 0, :2]) + L[None, :, 0, 2, None]
+    s2 = np.einsum("isk,jk->ijs", xy, L[:, 1, :2]) + L[None, :, 1, 2, None]
+    t = (np.einsum("isk,jk->ijs", xy, ab) - np.sum(a * ab, axis=1)[None, :, None]) / ab2[None, :, None]
+    inside = (s1 < margin) & (s2 < margin) & (t > -0.05) & (t < 1.05)
+    z_j = seg[None, :, 0, 2, None] + np.clip(t, 0.0, 1.0) * (
+        seg[None, :, 1, 2, None] - seg[None, :, 0, 2, None]
+    )
+    nearer = inside & (z_j < z_self[:, None, :])
+    nearer[np.arange(n), np.arange(n)] = False  # a leg does not hide itself
+    hidden = nearer.any(axis=1)
+    return ~hidden.reshape(n * 2, K)
+
+
+def _polygons_hide(
+    camera: CameraModel,
+    edges: np.ndarray,
+    extents: np.ndarray,
+    segments: np.ndarray,
+    trim: float,
+    K: int,
+    polygons: Any,
+) -> np.ndarray:
+    """(n·2, K) sites that fall inside one of the planar convex ``polygons`` (camera frame; grown by
+    the search range and the step window) where the polygon is nearer than the leg."""
+    n = edges.shape[0]
+    margin = (_WIN + 2) / camera.pixel_scale
+    xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+    t_site = np.tile((np.arange(K) + 0.5) / K, 2)
+    tt = trim + (1.0 - 2.0 * trim) * t_site
+    seg = segments
+    z_leg = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
+    hidden = np.zeros((n, 2 * K), bool)
+    for poly in polygons:
+        V = np.asarray(poly, dtype=float).reshape(-1, 3)
+        if len(V) < 3 or np.any(V[:, 2] <= 1e-6):
+            continue
+        v2 = V[:, :2] / V[:, 2:3]
+        hull = cv2.convexHull(v2.astype(np.float32)).reshape(-1, 2).astype(float)
+        if len(hull) < 3:
+            continue
+        # Inside the hull grown by the margin: on the inner side of every edge (hull is CCW or CW).
+        e = np.roll(hull, -1, axis=0) - hull
+        orient = np.sign(
+            np.sum(e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0])
+        )
+        nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * orient  # outward normals
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        off = np.einsum("nsk,ek->nse", xy, nrm) - np.sum(nrm * hull, axis=1)
+        inside = np.all(off < margin, axis=-1)
+        # Depth of the polygon's plane along each site's ray.
+        pn = np.cross(V[1] - V[0], V[2] - V[0])
+        ray = np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z_poly = (pn @ V[0]) / (ray @ pn)
+        hidden |= inside & (z_poly > 0) & (z_poly < z_leg)
+    return hidden.reshape(n * 2, K)
+
+
+def visible_site_mask(
+    camera: CameraModel,
+    segments_cam: Any,
+    edges: Any,
+    extents_xy: Any,
+    *,
+    sites_per_edge: int = 32,
+    trim: float = 0.0,
+    occluders_cam: Any = None,
+) -> np.ndarray:
+    """Which of :meth:`EdgeTracker.track`'s sites the model predicts visible, for its ``site_mask``.
+
+    Args:
+        camera: intrinsics.
+        segments_cam: (n, 2, 3) leg axis segments, camera frame, m (their depth decides who hides whom).
+        edges: (n, 2, 3) or (n·2, 3) predicted limb normals (the ones passed to ``track``).
+        extents_xy: (n, 2, 2, 2) or (n·2, 2, 2) normalized extents of the edges (as passed to ``track``).
+        sites_per_edge: K of the tracker's params.
+        trim: the fraction of each axis the extents leave out at both ends (0 for full-length extents).
+        occluders_cam: planar convex polygons ((k, 3) vertices each, camera frame, m), e.g. the plate.
+    Returns:
+        (n·2, K) bool, False where a nearer leg (or an occluder) hides the site.
+    """
+    seg = np.asarray(segments_cam, dtype=float).reshape(-1, 2, 3)
+    n = seg.shape[0]
+    e = np.asarray(edges, dtype=float).reshape(n, 2, 3)
+    x = np.asarray(extents_xy, dtype=float).reshape(n, 2, 2, 2)
+    K = int(sites_per_edge)
+    mask = np.ones((2 * n, K), bool)
+    if n >= 2:
+        mask &= _legs_hide(camera, e, x, seg, trim, K)
+    if occluders_cam is not None:
+        mask &= ~_polygons_hide(camera, e, x, seg, trim, K, occluders_cam)
+    return mask
+
+
 class LegEdgeTracker:
     """Tracks the two limb edges of each of n cylindrical legs and turns them into a :class:`Measurement`.
 
@@ -850,78 +968,32 @@ class LegEdgeTracker:
         self.last_result: EdgeTrackResult | None = None
 
     def _occlusion_mask(self) -> np.ndarray | None:
-        """(n·2, K) sites not hidden behind a nearer leg (paper 001 §8: a leg in front hides the one
-        behind). A site is hidden when it lies inside another leg's predicted silhouette grown by the
-        search range and the step window, within that leg's length, and that leg is nearer there."""
+        """(n·2, K) sites not hidden behind a nearer leg (see :func:`visible_site_mask`)."""
         if self._segments is None or self._edges is None or self._extents is None:
             return None
-        n = self._edges.shape[0]
-        if n < 2:
+        if self._edges.shape[0] < 2:
             return None
-        K = self.tracker.params.sites_per_edge
-        margin = (_WIN + 2) / self.camera.pixel_scale  # normalized units: the step window and a bit
-        xy = site_points(self._edges.reshape(-1, 3), self._extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
-        seg = self._segments
-        with np.errstate(invalid="ignore", divide="ignore"):
-            L = self._edges / np.linalg.norm(self._edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
-            a = seg[:, 0, :2] / seg[:, 0, 2:3]  # axis ends, normalized (n, 2)
-            b = seg[:, 1, :2] / seg[:, 1, 2:3]
-        ab = b - a
-        ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-        t_site = np.tile((np.arange(K) + 0.5) / K, 2)  # where along its own leg each site sits
-        # Depth of leg i at its sites: interpolated between its axis ends (trim included).
-        tt = self.trim + (1.0 - 2.0 * self.trim) * t_site
-        z_self = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
-        # All pairs at once: site s of leg i (axis 0) against leg j (axis 1).
-        s1 = np.einsum("isk,jk->ijs", xy, L[:, 0, :2]) + L[None, :, 0, 2, None]
-        s2 = np.einsum("isk,jk->ijs", xy, L[:, 1, :2]) + L[None, :, 1, 2, None]
-        t = (np.einsum("isk,jk->ijs", xy, ab) - np.sum(a * ab, axis=1)[None, :, None]) / ab2[None, :, None]
-        inside = (s1 < margin) & (s2 < margin) & (t > -0.05) & (t < 1.05)
-        z_j = seg[None, :, 0, 2, None] + np.clip(t, 0.0, 1.0) * (
-            seg[None, :, 1, 2, None] - seg[None, :, 0, 2, None]
+        return _legs_hide(
+            self.camera,
+            self._edges,
+            self._extents,
+            self._segments,
+            self.trim,
+            self.tracker.params.sites_per_edge,
         )
-        nearer = inside & (z_j < z_self[:, None, :])
-        nearer[np.arange(n), np.arange(n)] = False  # a leg does not hide itself
-        hidden = nearer.any(axis=1)
-        return ~hidden.reshape(n * 2, K)
 
     def _behind_polygons(self, polygons: Any) -> np.ndarray:
-        """(n·2, K) sites that fall inside one of the planar convex ``polygons`` (camera frame; grown by
-        the search range and the step window) where the polygon is nearer than the leg."""
+        """(n·2, K) sites behind one of the planar convex ``polygons`` (see :func:`visible_site_mask`)."""
         assert self._edges is not None and self._extents is not None and self._segments is not None
-        n = self._edges.shape[0]
-        K = self.tracker.params.sites_per_edge
-        margin = (_WIN + 2) / self.camera.pixel_scale
-        xy = site_points(self._edges.reshape(-1, 3), self._extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
-        t_site = np.tile((np.arange(K) + 0.5) / K, 2)
-        tt = self.trim + (1.0 - 2.0 * self.trim) * t_site
-        seg = self._segments
-        z_leg = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
-        hidden = np.zeros((n, 2 * K), bool)
-        for poly in polygons:
-            V = np.asarray(poly, dtype=float).reshape(-1, 3)
-            if len(V) < 3 or np.any(V[:, 2] <= 1e-6):
-                continue
-            v2 = V[:, :2] / V[:, 2:3]
-            hull = cv2.convexHull(v2.astype(np.float32)).reshape(-1, 2).astype(float)
-            if len(hull) < 3:
-                continue
-            # Inside the hull grown by the margin: on the inner side of every edge (hull is CCW or CW).
-            e = np.roll(hull, -1, axis=0) - hull
-            orient = np.sign(
-                np.sum(e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0])
-            )
-            nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * orient  # outward normals
-            nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-            off = np.einsum("nsk,ek->nse", xy, nrm) - np.sum(nrm * hull, axis=1)
-            inside = np.all(off < margin, axis=-1)
-            # Depth of the polygon's plane along each site's ray.
-            pn = np.cross(V[1] - V[0], V[2] - V[0])
-            ray = np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                z_poly = (pn @ V[0]) / (ray @ pn)
-            hidden |= inside & (z_poly > 0) & (z_poly < z_leg)
-        return hidden.reshape(n * 2, K)
+        return _polygons_hide(
+            self.camera,
+            self._edges,
+            self._extents,
+            self._segments,
+            self.trim,
+            self.tracker.params.sites_per_edge,
+            polygons,
+        )
 
     def _widths_px(self, edges: np.ndarray, ext: np.ndarray) -> np.ndarray:
         """(n,) apparent width of each leg, px: distance from the middle of limb 1's extent to limb 2
