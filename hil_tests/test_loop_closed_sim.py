@@ -95,3 +95,24 @@ def test_leg_edge_servoing_converges_on_the_geometric_camera(tmp_path: Path) -> 
     assert s["converged"], s
     assert s["final_position_error_m"] < 1e-3 and s["final_orientation_error_rad"] < 5e-3
     assert s["max_condition_number"] < 500
+
+
+@pytest.mark.parametrize("robot", ["gough_stewart", "par4"])
+def test_leg_edge_servoing_on_rendered_images_converges_from_a_large_displacement(
+    robot: str, tmp_path: Path
+) -> None:
+    # Paper 001 Fig. 15 (hexapod) and §7.3 (Par4): the edge tracker on rendered frames feeds the law, the
+    # production CANopen bank drives the simulated drives; errors are the simulator's truth.
+    from jointfree.control.runner import default_start_target
+    from jointfree.robots import load_robot
+
+    model = load_robot(robot)
+    start, target = default_start_target(model)
+    assert np.linalg.norm(start[:3] - target[:3]) > 0.05  # a large displacement, not a nudge
+    out = run_sim(
+        SimConfig(robot=robot, camera="rendered", law="leg-edge", duration_s=4.0), session_dir=tmp_path
+    )
+    s = out.summary
+    assert s["converged"], s
+    assert s["final_position_error_m"] < 3e-3 and s["final_orientation_error_rad"] < 1e-2
+    assert s["forbidden_reads"] == 0
