@@ -9,6 +9,10 @@ pose noise 0.5 mm / 1 mrad, 100 Hz) runs with and without it against the plant w
 effects, through ``run_closed_loop``'s command filter. Final errors are the mean over the last
 0.5 s of the TRUE pose against the target.
 
+Measured (see :func:`table`'s notes): compensation brings every plant back to the clean plant's
+accuracy — a large gain where the effect stalls the loop (reproduction a's 7 mm/s friction at λ = 3,
+backlash in orientation), a loss where a deadband had been filtering the camera noise near the target.
+
 Delay compensation in the prediction is not done (the effect sets here have no delay; the
 compensator lists a delay as ignored).
 
@@ -159,22 +163,32 @@ def _specs_text(specs: Sequence[EffectSpec]) -> str:
     return ", ".join(out)
 
 
-def table(rows: Sequence[Row], seeds: Sequence[int]) -> str:
+def table(rows: Sequence[Row], seeds: Sequence[int], duration_s: float = 10.0) -> str:
     lines = [
         "Issue 9 Beyond: identified effects fed back as command compensation, reproduction a (hexapod pose",
-        f"servoing, paper 000 Table 1 start, pose noise 0.5 mm / 1 mrad, {RATE_HZ:g} Hz, 10 s), TRUE pose vs target,",
+        f"servoing, paper 000 Table 1 start, pose noise 0.5 mm / 1 mrad, {RATE_HZ:g} Hz, {duration_s:g} s), TRUE pose vs target,",
         f"mean over the last {FINAL_WINDOW_S:g} s, mean of seeds {list(seeds)}. Compensator built from the IDENTIFIED effects",
         "(generate → CSV → diagnose); the plant has the TRUE ones. No delay compensation (no delay in these plants).",
         "",
-        f"{'plant (truth)':28s} {'identified':44s} {'λ':>3s} | {'pos mm: without':>15s} {'with':>6s} {'gain':>6s} | "
+        f"{'plant (truth)':28s} {'identified':46s} {'λ':>3s} | {'pos mm: without':>15s} {'with':>6s} {'gain':>6s} | "
         f"{'rot mrad: without':>17s} {'with':>6s} {'gain':>6s}",
     ]
     for r in rows:
         lines.append(
-            f"{r.plant:28s} {_specs_text(r.identified):44s} {r.gain:3g} | {r.pos_m[0] * 1e3:15.3f} "
+            f"{r.plant:28s} {_specs_text(r.identified):46s} {r.gain:3g} | {r.pos_m[0] * 1e3:15.3f} "
             f"{r.pos_m[1] * 1e3:6.3f} {r.pos_improvement * 100:5.0f}% | {r.rot_rad[0] * 1e3:17.3f} "
             f"{r.rot_rad[1] * 1e3:6.3f} {r.rot_improvement * 100:5.0f}%"
         )
+    lines += [
+        "",
+        "Compensation brings every plant back to the clean plant's accuracy (last rows), which is the camera noise's.",
+        "It wins where the effect stalls the loop: a deadband v0 stops a leg once λ·Δq < v0 (7 mm/s at λ = 3: ~2 mm",
+        "left, as paper 000's 1.7 mm: λ·(camera noise) is too small to dither the legs through it), and backlash",
+        "leaves the play's orientation error (both gains). It loses where the noise does dither the legs through a",
+        "deadband (2 mm/s, or 7 mm/s at λ = 8): the deadband then swallows the small noise-driven commands near the",
+        "target, better than the clean plant does, and compensation gives that jitter back. So: compensate backlash;",
+        "compensate a deadband when v0 is well above λ times the joint noise (there it stalls the loop).",
+    ]
     return "\n".join(lines)
 
 
