@@ -26,20 +26,10 @@ def parse_floats(text: str, option: str, count: int | None = None) -> np.ndarray
 
 
 def to_jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
+    """Plain-JSON copy (numpy → lists, non-finite floats → null); one definition, the session writer's."""
+    from jointfree.control.session import jsonable
+
+    return jsonable(obj)
 
 
 def print_json(obj: Any) -> None:
