@@ -667,10 +667,9 @@ class LockstepWorld:
         # Hold the simulator's bus lock across the steps (it is re-entrant): the background pump would
         # otherwise grab it between every two plant steps, for nothing.
         with w.simbus.lock:
-            while w.t_s < t_s - 1e-9:
-                t_before = w.t_s
-                w.step_until(t_before + w.dt_s)
-                self._collect(t_before)
+            # The world batches plant steps no drive needs to see one by one; ``on_step`` still gets the
+            # start time of every step (or batch), so the CAN tap stamps frames exactly as single steps did.
+            w.step_until(t_s, on_step=self._collect)
 
     def _collect(self, t_s: float) -> None:
         if self.tap is None:

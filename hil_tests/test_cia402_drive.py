@@ -16,6 +16,7 @@ from pathlib import Path
 import can
 import canopen
 import pytest
+from canopen import objectdictionary as odmod
 
 from jointfree.clock import VirtualClock
 from jointfree.drivers.axis import AxisScaling
@@ -482,6 +483,17 @@ def test_canopen_master_configures_the_drive_through_the_real_sdo_client(h: Harn
         assert h.drive.value(0x1A00, 0) == 1 and h.drive.value(0x1A00, 1) == 0x60410010
     finally:
         net.disconnect()
+    # The drive caches decoded values and drops only the written one on each write: after this whole
+    # SDO sequence every cached value must still be what a fresh decode of the dictionary gives.
+    d = h.drive
+    keys = [
+        (index, sub)
+        for index in d.od
+        for sub in ([0] if isinstance(d.od[index], odmod.ODVariable) else list(d.od[index].subindices))
+    ]
+    cached = {k: d.value(*k) for k in keys}
+    d._value_cache.clear()
+    assert cached == {k: d.value(*k) for k in keys}
 
 
 # -- real vendor dictionaries -----------------------------------------------------------------------

@@ -31,6 +31,7 @@ deterministic. What it implements, like a real drive:
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import copy
 import struct
@@ -234,6 +235,8 @@ class SimulatedCia402Drive:
         self._var_cache: dict[tuple[int, int], odmod.ODVariable | None] = {}
         self._value_cache: dict[tuple[int, int], int | None] = {}
         self._consumers_cache: list[tuple[int, int]] | None = None  # 0x1016 entries, cleared with it
+        self._event_flag = False  # a valid event-driven TPDO exists, for the PDO set _event_flag_for
+        self._event_flag_for: object = None
         self._local_set_data = self.node.set_data
         self.node.set_data = self._set_data  # type: ignore[method-assign]
         self.network: canopen.Network | None = None
@@ -350,8 +353,11 @@ class SimulatedCia402Drive:
         try:
             self._local_set_data(index, subindex, data, check_writable)
         finally:
-            self._value_cache.clear()
-            self._consumers_cache = None
+            # A write stores data_store[index][subindex] only: that one cached value is stale (the
+            # write callbacks may have cached its old value just before it was stored).
+            self._value_cache.pop((index, subindex), None)
+            if index == 0x1016:
+                self._consumers_cache = None
             if 0x1400 <= index <= 0x1BFF:
                 self._pdo_cache = None
 
@@ -621,6 +627,14 @@ class SimulatedCia402Drive:
             self._pdo_cache = (rx, tx)
         return self._pdo_cache
 
+    def _has_event_tpdos(self) -> bool:
+        """Whether a valid TPDO is event-driven (transmission type 254/255), cached with the PDOs."""
+        pdos = self._pdos()
+        if self._event_flag_for is not pdos:
+            self._event_flag = any(cfg.trans_type >= 254 for _n, cfg in pdos[1])
+            self._event_flag_for = pdos
+        return self._event_flag
+
     def _on_rpdo(self, n: int, cfg: _PdoConfig, data: bytes) -> None:
         need = sum(bits for _i, _s, bits in cfg.entries) // 8
         if len(data) < need:
@@ -856,16 +870,11 @@ class SimulatedCia402Drive:
             return []
         limit = len(times_s)
         if not self.silent:
-            if self.nmt_state == NMT_OPERATIONAL and any(
-                cfg.trans_type >= 254 for _n, cfg in self._pdos()[1]
-            ):
+            if self.nmt_state == NMT_OPERATIONAL and self._has_event_tpdos():
                 return []  # event-driven TPDOs depend on values that change every step
-            deadlines = self._deadlines()
-            if deadlines:
-                for i, now in enumerate(times_s):
-                    if any(due(now) for due in deadlines):
-                        limit = i
-                        break
+            for due in self._deadlines():
+                # Each test is monotone in time (False … False True …): the first True ends the span.
+                limit = min(limit, bisect.bisect_left(times_s, True, hi=limit, key=due))
         v = self._v_demand
         if isinstance(ramp, str):  # "hold"
             return [v] * limit

@@ -469,7 +469,7 @@ class HilWorld:
                 if on_step is not None:
                     on_step(t_before)
 
-    # Longest run of plant steps batched in one call (bounds the lag's (k+1, k, n) weight array).
+    # Longest run of plant steps batched in one call (0 or 1: every plant step through Plant.step).
     MAX_BATCH_STEPS = 64
 
     def _quiet_steps(self, t_s: float) -> int:
