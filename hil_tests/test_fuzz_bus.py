@@ -23,7 +23,7 @@ from jointfree.control.runner import rpdo_stop_frame
 from jointfree.errors import JointfreeError
 
 CASES: Counter[str] = Counter()
-KNOWN_SHORT_SDO_BUG = True
+KNOWN_SHORT_SDO_BUG = False  # fixed: the simulated drive ignores short SDO requests
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -460,6 +460,10 @@ class SimulatedCia402Drive:
         if self.nmt_state == NMT_STOPPED:
             return
         if can_id == 0x600 + self.id and not is_remote:
+            if len(data) != 8:
+                # CiA 301 SDO requests are always 8 bytes; a real drive ignores a shorter frame, whereas
+                # canopen's SdoServer would raise struct.error out of the simulation step.
+                return
             self.node.sdo.on_request(can_id, bytearray(data), self.clock.now())
             return
         if self.nmt_state != NMT_OPERATIONAL:
