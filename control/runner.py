@@ -1146,16 +1146,7 @@ def run_sim(
         summary = _summary(
             cfg.robot, robot, cfg.law, result, cfg.inject, lockstep, world, camera, wall0, clock
         )
-        summary["session"] = str(session_dir) if session_dir is not None else None
-        if session is not None:
-            session.finish(summary)
-        code = 1 if (result.stop is not None and result.stop.is_fault) else 0
-        return RunOutcome(
-            summary=summary,
-            result=result,
-            session_dir=str(session_dir) if session_dir else None,
-            exit_code=code,
-        )
+        return _finish_run(session, summary, result, session_dir)
     finally:
         if session is not None:
             session.close()
@@ -1176,6 +1167,17 @@ def pose_estimator(robot: ParallelRobot, setup: Any) -> Any:
             robot, setup.platform_T_cam, np.eye(4), eye_in_hand=True, base_T_pattern=setup.base_T_pattern
         )
     return PoseEstimator(robot, setup.base_T_cam, setup.platform_T_pattern)
+
+
+def _finish_run(session: Any, summary: dict[str, Any], result: Any, session_dir: Any) -> RunOutcome:
+    """Close the session with the summary; exit code 1 for a stop caused by a fault, else 0."""
+    summary["session"] = str(session_dir) if session_dir is not None else None
+    if session is not None:
+        session.finish(summary)
+    code = 1 if (result.stop is not None and result.stop.is_fault) else 0
+    return RunOutcome(
+        summary=summary, result=result, session_dir=str(session_dir) if session_dir else None, exit_code=code
+    )
 
 
 def _close_quietly(close: Callable[[], Any]) -> None:
@@ -1485,16 +1487,7 @@ def run_servo(
         result = loop.run()
         summary = _summary(robot.name, robot, setup.law_name, result, [], None, None, camera, wall0, clock)
         summary["setup"] = setup.source
-        summary["session"] = str(session_dir) if session_dir is not None else None
-        if session is not None:
-            session.finish(summary)
-        code = 1 if (result.stop is not None and result.stop.is_fault) else 0
-        return RunOutcome(
-            summary=summary,
-            result=result,
-            session_dir=str(session_dir) if session_dir else None,
-            exit_code=code,
-        )
+        return _finish_run(session, summary, result, session_dir)
     finally:
         if session is not None:
             session.close()
