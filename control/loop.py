@@ -420,8 +420,7 @@ class ServoLoop:
             while self.sup.stop is None:
                 self._cycle(t_end)
         except KeyboardInterrupt:
-            self.sup.trip("user", "interrupted", self.clock.now())
-            self._send_stop(self.sup.stop)
+            self._send_stop(self.sup.trip("user", "interrupted", self.clock.now()))
             raise
         finally:
             stop = self.sup.stop
@@ -614,8 +613,7 @@ class ServoLoop:
             and opt.converge_hold_s is not None
             and self._conv.held(now) >= opt.converge_hold_s - EPS_T
         ):
-            sup.trip("converged", f"at the target for {opt.converge_hold_s:g} s", now)
-            self._send_stop(sup.stop)
+            self._send_stop(sup.trip("converged", f"at the target for {opt.converge_hold_s:g} s", now))
         if sup.stop is None:
             # 7. Simulation: the world runs one period under the command just sent.
             self._advance(opt.period_s)

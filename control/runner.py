@@ -483,7 +483,11 @@ def load_setup(path: str, *, eds_dirs: Sequence[str] = ()) -> ServoSetup:
 
     from jointfree.control.laws import make_law, parse_gain
 
-    gain = parse_gain(gain_value, tuple(float(v) for v in adaptive) if adaptive is not None else None)
+    # ``adaptive`` was read as exactly 3 numbers (λ0, λ∞, k) above.
+    gain = parse_gain(
+        gain_value,
+        (float(adaptive[0]), float(adaptive[1]), float(adaptive[2])) if adaptive is not None else None,
+    )
     target_T = robot.pose(target_c)
     law = make_law(law_name, robot, camera_setup, target_T, gain=gain)  # refuses an uncontrollable law
     period = 1.0 / float(camera["fps"])
