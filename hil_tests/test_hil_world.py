@@ -11,6 +11,7 @@ import itertools
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -120,7 +121,7 @@ def test_same_seed_same_run_with_frame_loss(make_rig: Callable[..., Rig]) -> Non
     assert runs[0][1] == runs[1][1] > 0
 
 
-def test_true_pose_follows_the_true_geometry(make_rig: Callable[..., Rig]) -> None:
+def test_true_pose_follows_the_true_geometry(make_rig: Callable[..., Rig], real_data_dir: Path) -> None:
     r = make_rig(truth="real")
     _run(r, np.tile([0.002, -0.002, 0.004, 0.0, 0.002, -0.004], (20, 1)))
     T = r.world.true_pose()

@@ -54,7 +54,7 @@ def test_real_truth_differs_from_nominal(hexapod: ParallelRobot, real_data_dir: 
     np.testing.assert_allclose(plant.truth.ikm(plant.true_pose()), plant.q, atol=1e-9)
 
 
-def test_real_truth_only_for_its_hexapod() -> None:
+def test_real_truth_only_for_its_hexapod(real_data_dir: Path) -> None:
     with pytest.raises(ConfigError, match="only for the hexapod"):
         Plant(load_robot("cable_planar"), truth="real")
 
