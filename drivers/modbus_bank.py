@@ -116,6 +116,7 @@ class ModbusBank:
         baudrate: int | None = None,
         timeout_s: float = 0.2,
         retries: int = 1,
+        allow_remote: bool = False,
     ) -> None:
         if not axes:
             raise ConfigError("ModbusBank", "axes", "no axes given")
@@ -134,15 +135,17 @@ class ModbusBank:
         self.timeout_s = float(timeout_s)
         self.client: ModbusTcpClient | ModbusSerialClient
         if transport == "tcp":
-            # The project's network rule: loopback only (a gateway on another host is a deployment
-            # choice the lead must allow explicitly; see the report).
+            # The project's network rule: loopback by default. A Modbus TCP gateway on the machine's LAN
+            # is a deployment choice that must be made explicitly (``allow_remote=True``).
             try:
                 loop = ipaddress.ip_address(host).is_loopback
             except ValueError:
                 loop = host == "localhost"
-            if not loop:
+            if not loop and not allow_remote:
                 raise ConfigError(
-                    "ModbusBank", "host", f"only loopback addresses are allowed here, got {host!r}"
+                    "ModbusBank",
+                    "host",
+                    f"only loopback addresses are allowed unless allow_remote is set, got {host!r}",
                 )
             self.client = ModbusTcpClient(
                 host, port=port, timeout=timeout_s, retries=retries, reconnect_delay=0
