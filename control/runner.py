@@ -790,36 +790,33 @@ class RenderedLegVision:
 
         seg0 = robot.leg_segments(robot.home_T)
         inv = inverse_pose(robot.home_T)
-        self.plate_outline = plate_outline_for(
-            setup, seg0[:, 1] @ inv[:3, :3].T + inv[:3, 3], 2.0 * robot.leg_radius_m
-        )
+        outline = plate_outline_for(setup, seg0[:, 1] @ inv[:3, :3].T + inv[:3, 3], 2.0 * robot.leg_radius_m)
+        self.plate_pattern = np.column_stack([outline, np.zeros(len(outline))])  # (k, 3), pattern frame
+        self.cam_T_base = inverse_pose(setup.base_T_cam)  # the camera is fixed: once, not every frame
 
-    def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from jointfree.control.kinematics.base import inverse_pose
+    def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Model limb normals (n, 2, 3), their normalized image extents (n, 2, 2, 2) and the leg axis
+        segments (n, 2, 3), all in the camera frame, at the pose estimate ``T``."""
         from jointfree.vision.lines import limb_normals, limb_segments, transform_lines
 
-        cam_T_base = inverse_pose(self.setup.base_T_cam)
+        cam_T_base = self.cam_T_base
         u, h = self.robot.leg_lines(T)
         u_c, h_c = transform_lines(cam_T_base, u, h)
         normals = limb_normals(u_c, h_c, self.robot.leg_radius_m)  # (n, 2, 3)
-        seg = self.robot.leg_segments(T)
-        P0 = seg[:, 0] @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
-        P1 = seg[:, 1] @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
-        limbs = limb_segments(P0, P1, self.robot.leg_radius_m)  # (n, 2, 2, 3): per edge, two 3-D end points
+        seg_cam = self.robot.leg_segments(T) @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+        limbs = limb_segments(seg_cam[:, 0], seg_cam[:, 1], self.robot.leg_radius_m)  # (n, 2, 2, 3)
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = limbs[..., :2] / limbs[..., 2:3]
-        return normals, xy
+        return normals, xy, seg_cam
 
-    def _visible_sites(self, T: np.ndarray, edges: np.ndarray, extents: np.ndarray) -> np.ndarray:
+    def _visible_sites(
+        self, T: np.ndarray, seg_cam: np.ndarray, edges: np.ndarray, extents: np.ndarray
+    ) -> np.ndarray:
         """Tracker sites not hidden by a nearer leg or by the plate, at the pose estimate ``T``."""
-        from jointfree.control.kinematics.base import inverse_pose
         from jointfree.vision.edge_tracker import visible_site_mask
 
-        cam_T_base = inverse_pose(self.setup.base_T_cam)
-        seg_cam = self.robot.leg_segments(T) @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
         cam_T_pattern = self.setup.cam_T_pattern(T)
-        plate = np.column_stack([self.plate_outline, np.zeros(len(self.plate_outline))])
-        plate_cam = plate @ cam_T_pattern[:3, :3].T + cam_T_pattern[:3, 3]
+        plate_cam = self.plate_pattern @ cam_T_pattern[:3, :3].T + cam_T_pattern[:3, 3]
         return visible_site_mask(self.setup.model, seg_cam, edges, extents, occluders_cam=[plate_cam])
 
     def __call__(self, frame: Any) -> Any:
@@ -833,7 +830,7 @@ class RenderedLegVision:
         law = self.law_ref[0] if self.law_ref else None
         T_est = getattr(law, "_T_est", None)
         T = T_est if T_est is not None else self.T_guess
-        model_n, extents = self._model_edges(T)
+        model_n, extents, seg_cam = self._model_edges(T)
         n = self.robot.n_legs
         pred = model_n.copy()
         fresh = np.ones((n, 2), dtype=bool)
@@ -842,7 +839,7 @@ class RenderedLegVision:
             fresh = ~self.last_valid
         flat_pred = pred.reshape(-1, 3)
         flat_ext = extents.reshape(-1, 2, 2)
-        mask = self._visible_sites(T, flat_pred, flat_ext)
+        mask = self._visible_sites(T, seg_cam, flat_pred, flat_ext)
         if np.any(fresh):
             res = self.tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1), site_mask=mask)
         else:

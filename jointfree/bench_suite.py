@@ -535,7 +535,7 @@ def bench_tracker_vs_fullframe(quick: bool) -> dict[str, Any]:
     geometry = RenderedLegVision(robot, setup, [], poses[0])  # its model edges: truth at the true pose
     truth = []
     for T, f in zip(poses, frames):
-        _, ext = geometry._model_edges(T)
+        _, ext, _ = geometry._model_edges(T)
         truth.append(
             (f.measurement.edges.reshape(-1, 3), f.measurement.edge_valid.reshape(-1), ext.reshape(-1, 2, 2))
         )
