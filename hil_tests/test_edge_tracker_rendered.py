@@ -3,13 +3,23 @@ hexapod and the Par4 at 1024×768, against the exact features of the geometric c
 
 Edge accuracy is measured in pixels over each edge's visible extent: the distance between the tracked
 and the true limb line at the two projected ends of the limb segment. Measured (6 poses each, default
-appearance = textured background, Lambert shading, 1 DN noise): hexapod ≤ 0.22 px, Par4 ≤ 0.36 px
-(its legs are only ~10 px wide); flat-shaded Par4 ≤ 0.07 px.
+appearance = textured background, Lambert shading, 1 DN noise): hexapod median 0.066 / max 0.18 px,
+Par4 median 0.16 / max 0.24 px (its legs are only 8–12 px wide); flat-shaded (no shading, plain
+background, no noise): median 0.003 px for both, max 0.20 px (hexapod, a half-hidden edge) and
+0.024 px (Par4).
 
 Leg directions from eq 8 amplify edge errors by 1/sinθ = ‖h‖/R: ≈ 45–65 for the hexapod's default
-view and ≈ 55–210 for the Par4's (R = 0.01 m legs far from the camera), so the 1 mrad target of the
-issue is out of reach at these views for any edge detector (Par4: it would need ≈ 0.005 px edges).
-That target is kept below as a strict xfail with the measured numbers, not hidden.
+view and ≈ 30–220 for the Par4's (R = 0.01 m legs far from the camera). In image terms the depth tilt
+of a leg comes from the taper between its two limbs, so its error is about (edge error) × f /
+(leg width × leg length, px): 1 mrad needs ≈ 0.02 px edges on the hexapod and ≈ 0.005 px on the Par4.
+Measured: hexapod median 3.6 / max 13 mrad, Par4 median 21 / max 78 mrad; even flat-shaded (edges at
+0.003 px) the Par4 reaches 7 mrad, which is the geometry, not the tracker. With Lambert shading the
+edge error is a bias (each limb found ≈ 0.03 px (hexapod) / 0.12 px (Par4) off, from the steep
+brightness rise just inside a shaded limb): a limb-shading term in the sub-pixel model is nearly
+collinear with the edge offset over a ±4 px window, and trading it for the offset made the fit worse,
+not better. Closer views help the hexapod only partly (the same tracker at 0.4–0.6 of the default
+distance, most legs cut by the image border: median 0.5–1.4 mrad, max 5–11 mrad; Par4 still 6–8
+mrad median). So the 1 mrad target is kept below as a strict xfail with the measured numbers.
 """
 
 from __future__ import annotations
@@ -94,12 +104,28 @@ def test_rendered_leg_edges_are_accurate_and_none_is_silently_wrong(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="1 mrad needs ≈0.02 px (hexapod) / 0.005 px (Par4) edges at the default views; measured max 15 / 80 mrad, median 3.4 / 19 mrad",
+    reason="1 mrad needs ≈0.02 px (hexapod) / 0.005 px (Par4) edges at the default views; measured median 3.6 / 21 mrad, max 13 / 78 mrad",
 )
 @pytest.mark.parametrize("name", ["gough_stewart", "par4"])
 def test_rendered_leg_directions_within_1_mrad(name: str) -> None:
     worst = max(float(np.nanmax(f["dir_rad"])) for f in _run(name, None))
     assert worst < 1e-3, f"{name}: direction error {worst * 1e3:.1f} mrad"
+
+
+@pytest.mark.parametrize(
+    ("name", "options", "median_mrad", "max_mrad"),
+    [("gough_stewart", None, 5.0, 20.0), ("gough_stewart", FLAT, 1.0, 20.0), ("par4", None, 30.0, 100.0)],
+)
+def test_rendered_leg_directions_as_measured(
+    name: str, options: RenderOptions | None, median_mrad: float, max_mrad: float
+) -> None:
+    """What the tracker reaches on directions (eq 8), as a guard against regressions: measured hexapod
+    median 3.6 / max 13 mrad; flat-shaded hexapod median 0.6 mrad (unbiased edges: the 1 mrad target
+    holds in the median; the worst legs are half hidden by the plate); Par4 median 21 / max 78 mrad."""
+    dirs = np.concatenate([f["dir_rad"] for f in _run(name, options)])
+    assert np.isfinite(dirs).sum() >= 0.8 * dirs.size  # most legs have both limbs
+    assert float(np.nanmedian(dirs)) < median_mrad * 1e-3
+    assert float(np.nanmax(dirs)) < max_mrad * 1e-3
 
 
 @pytest.mark.parametrize("fraction", [0.4, 1.1])

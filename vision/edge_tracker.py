@@ -5,13 +5,19 @@ measurement), sites are sampled along the predicted edge inside the image; at ea
 read along the edge normal over ±``search_px`` (bilinear, averaged over three parallel profiles to
 smooth along the edge), the derivative of the profile is taken, and its strongest local extremum of the
 expected polarity becomes the candidate edge point. Sub-pixel position: by default a blurred step with
-its own linear trend on each side is fitted to the profile around the peak (precomputed projectors,
-one blur per edge chosen from a small set) — the derivative peak alone leans towards a leg's shading
-by ~0.1 px; ``subpixel="parabola"`` keeps the classic parabola through the peak. Each edge is then
-fitted robustly: RANSAC over the candidates (at most one point per site), then least squares on the
-inliers with a band tightened to 3 σ of their scatter. Candidate points are undistorted first, so the
-fit is a straight line in normalized coordinates and its result is directly the interpretation-plane
-normal n (camera frame).
+its own linear trend on each side is fitted to the profile around the peak (precomputed orthonormal
+bases, one blur per edge chosen from a small set) — the derivative peak alone leans towards a leg's
+shading by ~0.1 px; ``subpixel="parabola"`` keeps the classic parabola through the peak. Candidate
+points are undistorted first and expressed in the predicted line's own frame (t along it, d across
+it, px), so that each edge's fit is a straight-line regression d = α + β·t — exact for a line in
+normalized coordinates, whose result is directly the interpretation-plane normal n (camera frame):
+RANSAC over the candidates (at most one point per site), then least squares on the inliers with a
+band tightened to 3 σ of their scatter.
+
+Cost: every frame is a fixed number of whole-array operations over all sites of all edges — one
+``cv2.remap`` for every profile sample, one matrix product scoring every sub-pixel offset of every
+site, vectorized fits — laid out profile-position-first so that numpy reduces whole rows. No Python
+loop runs over sites or over tracked edges (only over the lost ones, to say why).
 
 A fit is only reported valid when it is well supported — enough inlier sites, a large enough inlier
 ratio (against the sites predicted visible) and extent along the edge (against every site in
@@ -21,7 +27,10 @@ edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's l
 (LSD) on a box around the lost edges' predicted extents (the full frame without extents) to find a lost
 edge again from segments near its prediction, and re-tracks it; an edge LSD failed to find is only
 tracked from its prediction for the next ``reacquire_every`` frames (LSD costs ~50 ms full-frame).
-:func:`visible_site_mask` gives the sites the model predicts visible, for ``track``'s ``site_mask``.
+:func:`visible_site_mask` gives the sites the model predicts visible, for ``track``'s ``site_mask``;
+an edge too little of which is predicted visible to pass the checks (:func:`measurable_edges`) is out
+of sight, not lost, and LSD is never run for it (the plate hiding a back leg would otherwise cost an
+LSD search every ``reacquire_every`` frames, for ever).
 
 :class:`LegEdgeTracker` tracks both limbs of every leg and builds the :class:`Measurement`; from the
 model it also knows which sites a nearer leg (or a given occluder such as the platform plate) hides
@@ -154,6 +163,19 @@ class EdgeTrackResult:
         }
 
 
+def measurable_edges(site_mask: Any, params: EdgeTrackerParams) -> np.ndarray:
+    """(m,) bool: the edges whose visible sites (``site_mask`` (m, K), e.g. :func:`visible_site_mask`)
+    could pass :meth:`EdgeTracker.track`'s checks at all — at least ``min_inliers`` of them, spanning
+    at least ``min_extent_ratio`` of the edge. The others are predicted hidden: not lost, out of sight."""
+    vis = np.asarray(site_mask, dtype=bool)
+    vis = vis.reshape(vis.shape[0], -1)
+    K = vis.shape[1]
+    first = np.argmax(vis, axis=1)
+    last = K - 1 - np.argmax(vis[:, ::-1], axis=1)
+    span = (last - first) / max(K - 1, 1)
+    return (vis.sum(axis=1) >= params.min_inliers) & (span >= params.min_extent_ratio)
+
+
 def _unit2(v: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         return v / np.linalg.norm(v, axis=-1, keepdims=True)
@@ -179,7 +201,7 @@ _WIN = 4  # half-window of the step model, samples
 # σ of the edge blur in a profile, px: the pixel box ⊗ bilinear sampling alone give ≈ 0.55; a real lens
 # (or the simulator's optics) adds 0.5–1 px. Each edge picks the σ that fits its sites best.
 _BLURS_PX = (0.55, 0.9, 1.4)
-_BLUR_REFRESH = 30  # frames between full blur choices
+_BLUR_REFRESH = 30  # frames between two choices of each edge's blur
 
 
 def _step_grid(step_px: float) -> np.ndarray:
@@ -187,22 +209,21 @@ def _step_grid(step_px: float) -> np.ndarray:
     return np.linspace(-0.8, 0.8, 9) * step_px
 
 
-def _step_model_projectors(step_px: float) -> np.ndarray:
-    """(B, G, 2W+1, 2W+1) residual projectors I − A A⁺ of the step model, for each edge blur σ of
-    _BLURS_PX and each offset δ of the grid."""
+def _step_model_bases(step_px: float) -> np.ndarray:
+    """(2W+1, B·G·4) orthonormal bases of the step model, one (2W+1, 4) block per edge blur σ of
+    _BLURS_PX and offset δ of the grid, side by side: a window p fits the model (δ, σ) with residual
+    ‖p‖² − ‖Uᵀp‖², so that one matrix product scores every blur and offset of every site at once."""
     from math import erf, sqrt
 
     t = np.arange(-_WIN, _WIN + 1) * step_px
-    out = []
+    blocks = []
     for sigma in _BLURS_PX:
-        per = []
         for d in _step_grid(step_px):
             x = t - d
             phi = np.array([0.5 * (1.0 + erf(v / (sigma * sqrt(2.0)))) for v in x])
             A = np.column_stack([np.ones_like(x), np.minimum(x, 0.0), np.maximum(x, 0.0), phi])
-            per.append(np.eye(len(t)) - A @ np.linalg.pinv(A))
-        out.append(per)
-    return np.asarray(out, dtype=np.float32)
+            blocks.append(np.linalg.qr(A)[0])
+    return np.ascontiguousarray(np.concatenate(blocks, axis=1))
 
 
 def _sites_on(ends: np.ndarray, K: int) -> np.ndarray:
@@ -245,6 +266,7 @@ class EdgeTracker:
         self._frame = 0
         self._lsd_failed: np.ndarray | None = None  # (m,) frame of each edge's last failed LSD search
         self.reacquire_every = 10
+        self.lsd_runs = 0  # how many times :meth:`reacquire` ran the line segment detector
 
     def _set_steps(self, search_px: int) -> None:
         h = self.params.step_px
@@ -254,9 +276,18 @@ class EdgeTracker:
         # the derivative and the step-model window.
         self._steps = np.arange(-n - _PAD, n + _PAD + 1, dtype=float) * h
         self._steps32 = self._steps.astype(np.float32)
+        self._grid = _step_grid(h)
+        self._n_grid = len(self._grid)
         if self.params.subpixel == "step":
-            self._step_Q = _step_model_projectors(h)
-            self._step_QT = np.ascontiguousarray(self._step_Q.transpose(0, 1, 3, 2))
+            U = _step_model_bases(h)  # (L, B·G·4), columns (σ, δ, basis vector)
+            L_ = U.shape[0]
+            # Rows (basis vector, σ, δ): the squared projections then sum over the first axis.
+            self._step_UT = np.ascontiguousarray(U.reshape(L_, -1, 4).transpose(2, 1, 0).reshape(-1, L_))
+            # The same per blur, (4·G, L) each, for frames where each edge keeps its blur.
+            UT4 = self._step_UT.reshape(4, len(_BLURS_PX), -1, L_)
+            self._step_UT_blur = [
+                np.ascontiguousarray(UT4[:, b].reshape(-1, L_)) for b in range(len(_BLURS_PX))
+            ]
 
     def reset(self) -> None:
         """Forget the learned polarities and blurs (e.g. after re-initializing from the model)."""
@@ -330,7 +361,10 @@ class EdgeTracker:
         pol: np.ndarray,
         limit_px: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Candidate edge points along each site's normal.
+        """Candidate edge points along each site's normal, all sites of all edges at once.
+
+        Arrays are laid out profile-position-first, (S, M) for M = m·K sites: every step is then an
+        operation on whole rows, which numpy vectorizes (reductions over a short last axis do not).
 
         Returns cand_px (m, K, C, 2), cand_ok (m, K, C) bool, cand_sign (m, K, C) contrast signs.
         """
@@ -339,70 +373,83 @@ class EdgeTracker:
         M = m * K
         steps = self._steps32
         S = len(steps)
-        okf = ok.reshape(-1)
+        okf = ok.reshape(M)
         b = px.reshape(M, 2).astype(np.float32)
         b[~okf] = 0.0
         nv = nrm.reshape(M, 2).astype(np.float32)
         tv = tan.reshape(M, 2).astype(np.float32)
-        # Sample positions (M, 3 parallel profiles, S steps): site + step·normal + offset·tangent.
-        mapx = (b[:, 0, None, None] + _OFFS32[None, :, None] * tv[:, 0, None, None]) + steps * nv[
-            :, 0, None, None
-        ]
-        mapy = (b[:, 1, None, None] + _OFFS32[None, :, None] * tv[:, 1, None, None]) + steps * nv[
-            :, 1, None, None
-        ]
-        prof = cv2.remap(
-            img, mapx.reshape(-1, S), mapy.reshape(-1, S), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-        )
-        prof = prof.reshape(M, 3, S).sum(axis=1, dtype=np.float32)  # 3× the mean profile
-        # Derivative of the [1 2 1]-smoothed profile, per px: (2 (I₊₁ − I₋₁) + (I₊₂ − I₋₂)) / 8, /3 for the sum.
-        h = self.params.step_px
-        if self.params.smooth_across:
-            g = (2.0 * (prof[:, 3:-1] - prof[:, 1:-3]) + (prof[:, 4:] - prof[:, :-4])) * np.float32(
-                1.0 / (24.0 * h)
-            )
+        # Sample positions (S steps, 3 parallel profiles, M sites): site + step·normal + offset·tangent.
+        offs = _OFFS32
+        P = len(offs)
+        maps = []
+        for c in (0, 1):
+            mp = np.empty((S, P, M), np.float32)
+            np.multiply(steps[:, None, None], nv[:, c], out=mp)
+            mp += b[:, c] + offs[:, None] * tv[:, c]
+            maps.append(mp.reshape(S, P * M))
+        raw = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        raw3 = raw.reshape(S, P, M)
+        prof = raw3[:, 0].astype(np.float32)  # (S, M): P× the mean profile
+        for j in range(1, P):
+            prof += raw3[:, j]
+        if P != 3:
+            prof *= np.float32(3.0 / P)  # the thresholds are set for the sum of three
+        h = p.step_px
+        # Derivative per px (g[k] at profile index k + 2): the central difference, or that of the
+        # [1 2 1]-smoothed profile, (2 (I₊₁ − I₋₁) + (I₊₂ − I₋₂)) / 8; /3 for the sum of three profiles.
+        if p.smooth_across:
+            g = (2.0 * (prof[3:-1] - prof[1:-3]) + (prof[4:] - prof[:-4])) * np.float32(1.0 / (24.0 * h))
         else:
-            g = (prof[:, 3:-1] - prof[:, 1:-3]) * np.float32(1.0 / (6.0 * h))
-        polf = pol.reshape(M, 1).astype(np.float32)
-        score = g * polf + np.abs(g) * (polf == 0)
-        # Local maxima above the contrast threshold, within ±search (g[k] is at profile index k + 2).
-        inner = score[:, 1:-1]
-        is_peak = (inner >= score[:, :-2]) & (inner > score[:, 2:]) & (inner >= p.min_contrast)
-        lo = _PAD - 3  # inner[k] ↔ profile index k + 3; search positions are profile _PAD … _PAD + 2n
-        is_peak[:, :lo] = False
-        is_peak[:, lo + 2 * self._n_search + 1 :] = False
+            g = (prof[3:-1] - prof[1:-3]) * np.float32(1.0 / (6.0 * h))
+        polf = pol.reshape(M).astype(np.float32)
+        score = np.where(polf == 0, np.abs(g), g * polf)
+        # Local maxima above the contrast threshold within ±search: rows lo … lo + 2n of score[1:-1]
+        # (profile indices _PAD − n … _PAD + n, i.e. steps −n … +n).
+        n = self._n_search
+        lo = _PAD - 3
+        inner = score[1 + lo : 2 + lo + 2 * n]
+        is_peak = (
+            (inner >= score[lo : 1 + lo + 2 * n])
+            & (inner > score[2 + lo : 3 + lo + 2 * n])
+            & (inner >= p.min_contrast)
+        )
         if limit_px is not None:
             # Per-edge search limit (e.g. under half a thin leg's width, so an edge cannot jump to the
-            # leg's other limb): positions of inner[k] are steps[k + 3].
-            pos = np.abs(self._steps32[3 : 3 + inner.shape[1]])
-            lim = np.repeat(np.asarray(limit_px, dtype=np.float32), K)[:, None]
-            is_peak &= pos[None, :] <= lim
+            # leg's other limb).
+            pos = np.abs(steps[_PAD : _PAD + 2 * n + 1])
+            lim = np.repeat(np.asarray(limit_px, dtype=np.float32), K)
+            is_peak &= pos[:, None] <= lim
         masked = np.where(is_peak, inner, -np.inf)
         C = p.candidates_per_site
-        rows = np.arange(M)[:, None]
-        idx = np.argmax(masked, axis=1)[:, None] if C == 1 else np.argpartition(-masked, C - 1, axis=1)[:, :C]
-        val = masked[rows, idx]
-        cand_ok = (val > -np.inf) & okf[:, None]
-        gi = idx + 1  # score index of the peak; its profile index is gi + 2
+        cols = np.arange(M)
+        idx = masked.argmax(axis=0)[None] if C == 1 else np.argpartition(-masked, C - 1, axis=0)[:C]
+        cand_ok = (masked[idx, cols] > -np.inf) & okf  # (C, M)
+        gi = idx + 1 + lo  # score index of the peak; its profile index is gi + 2
         if p.subpixel == "step":
-            s_pos = self._steps[gi + 2] + self._step_refine(prof, gi + 2, rows)
+            delta = self._step_refine(prof, gi + 2, cand_ok)
         else:
-            s_pos = self._steps[gi + 2] + self._parabola(score, gi, rows)
-        cand = px.reshape(M, 1, 2) + s_pos[..., None] * nrm.reshape(M, 1, 2)
-        sign = np.sign(g[rows, gi])
-        return cand.reshape(m, K, C, 2), cand_ok.reshape(m, K, C), sign.reshape(m, K, C)
+            delta = self._parabola(score, gi)
+        s_pos = steps[gi + 2] + delta  # (C, M) px along the normal
+        cand = px.reshape(1, M, 2) + s_pos[..., None] * nrm.reshape(1, M, 2)  # (C, M, 2)
+        sign = np.sign(g[gi, cols])
+        return (
+            cand.transpose(1, 0, 2).reshape(m, K, C, 2),
+            cand_ok.T.reshape(m, K, C),
+            sign.T.reshape(m, K, C),
+        )
 
-    def _parabola(self, score: np.ndarray, gi: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Sub-pixel offset (px) of the derivative peak: a parabola through it and its neighbours,
-        optionally after removing a linear baseline (``detrend``)."""
+    def _parabola(self, score: np.ndarray, gi: np.ndarray) -> np.ndarray:
+        """Sub-pixel offset (px) of the derivative peak ``gi`` (C, M) of ``score`` (S', M): a parabola
+        through it and its neighbours, optionally after removing a linear baseline (``detrend``)."""
         p = self.params
-        g0, gm, gp = score[rows, gi], score[rows, gi - 1], score[rows, gi + 1]
+        cols = np.arange(score.shape[1])
+        g0, gm, gp = score[gi, cols], score[gi - 1, cols], score[gi + 1, cols]
         if p.detrend:
             # The local slope of the profile on each side of the edge (shading of the leg, background
             # texture): a linear baseline through the derivative 3 samples before and after the peak.
-            last = score.shape[1] - 1
-            b_lo = score[rows, np.clip(gi - 3, 0, last)]
-            b_hi = score[rows, np.clip(gi + 3, 0, last)]
+            last = score.shape[0] - 1
+            b_lo = score[np.clip(gi - 3, 0, last), cols]
+            b_hi = score[np.clip(gi + 3, 0, last), cols]
             slope = (b_hi - b_lo) / 6.0
             mid = 0.5 * (b_lo + b_hi)
             gm, g0, gp = gm - (mid - slope), g0 - mid, gp - (mid + slope)
@@ -411,126 +458,126 @@ class EdgeTracker:
             delta = np.clip(np.where(den < 0, 0.5 * (gm - gp) / den, 0.0), -0.5, 0.5)
         return np.asarray(delta * p.step_px)
 
-    def _step_refine(self, prof: np.ndarray, j0: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """Sub-pixel edge offset (px, from profile sample ``j0``) by fitting, in a ±_WIN window, a
-        blurred step with its own straight-line trend on each side: I(t) = a + b₁·min(t−δ, 0) +
-        b₂·max(t−δ, 0) + c·φ(t−δ). For each δ of a grid the other four unknowns are linear, so the
-        residual is ‖Q_δ p‖² with precomputed projectors; a parabola through the best three grid values
-        gives δ. The blur σ of φ is chosen per edge from a small set. Unlike the derivative peak, this
-        is not pulled by the shading inside a leg."""
+    def _step_refine(self, prof: np.ndarray, j0: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Sub-pixel edge offset (px, from profile sample ``j0`` (C, M) of ``prof`` (S, M)) by fitting,
+        in a ±_WIN window, a blurred step with its own straight-line trend on each side: I(t) = a +
+        b₁·min(t−δ, 0) + b₂·max(t−δ, 0) + c·φ(t−δ). For each δ of a grid and blur σ of φ the four
+        unknowns are linear: the residual is ‖p‖² − ‖Uᵀp‖² with precomputed orthonormal bases U, all
+        (σ, δ) of all candidates in one matrix product. One blur per edge (the optics blur is shared
+        along an edge: its candidates' best summed fit), then a parabola through the best three grid
+        values gives δ. Unlike the derivative peak, this is not pulled by the shading inside a leg.
+        ``ok`` (C, M): the candidates that count for the blur choice."""
+        C_, M_ = j0.shape
+        N = C_ * M_
         offs = np.arange(-_WIN, _WIN + 1)
-        win = prof[rows[..., None], j0[..., None] + offs]  # (M, C, 2W+1)
-        Bn, G = self._step_Q.shape[:2]
-        M_, C_, L_ = win.shape
+        cols = np.tile(np.arange(M_), C_)
+        win = prof[j0.reshape(1, N) + offs[:, None], cols].astype(np.float64)  # (L, N)
+        win -= win.mean(axis=0)  # the constant is in the model: better conditioned
+        Bn, G = len(_BLURS_PX), self._n_grid
         K = self.params.sites_per_edge
         m = M_ // K
-        cached = (
-            self._blur_edge is not None and self._blur_edge.shape == (m,) and self._blur_age < _BLUR_REFRESH
-        )
-        if not cached:
-            # Residuals for every blur and offset: win @ Qᵀ, (B, G, M·C, 2W+1) → squared norms.
-            r = np.matmul(win.reshape(1, 1, M_ * C_, L_), self._step_QT)
-            res = np.einsum("bgni,bgni->bgn", r, r).reshape(Bn, G, M_, C_)
-            # One blur per edge (the optics blur is shared along an edge): its sites' best summed fit.
-            best_fit = res.min(axis=1)  # (B, M, C)
-            per_edge = np.nan_to_num(best_fit, nan=np.inf).reshape(Bn, m, K, C_).sum(axis=(2, 3))
-            b_edge = np.argmin(per_edge, axis=0)  # (m,)
-            b_site = np.repeat(b_edge, K)[:, None].repeat(C_, axis=1)  # (M, C)
-            mi, ci = np.indices((M_, C_))
-            curve = res[b_site, :, mi, ci]  # (M, C, G)
+        energy = (win * win).sum(axis=0)
+        chosen = self._blur_edge
+        if chosen is None or chosen.shape != (m,) or self._blur_age >= _BLUR_REFRESH:
+            P = (self._step_UT @ win).reshape(4, Bn * G, N)
+            res = (energy - (P * P).sum(axis=0)).reshape(Bn, G, N)
+            best = res.min(axis=1) * ok.reshape(N)  # (B, N)
+            b_edge = np.argmin(best.reshape(Bn, C_, m, K).sum(axis=(1, 3)), axis=0)  # (m,)
+            b_site = np.tile(np.repeat(b_edge, K), C_)
+            curve = np.take_along_axis(res, b_site[None, None, :], axis=0)[0]  # (G, N)
             self._blur_edge, self._blur_age = b_edge, 0
         else:
-            # The blur does not change from frame to frame: only the chosen one, refreshed now and then.
-            assert self._blur_edge is not None
+            # The optics blur does not change from frame to frame: only each edge's own, chosen afresh
+            # every _BLUR_REFRESH frames (and after a reset or a re-acquisition).
             self._blur_age += 1
-            b_flat = np.repeat(self._blur_edge, K * C_)
-            flat = win.reshape(M_ * C_, L_)
-            curve_flat = np.empty((M_ * C_, G), dtype=np.float32)
-            for b in np.unique(b_flat):
-                sel = np.flatnonzero(b_flat == b)
-                r = np.matmul(flat[sel][None], self._step_QT[b])  # (G, n_sel, 2W+1)
-                curve_flat[sel] = np.einsum("gni,gni->ng", r, r)
-            curve = curve_flat.reshape(M_, C_, G)
-        k = np.clip(np.argmin(curve, axis=-1), 1, G - 2)
-        r0 = np.take_along_axis(curve, k[..., None], -1)[..., 0]
-        rm = np.take_along_axis(curve, k[..., None] - 1, -1)[..., 0]
-        rp = np.take_along_axis(curve, k[..., None] + 1, -1)[..., 0]
+            used = np.unique(chosen)
+            if len(used) == 1:
+                P = (self._step_UT_blur[int(used[0])] @ win).reshape(4, G, N)
+                curve = energy - (P * P).sum(axis=0)
+            else:
+                b_site = np.tile(np.repeat(chosen, K), C_)
+                curve = np.empty((G, N))
+                for b in used:
+                    sel = np.flatnonzero(b_site == b)
+                    P = (self._step_UT_blur[int(b)] @ win[:, sel]).reshape(4, G, len(sel))
+                    curve[:, sel] = energy[sel] - (P * P).sum(axis=0)
+        k = np.clip(np.argmin(curve, axis=0), 1, G - 2)
+        n_idx = np.arange(N)
+        r0, rm, rp = curve[k, n_idx], curve[k - 1, n_idx], curve[k + 1, n_idx]
         den = rm - 2.0 * r0 + rp
         with np.errstate(invalid="ignore", divide="ignore"):
             frac = np.clip(np.where(den > 0, 0.5 * (rm - rp) / den, 0.0), -0.5, 0.5)
-        grid = _step_grid(self.params.step_px)
-        return np.asarray(grid[k] + frac * (grid[1] - grid[0]))
+        grid = self._grid
+        return np.asarray(grid[k] + frac * (grid[1] - grid[0])).reshape(C_, M_)
 
     # -- fitting ------------------------------------------------------------------------------
-    def _fit(self, xy: np.ndarray, ok: np.ndarray, K: int, C: int) -> tuple[np.ndarray, np.ndarray]:
-        """Robust line fits, vectorized over edges.
+    def _fit(
+        self, t: np.ndarray, d: np.ndarray, ok: np.ndarray, K: int, C: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Robust line fits in each predicted line's own frame, vectorized over edges.
 
-        Args: xy (m, K*C, 2) normalized candidate points, ok (m, K*C).
-        Returns lines (m, 3) (a, b, c) with (a, b) unit in normalized coordinates (NaN where no fit) and
-        inlier (m, K*C) bool (at most one candidate per site).
+        Each candidate is (t, d): its position along the predicted line and its signed distance to it,
+        px (normalized coordinates × pixel scale). A line near the prediction is d = α + β·t exactly, so
+        each fit is a straight-line regression of d on t — distances are measured along the search
+        normal, where the candidates' errors are. RANSAC over point pairs (at most one point per site
+        counts), then weighted least squares on the inliers, with the band tightened to 3 σ of their
+        scatter (σ from the median distance, never under ``min_inlier_px``).
+
+        Args: t, d (m, K*C) px; ok (m, K*C) usable candidates.
+        Returns α (m,) px, β (m,) (NaN where no fit) and inlier (m, K*C) bool.
         """
         p = self.params
-        m, N, _ = xy.shape
-        thr = p.inlier_px / self.camera.pixel_scale
+        m, N = t.shape
+        thr = p.inlier_px
         H = p.ransac_hypotheses
-        x, y = xy[..., 0], xy[..., 1]
         rows = np.arange(m)[:, None]
         count = ok.sum(axis=1)
-        order = np.argsort(~ok, axis=1, kind="stable")  # valid candidates first
+        order = np.argsort(~ok, axis=1, kind="stable")  # usable candidates first
         pick = (self._rng.random((m, 2 * H)) * count[:, None]).astype(int)
         pick = np.minimum(pick, np.maximum(count - 1, 0)[:, None])
         ids = order[rows, pick]
-        ia, ib = ids[:, :H], ids[:, H:]
-        xa, ya, xb, yb = x[rows, ia], y[rows, ia], x[rows, ib], y[rows, ib]
-        a, b = ya - yb, xb - xa  # normal of the line through the pair
+        ta, tb = t[rows, ids[:, :H]], t[rows, ids[:, H:]]
+        da, db = d[rows, ids[:, :H]], d[rows, ids[:, H:]]
         with np.errstate(invalid="ignore", divide="ignore"):
-            inv = 1.0 / np.sqrt(a * a + b * b)  # a repeated point gives NaN: that hypothesis never wins
-            a, b = a * inv, b * inv
-            c = -(a * xa + b * ya)
-        dist = np.abs(a[..., None] * x[:, None, :] + b[..., None] * y[:, None, :] + c[..., None])  # (m, H, N)
-        inl = (dist < thr) & ok[:, None, :]
+            beta = (db - da) / (tb - ta)  # a repeated site gives inf/NaN: that hypothesis never wins
+            alpha = da - beta * ta
+            r = np.abs(d[:, None, :] - alpha[..., None] - beta[..., None] * t[:, None, :])  # (m, H, N)
+        inl = (r < thr) & ok[:, None, :]
         support = inl.sum(axis=-1) if C == 1 else inl.reshape(m, H, K, C).any(axis=-1).sum(axis=-1)
         # Ties broken by the summed inlier distance (a better-centred hypothesis wins).
-        score = support - np.where(inl, dist, 0.0).sum(axis=-1) / (thr * (N + 1))
+        score = support - np.where(inl, r, 0.0).sum(axis=-1) / (thr * (N + 1))
         score = np.where(np.isfinite(score), score, -np.inf)
         best = np.argmax(score, axis=1)
         r1 = np.arange(m)
-        la, lb, lc = a[r1, best], b[r1, best], c[r1, best]
+        a, b = alpha[r1, best], beta[r1, best]
+        thr_e = np.full(m, thr)
         inlier = np.zeros((m, N), bool)
-        line = np.full((m, 3), np.nan)
-        thr_e = np.full((m, 1), thr)
-        thr_min = p.min_inlier_px / self.camera.pixel_scale
         for it in range(3):  # select inliers, least-squares refit (RANSAC is already close)
-            dist1 = np.abs(la[:, None] * x + lb[:, None] * y + lc[:, None])
-            dist1 = np.where(ok, dist1, np.inf)
+            dist = np.where(ok, np.abs(d - a[:, None] - b[:, None] * t), np.inf)
             if it == 1:
-                # Tighten to the measured scatter (3 σ, σ from the MAD of the inliers): a point 0.8 px
-                # off on an occluded part would otherwise tilt the line, and the tilt grows along it.
-                srt = np.sort(np.where(inlier, dist1, np.inf), axis=1)
+                # Tighten to the measured scatter (3 σ, σ from the inliers' median distance): a point
+                # 0.8 px off near an occlusion would otherwise tilt the line, and the tilt grows along it.
                 n_in = inlier.sum(axis=1)
-                med = srt[np.arange(m), np.maximum(n_in - 1, 0) // 2][:, None]
-                sigma = 1.4826 * np.where((n_in > 0)[:, None] & np.isfinite(med), med, thr)
-                thr_e = np.clip(3.0 * sigma, thr_min, thr)
+                srt = np.sort(np.where(inlier, dist, np.inf), axis=1)
+                med = srt[r1, np.maximum(n_in - 1, 0) // 2]
+                sigma = 1.4826 * np.where((n_in > 0) & np.isfinite(med), med, thr)
+                thr_e = np.clip(3.0 * sigma, p.min_inlier_px, thr)
             if C == 1:
-                inlier = dist1 < thr_e
+                inlier = dist < thr_e[:, None]
             else:
-                d3 = dist1.reshape(m, K, C)
-                inlier = (d3 == d3.min(axis=-1, keepdims=True)) & (d3 < thr_e[..., None])
-                inlier = inlier.reshape(m, N)
+                d3 = dist.reshape(m, K, C)
+                inlier = ((d3 == d3.min(axis=-1, keepdims=True)) & (d3 < thr_e[:, None, None])).reshape(m, N)
             w = inlier.astype(float)
             sw = w.sum(axis=1)
-            enough = sw >= 2
             sw1 = np.maximum(sw, 1.0)
-            mx, my = (w * x).sum(axis=1) / sw1, (w * y).sum(axis=1) / sw1
-            qx, qy = (x - mx[:, None]) * w, (y - my[:, None]) * w
-            sxx, syy, sxy = (qx * qx).sum(axis=1), (qy * qy).sum(axis=1), (qx * qy).sum(axis=1)
-            # Normal = eigenvector of the smaller eigenvalue of [[sxx, sxy], [sxy, syy]] (closed form).
-            phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # direction of the larger eigenvalue
-            la, lb = -np.sin(phi), np.cos(phi)
-            lc = -(la * mx + lb * my)
-            la, lb, lc = (np.where(enough, v, np.nan) for v in (la, lb, lc))
-        line = np.stack([la, lb, lc], axis=1)
-        return line, inlier
+            tm = (w * t).sum(axis=1) / sw1
+            dm = (w * d).sum(axis=1) / sw1
+            tc = (t - tm[:, None]) * w
+            stt = (tc * tc).sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                b = np.where((sw >= 2) & (stt > 0), (tc * d).sum(axis=1) / stt, np.nan)
+            a = dm - b * tm
+        return a, b, inlier
 
     # -- public -------------------------------------------------------------------------------
     def track(
@@ -556,13 +603,16 @@ class EdgeTracker:
         p = self.params
         K, C = p.sites_per_edge, p.candidates_per_site
         ext = None if extents_xy is None else np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
-        have = np.all(np.isfinite(pred), axis=1)
+        have = np.isfinite(pred).all(axis=1)
         if ext is not None:
-            have &= np.all(np.isfinite(ext), axis=(1, 2))
-        pred_safe = np.where(have[:, None], pred, np.array([1.0, 0.0, 0.0]))
-        ext_safe = None if ext is None else np.where(have[:, None, None], ext, 0.0)
-        if ext_safe is not None:
-            ext_safe[~have, 1, 1] = 1e-3
+            have &= np.isfinite(ext).all(axis=(1, 2))
+        if not have.all():
+            pred_safe = np.where(have[:, None], pred, np.array([1.0, 0.0, 0.0]))
+            ext_safe = None if ext is None else np.where(have[:, None, None], ext, 0.0)
+            if ext_safe is not None:
+                ext_safe[~have, 1, 1] = 1e-3
+        else:
+            pred_safe, ext_safe = pred, ext
         if self._polarity is None or self._polarity.shape != (m, K) or not p.learn_polarity:
             self._polarity = np.zeros((m, K))
         if search_px is not None and search_px != p.search_px:
@@ -573,38 +623,52 @@ class EdgeTracker:
             # The inlier ratio is judged against the sites predicted visible (a leg partly behind a
             # nearer one is still measured on its visible part); the extent against every site in the
             # image, so that an edge mostly hidden is lost rather than fitted on a short piece.
-            ok_image = ok.copy()
+            ok_image = ok
             if site_mask is not None:
-                ok &= np.asarray(site_mask, dtype=bool).reshape(m, K)
+                ok = ok & np.asarray(site_mask, dtype=bool).reshape(m, K)
             lim = None if limit_px is None else np.broadcast_to(np.asarray(limit_px, dtype=float), (m,))
             cand_px, cand_ok, cand_sign = self._search(img, px, nrm, tan, ok, self._polarity, lim)
         finally:
             if search_px is not None and search_px != p.search_px:
                 self._set_steps(p.search_px)
-        flat_px = cand_px.reshape(-1, 2)
+        # Candidates in each predicted line's frame (normalized coordinates, scaled to px): t along the
+        # line, d across it. Without distortion the pixel → normalized map is affine (no undistortion).
+        scale = self.camera.pixel_scale
+        with np.errstate(invalid="ignore", divide="ignore"):
+            L = pred_safe / np.linalg.norm(pred_safe[:, :2], axis=1, keepdims=True)  # (m, 3)
         flat_ok = cand_ok.reshape(-1)
-        xy = np.full_like(flat_px, np.nan)
-        if flat_ok.any():
-            xy[flat_ok] = self.camera.normalize(flat_px[flat_ok])
-        xy = xy.reshape(m, K * C, 2)
-        cand_ok_f = cand_ok.reshape(m, K * C) & np.all(np.isfinite(xy), axis=-1)
-        xy = np.where(cand_ok_f[..., None], xy, 0.0)
-        lines, inlier = self._fit(xy, cand_ok_f, K, C)
-        return self._judge(pred, have, lines, inlier, xy, xy_sites, ok_image, ok, cand_px, cand_sign)
+        xy = self.camera.normalize(np.where(flat_ok[:, None], cand_px.reshape(-1, 2), 0.0)).reshape(
+            m, K * C, 2
+        )
+        d = (xy @ L[:, :2, None])[..., 0] + L[:, 2:3]
+        t = xy[..., 1] * L[:, 0:1] - xy[..., 0] * L[:, 1:2]
+        d *= scale
+        t *= scale
+        usable = cand_ok.reshape(m, K * C) & np.isfinite(d) & np.isfinite(t)
+        d = np.where(usable, d, 0.0)
+        t = np.where(usable, t, 0.0)
+        a, b, inlier = self._fit(t, d, usable, K, C)
+        t_sites = (xy_sites[..., 1] * L[:, 0:1] - xy_sites[..., 0] * L[:, 1:2]) * scale  # (m, K)
+        return self._judge(pred, L, have, a, b, inlier, t, d, t_sites, ok_image, ok, cand_px, cand_sign)
 
     def _judge(
         self,
         pred: np.ndarray,
+        L: np.ndarray,
         have: np.ndarray,
-        lines: np.ndarray,
+        a: np.ndarray,
+        b: np.ndarray,
         inlier: np.ndarray,
-        xy: np.ndarray,
-        xy_sites: np.ndarray,
+        t: np.ndarray,
+        d: np.ndarray,
+        t_sites: np.ndarray,
         ok: np.ndarray,
         ok_visible: np.ndarray,
         cand_px: np.ndarray,
         cand_sign: np.ndarray,
     ) -> EdgeTrackResult:
+        """Validity, quality and the fitted normals from the fits d = α + β·t in each predicted line's
+        frame (``L`` (m, 3) the predicted lines, normalized coordinates, (a, b) unit)."""
         p = self.params
         m, K = ok.shape
         C = p.candidates_per_site
@@ -612,24 +676,24 @@ class EdgeTracker:
         n_sites = ok.sum(axis=1)
         n_in = inlier.sum(axis=1)
         ratio = n_in / np.maximum(ok_visible.sum(axis=1), 1)
-        fitted = np.isfinite(lines[:, 0])
-        L = np.where(fitted[:, None], lines, np.array([1.0, 0.0, 0.0]))
-        x, y = xy[..., 0], xy[..., 1]
-        dist = L[:, 0, None] * x + L[:, 1, None] * y + L[:, 2, None]
-        resid = np.sqrt((np.where(inlier, dist * dist, 0.0)).sum(axis=1) / np.maximum(n_in, 1)) * scale
-        # Extent of the inliers along the line vs the extent of the sites.
-        t_in = -L[:, 1, None] * x + L[:, 0, None] * y
-        span_in = np.where(inlier, t_in, -np.inf).max(axis=1) - np.where(inlier, t_in, np.inf).min(axis=1)
-        t_s = -L[:, 1, None] * xy_sites[..., 0] + L[:, 0, None] * xy_sites[..., 1]
-        span_s = np.where(ok, t_s, -np.inf).max(axis=1) - np.where(ok, t_s, np.inf).min(axis=1)
+        fitted = np.isfinite(b)
+        r = np.where(inlier, d - a[:, None] - b[:, None] * t, 0.0)
+        resid = np.sqrt((r * r).sum(axis=1) / np.maximum(n_in, 1))
+        # Extent of the inliers along the line vs the extent of the sites in the image.
+        span_in = np.where(inlier, t, -np.inf).max(axis=1) - np.where(inlier, t, np.inf).min(axis=1)
+        span_s = np.where(ok, t_sites, -np.inf).max(axis=1) - np.where(ok, t_sites, np.inf).min(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             extent_ratio = np.where((n_in >= 2) & (span_s > 0), span_in / span_s, 0.0)
-        # Jump: distance of the fitted line, at the two ends of the sites' extent, to the prediction.
-        ends = xy_sites[:, [0, -1]]  # (m, 2, 2) points of the predicted line
-        d_end = np.abs(L[:, 0, None] * ends[..., 0] + L[:, 1, None] * ends[..., 1] + L[:, 2, None])
-        jump = np.where(fitted, d_end.max(axis=1) * scale, np.inf)
-        normals = L / np.linalg.norm(L, axis=1, keepdims=True)
-        normals *= np.where(np.sum(normals * np.nan_to_num(pred), axis=1, keepdims=True) < 0, -1.0, 1.0)
+        # Jump: distance of the fitted line to the prediction at the two ends of the sites' extent.
+        ends = t_sites[:, [0, -1]]
+        jump = np.where(fitted, np.abs(a[:, None] + b[:, None] * ends).max(axis=1), np.inf)
+        # The fitted line d = α + β t, i.e. (a + β b) x + (b − β a) y + c − α/scale = 0: its normal
+        # keeps the prediction's orientation (β is small).
+        bb = np.where(fitted, b, 0.0)
+        lines = np.stack(
+            [L[:, 0] + bb * L[:, 1], L[:, 1] - bb * L[:, 0], L[:, 2] - np.where(fitted, a, 0.0) / scale], 1
+        )
+        normals = lines / np.linalg.norm(lines, axis=1, keepdims=True)
         valid = (
             have
             & fitted
@@ -747,11 +811,14 @@ class EdgeTracker:
             self._lsd_failed = np.full(m, -(10**9))
         due = lost_mask & np.all(np.isfinite(pred), axis=1)
         due &= (self._frame - self._lsd_failed) >= int(self.reacquire_every)
-        segs = (
-            self.detect_segments(img, self._lsd_roi(pred, ext_all, due, window_px))
-            if due.any()
-            else np.zeros((0, 2, 2))
-        )
+        if site_mask is not None:
+            # An edge the model predicts (mostly) hidden — behind the plate or a nearer leg — is out of
+            # sight, not lost: LSD could not make it pass the checks either, and is not run for it.
+            due &= measurable_edges(site_mask, self.params)
+        segs = np.zeros((0, 2, 2))
+        if due.any():
+            self.lsd_runs += 1
+            segs = self.detect_segments(img, self._lsd_roi(pred, ext_all, due, window_px))
         cam = self.camera
         new_pred = pred.copy()
         found = np.zeros(m, bool)
@@ -784,9 +851,9 @@ class EdgeTracker:
                 new_pred[i] = n_new * (1.0 if n_new @ pred[i] >= 0 else -1.0)
                 found[i] = True
         if found.any() and self._polarity is not None and self._polarity.shape[0] == m:
-            # The polarity learned on a lost line is meaningless now; the blur is chosen afresh.
+            # The polarity learned on a lost line is meaningless now; the blurs are chosen afresh.
             self._polarity[found] = 0.0
-            self._blur_age = _BLUR_REFRESH
+            self._blur_edge = None
         # The jump check now applies against the LSD line, itself within window_px of the prediction.
         # Edges searched by LSD in vain are reported lost; edges not due for LSD are tracked from
         # their prediction (and judged as usual).
@@ -803,15 +870,29 @@ class EdgeTracker:
         return res
 
 
+def _site_depth_params(K: int, trim: float) -> np.ndarray:
+    """(2K,) where along its own leg axis (0 … 1, trim included) each site of the leg's two edges sits."""
+    t_site = (np.arange(K) + 0.5) / K
+    return np.tile(trim + (1.0 - 2.0 * trim) * t_site, 2)
+
+
 def _legs_hide(
-    camera: CameraModel, edges: np.ndarray, extents: np.ndarray, segments: np.ndarray, trim: float, K: int
+    camera: CameraModel,
+    edges: np.ndarray,
+    extents: np.ndarray,
+    segments: np.ndarray,
+    trim: float,
+    K: int,
+    xy: np.ndarray | None = None,
 ) -> np.ndarray:
     """(n·2, K) sites not hidden behind a nearer leg (paper 001 §8: a leg in front hides the one
     behind). A site is hidden when it lies inside another leg's predicted silhouette grown by the
-    search range and the step window, within that leg's length, and that leg is nearer there."""
+    search range and the step window, within that leg's length, and that leg is nearer there.
+    ``xy`` (n, 2K, 2): the sites (:func:`site_points`) when the caller has them already."""
     n = edges.shape[0]
     margin = (_WIN + 2) / camera.pixel_scale  # normalized units: the step window and a bit
-    xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+    if xy is None:
+        xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
     seg = segments
     with np.errstate(invalid="ignore", divide="ignore"):
         L = edges / np.linalg.norm(edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
@@ -819,22 +900,20 @@ def _legs_hide(
         b = seg[:, 1, :2] / seg[:, 1, 2:3]
     ab = b - a
     ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-    t_site = np.tile((np.arange(K) + 0.5) / K, 2)  # where along its own leg each site sits
     # Depth of leg i at its sites: interpolated between its axis ends (trim included).
-    tt = trim + (1.0 - 2.0 * trim) * t_site
-    z_self = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
-    # All pairs at once: site s of leg i (axis 0) against leg j (axis 1).
-    s1 = np.einsum("isk,jk->ijs", xy, L[:, 0, :2]) + L[None, :, 0, 2, None]
-    s2 = np.einsum("isk,jk->ijs", xy, L[:, 1, :2]) + L[None, :, 1, 2, None]
-    t = (np.einsum("isk,jk->ijs", xy, ab) - np.sum(a * ab, axis=1)[None, :, None]) / ab2[None, :, None]
+    z0, dz = seg[:, 0, 2], seg[:, 1, 2] - seg[:, 0, 2]
+    z_self = z0[:, None] + _site_depth_params(K, trim)[None, :] * dz[:, None]  # (n, 2K)
+    # All pairs at once, one product: site s of leg i against leg j's two limbs and its axis,
+    # laid out (i·s, [limb 1 | limb 2 | axis] × j).
+    W = np.concatenate([L[:, 0, :2], L[:, 1, :2], ab / ab2[:, None]], axis=0).T  # (2, 3n)
+    off = np.concatenate([L[:, 0, 2], L[:, 1, 2], -np.sum(a * ab, axis=1) / ab2])  # (3n,)
+    q = (xy.reshape(-1, 2) @ W + off).reshape(n, 2 * K, 3, n)
+    s1, s2, t = q[:, :, 0], q[:, :, 1], q[:, :, 2]  # (i, s, j)
     inside = (s1 < margin) & (s2 < margin) & (t > -0.05) & (t < 1.05)
-    z_j = seg[None, :, 0, 2, None] + np.clip(t, 0.0, 1.0) * (
-        seg[None, :, 1, 2, None] - seg[None, :, 0, 2, None]
-    )
-    nearer = inside & (z_j < z_self[:, None, :])
-    nearer[np.arange(n), np.arange(n)] = False  # a leg does not hide itself
-    hidden = nearer.any(axis=1)
-    return ~hidden.reshape(n * 2, K)
+    z_j = z0 + np.clip(t, 0.0, 1.0) * dz
+    nearer = inside & (z_j < z_self[:, :, None])
+    nearer[np.arange(n), :, np.arange(n)] = False  # a leg does not hide itself
+    return ~nearer.any(axis=2).reshape(n * 2, K)
 
 
 def _polygons_hide(
@@ -845,40 +924,42 @@ def _polygons_hide(
     trim: float,
     K: int,
     polygons: Any,
+    xy: np.ndarray | None = None,
 ) -> np.ndarray:
     """(n·2, K) sites that fall inside one of the planar convex ``polygons`` (camera frame; grown by
-    the search range and the step window) where the polygon is nearer than the leg."""
+    the search range and the step window) where the polygon is nearer than the leg. ``xy`` as for
+    :func:`_legs_hide`."""
     n = edges.shape[0]
     margin = (_WIN + 2) / camera.pixel_scale
-    xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
-    t_site = np.tile((np.arange(K) + 0.5) / K, 2)
-    tt = trim + (1.0 - 2.0 * trim) * t_site
+    if xy is None:
+        xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
     seg = segments
-    z_leg = seg[:, 0, 2:3] + tt[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])  # (n, 2K)
-    hidden = np.zeros((n, 2 * K), bool)
+    z_leg = seg[:, 0, 2:3] + _site_depth_params(K, trim)[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])
+    flat = xy.reshape(-1, 2)
+    hidden = np.zeros(n * 2 * K, bool)
     for poly in polygons:
         V = np.asarray(poly, dtype=float).reshape(-1, 3)
-        if len(V) < 3 or np.any(V[:, 2] <= 1e-6):
+        if len(V) < 3 or not (V[:, 2] > 1e-6).all():
             continue
         v2 = V[:, :2] / V[:, 2:3]
         hull = cv2.convexHull(v2.astype(np.float32)).reshape(-1, 2).astype(float)
         if len(hull) < 3:
             continue
-        # Inside the hull grown by the margin: on the inner side of every edge (hull is CCW or CW).
+        # Inside the hull grown by the margin: on the inner side of every edge. cv2.convexHull
+        # returns the vertices in order; the sign of the area tells which way round.
         e = np.roll(hull, -1, axis=0) - hull
-        orient = np.sign(
-            np.sum(e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0])
-        )
-        nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * orient  # outward normals
+        area2 = float(np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1]))
+        nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * (1.0 if area2 > 0 else -1.0)  # outward normals
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-        off = np.einsum("nsk,ek->nse", xy, nrm) - np.sum(nrm * hull, axis=1)
-        inside = np.all(off < margin, axis=-1)
-        # Depth of the polygon's plane along each site's ray.
-        pn = np.cross(V[1] - V[0], V[2] - V[0])
-        ray = np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
+        inside = ((flat @ nrm.T - np.sum(nrm * hull, axis=1)) < margin).all(axis=1)
+        # Depth of the polygon's plane along each site's ray (x, y, 1).
+        e1, e2 = V[1] - V[0], V[2] - V[0]
+        pn = np.array(
+            [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]]
+        )
         with np.errstate(invalid="ignore", divide="ignore"):
-            z_poly = (pn @ V[0]) / (ray @ pn)
-        hidden |= inside & (z_poly > 0) & (z_poly < z_leg)
+            z_poly = (pn @ V[0]) / (flat @ pn[:2] + pn[2])
+        hidden |= inside & (z_poly > 0) & (z_poly < z_leg.reshape(-1))
     return hidden.reshape(n * 2, K)
 
 
@@ -911,10 +992,11 @@ def visible_site_mask(
     x = np.asarray(extents_xy, dtype=float).reshape(n, 2, 2, 2)
     K = int(sites_per_edge)
     mask = np.ones((2 * n, K), bool)
+    xy = site_points(e.reshape(-1, 3), x.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
     if n >= 2:
-        mask &= _legs_hide(camera, e, x, seg, trim, K)
+        mask &= _legs_hide(camera, e, x, seg, trim, K, xy)
     if occluders_cam is not None:
-        mask &= ~_polygons_hide(camera, e, x, seg, trim, K, occluders_cam)
+        mask &= ~_polygons_hide(camera, e, x, seg, trim, K, occluders_cam, xy)
     return mask
 
 
@@ -1076,6 +1158,26 @@ class LegEdgeTracker:
             _invalidate(res, 2 * i, why)
             _invalidate(res, 2 * i + 1, why)
 
+    def check(self, res: EdgeTrackResult, predicted: Any, extents_xy: Any, confirmed: Any = None) -> None:
+        """The leg-level checks of :meth:`track`, in place on ``res`` (the n·2 edges, limb 1 and 2 of
+        each leg in turn), for a caller that runs :class:`EdgeTracker` itself (the loop's vision):
+        an edge fitting far worse than the frame's others, a leg whose limbs are inconsistent, an
+        edge whose other limb is lost and that does not continue its own last measurement. A wrong
+        pair (an edge locked onto a straight border near the leg) is lost, not reported.
+
+        Args:
+            res: the tracker's result for the n·2 edges.
+            predicted: (n, 2, 3) the normals the edges were tracked from (camera frame).
+            extents_xy: (n, 2, 2, 2) their normalized extents.
+            confirmed: (n, 2) bool, the edges measured (valid) in the last frame; None: none.
+        """
+        pred = np.asarray(predicted, dtype=float).reshape(-1, 2, 3)
+        n = pred.shape[0]
+        self._confirmed = None if confirmed is None else np.asarray(confirmed, dtype=bool).reshape(n, 2)
+        self._check_residuals(res)
+        self._check_limb_pairs(res, pred, np.asarray(extents_xy, dtype=float).reshape(n, 2, 2, 2))
+        self._check_lonely_edges(res)
+
     def predict_from_segments(self, segments_cam: Any) -> tuple[np.ndarray, np.ndarray]:
         """Model prediction: axis segments (n, 2, 3) in the camera frame, m → edges (n, 2, 3) and the
         normalized extents (n, 2, 2, 2) of each edge's visible part ([edge][start, end][x, y])."""
@@ -1133,6 +1235,10 @@ class LegEdgeTracker:
         self._frames_since_lsd += 1
         if self.use_reacquire and not res.valid.all() and self._frames_since_lsd >= self.reacquire_every:
             lost = ~res.valid & np.all(np.isfinite(pred), axis=1)
+            if mask is not None:
+                # An edge the model predicts hidden (behind a nearer leg, the plate) is out of sight:
+                # neither LSD nor a second search could make it pass the checks.
+                lost &= measurable_edges(mask, self.tracker.params)
             if lost.any():
                 self._frames_since_lsd = 0
                 again = self.tracker.reacquire(
