@@ -94,7 +94,7 @@ def test_record_then_calibrate_from_the_recording(capsys: pytest.CaptureFixture[
             "--pose-noise: expected two numbers >= 0",
         ),
         (
-            ["calibrate", "--sim", "--method", "pairs", "--robot", "par4"],
+            ["calibrate", "--sim", "--method", "pairs", "--robot", "five_bar"],
             "implemented for distance-leg robots",
         ),
         (

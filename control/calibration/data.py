@@ -3,7 +3,10 @@
 A :class:`LimitRecording` is what the procedure of paper 000 §5.2 records: for each visited configuration
 the measured pose ``base_T_platform`` (camera-derived, fixed frame = the robot base frame of the model)
 and, per leg, whether it sat at its lower or its upper joint limit. Joint values are present only where
-a sensor gives them (the simulator), for the comparison method of eq 29.
+a sensor gives them (the simulator), for the comparison method of eq 29. A recording may also hold
+configurations where some legs sit at a limit and the others anywhere between (``at_limit``): the
+Par4 needs them, since few of its 2^4 all-at-a-limit configurations are reachable; the limit methods
+then use, for each leg, only the configurations where that leg sat at a limit.
 
 A :class:`DifferentialRecording` is what the differential method (eq 19) needs: for one leg moved at a
 repeatable joint velocity, the measured pose and the measured mobile-frame twist.
@@ -34,6 +37,9 @@ class LimitRecording:
         joint_values: (m, n) joint sensor readings (m), or None where no sensor exists.
         skipped: names of configurations that could not be reached, with the reason.
         frames: camera frames averaged per pose.
+        at_limit: (m, n) bool, True where leg i sat at one of its limits (``at_max`` says which); False
+            where it was anywhere between (its ``at_max`` entry is then meaningless). None: every leg of
+            every configuration sat at a limit.
     """
 
     poses: np.ndarray
@@ -42,6 +48,7 @@ class LimitRecording:
     joint_values: np.ndarray | None = None
     skipped: list[str] = field(default_factory=list)
     frames: int = 1
+    at_limit: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.poses = np.asarray(self.poses, dtype=float)
@@ -62,6 +69,19 @@ class LimitRecording:
                 )
         if not np.all(np.isfinite(self.poses)):
             raise DataError("limit recording: poses contain non-finite values")
+        if self.at_limit is not None:
+            self.at_limit = np.asarray(self.at_limit, dtype=bool)
+            if self.at_limit.shape != self.at_max.shape:
+                raise DataError(
+                    f"limit recording: at_limit shape {self.at_limit.shape} != at_max {self.at_max.shape}"
+                )
+            if not np.all(self.at_limit.any(axis=1)):
+                raise DataError("limit recording: a configuration has no leg at a limit")
+
+    @property
+    def limit_mask(self) -> np.ndarray:
+        """(m, n) bool: where leg i sat at a limit (all True when ``at_limit`` is None)."""
+        return np.ones(self.at_max.shape, dtype=bool) if self.at_limit is None else self.at_limit
 
     @property
     def n_configurations(self) -> int:
@@ -80,6 +100,7 @@ class LimitRecording:
             "joint_values": None if self.joint_values is None else self.joint_values.tolist(),
             "skipped": self.skipped,
             "frames": self.frames,
+            "at_limit": None if self.at_limit is None else self.at_limit.astype(int).tolist(),
         }
 
     def save(self, path: str | Path) -> None:
@@ -99,6 +120,7 @@ class LimitRecording:
             raise DataError(f'{p}: expected a JSON object with "kind": "limit_recording"')
         try:
             jv = data.get("joint_values")
+            al = data.get("at_limit")
             return cls(
                 poses=np.asarray(data["poses"], dtype=float),
                 at_max=np.asarray(data["at_max"], dtype=bool),
@@ -106,6 +128,7 @@ class LimitRecording:
                 joint_values=None if jv is None else np.asarray(jv, dtype=float),
                 skipped=[str(v) for v in data.get("skipped", [])],
                 frames=int(data.get("frames", 1)),
+                at_limit=None if al is None else np.asarray(al, dtype=bool),
             )
         except KeyError as exc:
             raise DataError(f"{p}: missing key {exc}") from None
@@ -166,6 +189,9 @@ class CalibrationResult:
         limit_lengths_m: (n, 2) identified leg lengths at the lower/upper limit, or None.
         joint_offsets_m: (n,) identified joint offsets q0_i (joint-values method), or None.
         extra: method-specific values (e.g. the differential method's joint velocity).
+        per_leg: optional per-leg extra entries of the JSON (e.g. the Par4's forearm length), merged
+            into :meth:`legs_json`'s rows.
+        meaning: what A and B are for this robot family (the JSON's ``A_meaning`` / ``B_meaning``).
     """
 
     method: str
@@ -181,6 +207,13 @@ class CalibrationResult:
     joint_offsets_m: np.ndarray | None = None
     skipped: list[str] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    per_leg: list[dict[str, Any]] = field(default_factory=list)
+    meaning: dict[str, str] = field(
+        default_factory=lambda: {
+            "A": "base joint centre A_i, fixed frame, m",
+            "B": "platform joint centre B_i, mobile frame, m",
+        }
+    )
 
     def legs_json(self) -> list[dict[str, Any]]:
         """The per-leg list of the CLI's JSON: ``{"leg": i (1-based), "A", "B", "A_std_m", "B_std_m"}``."""
@@ -198,6 +231,8 @@ class CalibrationResult:
                 row["limit_lengths_m"] = self.limit_lengths_m[i].tolist()
             if self.joint_offsets_m is not None:
                 row["joint_offset_m"] = float(self.joint_offsets_m[i])
+            if self.per_leg:
+                row.update(self.per_leg[i])
             out.append(row)
         return out
 

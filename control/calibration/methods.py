@@ -61,7 +61,7 @@ def identifiability(J: np.ndarray) -> tuple[int, float]:
     return rank, float(s[0] / s[-1]) if s[-1] > 0 else np.inf
 
 
-def _solve_leg(
+def solve_leg(
     leg: int,
     names: list[str],
     fun: Callable[[np.ndarray], np.ndarray],
@@ -70,6 +70,12 @@ def _solve_leg(
     weights: np.ndarray,
     cond_max: float,
 ) -> LegSolution:
+    """Weighted least squares of ``fun`` (one leg), identifiability check, covariance (see module doc).
+
+    ``names`` name the unknowns in error messages; ``jac`` is the analytic Jacobian of ``fun`` or a
+    finite-difference scheme name. Raises CalibrationError for too few equations, a diverged solver, a
+    rank-deficient or an ill-conditioned (condition > ``cond_max``) data set.
+    """
     m, p = weights.size, x0.size
     if m <= p:
         raise CalibrationError(
@@ -183,7 +189,7 @@ def calibrate_joint_values(
             return np.hstack([2 * L, -_dL_dB(poses, L), 2 * (q + x[6])[:, None]])
 
         x0 = np.concatenate([nominal.base_joints_m[i], nominal.platform_joints_m[i], [0.0]])
-        sol = _solve_leg(i, ["A", "B", "q0"], fun, jac, x0, np.ones(len(q)), cond_max)
+        sol = solve_leg(i, ["A", "B", "q0"], fun, jac, x0, np.ones(len(q)), cond_max)
         sols.append(sol)
         len_res.append(sol.residuals / (2 * (q + sol.x[6])))
     q0 = np.array([s.x[6] for s in sols])
@@ -211,21 +217,22 @@ def calibrate_rough_limits(
     """Eq 20: A_i, B_i with the rough limit values (default: the nominal config's) standing in for q."""
     _check(recording, nominal)
     lim = nominal.joint_limits if limits_m is None else np.asarray(limits_m, dtype=float)
-    poses = recording.poses
     sols, res = [], []
     for i in range(nominal.n_legs):
-        q = np.where(recording.at_max[:, i], lim[i, 1], lim[i, 0])
+        sel = recording.limit_mask[:, i]  # only where this leg sat at a limit
+        poses = recording.poses[sel]
+        q = np.where(recording.at_max[sel, i], lim[i, 1], lim[i, 0])
 
-        def fun(x: np.ndarray, q: np.ndarray = q) -> np.ndarray:
+        def fun(x: np.ndarray, q: np.ndarray = q, poses: np.ndarray = poses) -> np.ndarray:
             return q - np.linalg.norm(_leg_vectors(poses, x[0:3], x[3:6]), axis=1)
 
-        def jac(x: np.ndarray) -> np.ndarray:
+        def jac(x: np.ndarray, poses: np.ndarray = poses) -> np.ndarray:
             L = _leg_vectors(poses, x[0:3], x[3:6])
             n = np.linalg.norm(L, axis=1, keepdims=True)
             return np.hstack([L / n, -_dL_dB(poses, L) / (2 * n)])
 
         x0 = np.concatenate([nominal.base_joints_m[i], nominal.platform_joints_m[i]])
-        sol = _solve_leg(i, ["A", "B"], fun, jac, x0, np.ones(len(q)), cond_max)
+        sol = solve_leg(i, ["A", "B"], fun, jac, x0, np.ones(len(q)), cond_max)
         sols.append(sol)
         res.append(sol.residuals)
     return _result(
@@ -245,10 +252,11 @@ def calibrate_pairs(
 ) -> CalibrationResult:
     """Eqs 21/30: A_i, B_i from pairs of configurations with leg i at the same limit — no joint value."""
     _check(recording, nominal)
-    poses = recording.poses
     sols, res = [], []
     for i in range(nominal.n_legs):
-        side = recording.at_max[:, i].astype(int)
+        sel = recording.limit_mask[:, i]  # only where this leg sat at a limit
+        poses = recording.poses[sel]
+        side = recording.at_max[sel, i].astype(int)
         counts = np.bincount(side, minlength=2)
         if np.any(counts < 2):
             raise CalibrationError(
@@ -257,11 +265,11 @@ def calibrate_pairs(
         weights = np.sqrt(counts[side].astype(float))
         onehot = np.eye(2)[side]
 
-        def fun(x: np.ndarray, onehot: np.ndarray = onehot) -> np.ndarray:
+        def fun(x: np.ndarray, onehot: np.ndarray = onehot, poses: np.ndarray = poses) -> np.ndarray:
             L = _leg_vectors(poses, x[0:3], x[3:6])
             return np.einsum("mi,mi->m", L, L) - onehot @ (x[6:8] ** 2)
 
-        def jac(x: np.ndarray, onehot: np.ndarray = onehot) -> np.ndarray:
+        def jac(x: np.ndarray, onehot: np.ndarray = onehot, poses: np.ndarray = poses) -> np.ndarray:
             L = _leg_vectors(poses, x[0:3], x[3:6])
             return np.hstack([-2 * L, _dL_dB(poses, L), -2 * onehot * x[6:8]])
 
@@ -269,7 +277,7 @@ def calibrate_pairs(
         lengths0 = np.linalg.norm(_leg_vectors(poses, A0, B0), axis=1)
         ell0 = np.array([lengths0[side == 0].mean(), lengths0[side == 1].mean()])
         x0 = np.concatenate([A0, B0, ell0])
-        sol = _solve_leg(i, ["A", "B", "limit lengths"], fun, jac, x0, weights, cond_max)
+        sol = solve_leg(i, ["A", "B", "limit lengths"], fun, jac, x0, weights, cond_max)
         sols.append(sol)
         res.append(sol.residuals / (2 * (onehot @ sol.x[6:8])))
     return _result(
@@ -290,10 +298,11 @@ def pairs_cost(
     """Eq 30 literally, per leg (n,): ½ Σ_{j≠k, same limit} (|L_ij|² − |L_ik|²)², in m⁴."""
     out = np.zeros(recording.n_legs)
     for i in range(recording.n_legs):
-        L = _leg_vectors(recording.poses, base_joints_m[i], platform_joints_m[i])
+        sel = recording.limit_mask[:, i]
+        L = _leg_vectors(recording.poses[sel], base_joints_m[i], platform_joints_m[i])
         a = np.einsum("mi,mi->m", L, L)
         for s in (False, True):
-            g = a[recording.at_max[:, i] == s]
+            g = a[recording.at_max[sel, i] == s]
             d = g[:, None] - g[None, :]
             out[i] += 0.5 * float(np.sum(d**2))  # ordered pairs j ≠ k (the diagonal is zero)
     return out
@@ -329,7 +338,7 @@ def calibrate_differential(
         A0, B0 = nominal.base_joints_m[i], nominal.platform_joints_m[i]
         v0 = float(np.mean(s * np.array([dinv_row(T, A0, B0) @ tw for T, tw in zip(poses, twists)])))
         x0 = np.concatenate([A0, B0, [v0]])
-        sol = _solve_leg(i, ["A", "B", "v"], fun, "3-point", x0, np.ones(int(sel.sum())), cond_max)
+        sol = solve_leg(i, ["A", "B", "v"], fun, "3-point", x0, np.ones(int(sel.sum())), cond_max)
         sols.append(sol)
         res.append(sol.residuals)
     return _result(

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from jointfree.control.calibration.data import DifferentialRecording, LimitRecording
-from jointfree.control.kinematics.base import inverse_pose, se3_exp, se3_log
+from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, se3_exp, se3_log
 from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.errors import CalibrationError, DataError
 
@@ -44,7 +44,7 @@ class Truth:
     """The simulator's true robot and its joint offsets (true leg length = sensor reading + q0)."""
 
     name: str
-    robot: DistanceLegRobot
+    robot: ParallelRobot
     joint_offsets_m: np.ndarray
 
 
@@ -110,17 +110,28 @@ def label(at_max: np.ndarray) -> str:
 
 
 def true_pose_by_continuation(
-    truth: DistanceLegRobot, q_from: np.ndarray, T_from: np.ndarray, q_to: np.ndarray, step_m: float = 0.002
+    truth: ParallelRobot,
+    q_from: np.ndarray,
+    T_from: np.ndarray,
+    q_to: np.ndarray,
+    step_m: float = 0.002,
+    cond_max: float = 1e6,
 ) -> np.ndarray:
-    """FK of ``truth`` at ``q_to`` following the joint-space segment from (q_from, T_from); raises."""
+    """FK of ``truth`` at ``q_to`` following the joint-space segment from (q_from, T_from); raises.
+
+    ``step_m``: the largest joint step between FK solves (m, or rad for revolute joints); ``cond_max``:
+    a D_inv condition number above it counts as meeting a singularity.
+    """
     n_steps = max(1, int(np.ceil(np.abs(q_to - q_from).max() / step_m)))
     T = T_from
     for s in np.linspace(0.0, 1.0, n_steps + 1)[1:]:
         res = truth.fkm_solve(q_from + s * (q_to - q_from), T)
         # FK failing on a fine path means the path meets the workspace boundary (a singularity).
         if not res.converged:
-            raise CalibrationError(f"meets a singularity at {100 * s:.0f} % of the way ({res.reason})")
-        if np.linalg.cond(truth.dinv(res.T)) > 1e6:
+            raise CalibrationError(
+                f"meets a singularity or the workspace boundary at {100 * s:.0f} % of the way ({res.reason})"
+            )
+        if np.linalg.cond(truth.dinv(res.T)) > cond_max:
             raise CalibrationError(f"singular at {100 * s:.0f} % of the way")
         T = res.T
     return T
@@ -148,6 +159,7 @@ class TrueConfigurations:
     labels: list[str]
     joint_values: np.ndarray  # (m, n) what a joint sensor reads: the nominal limits
     skipped: list[str]
+    at_limit: np.ndarray | None = None  # (m, n) bool where a leg sat at a limit; None: all did
 
 
 def _check_independent_legs(nominal: DistanceLegRobot) -> None:
@@ -195,7 +207,7 @@ def true_limit_configurations(
 
 
 def simulate_limit_recording(
-    nominal: DistanceLegRobot,
+    nominal: ParallelRobot,
     truth: Truth,
     rng: np.random.Generator,
     *,
@@ -212,7 +224,14 @@ def simulate_limit_recording(
     """
     if frames < 1:
         raise CalibrationError(f"frames must be >= 1, got {frames}")
-    tc = true_configurations or true_limit_configurations(nominal, truth, progress=progress)
+    if true_configurations is not None:
+        tc = true_configurations
+    elif isinstance(nominal, DistanceLegRobot):
+        tc = true_limit_configurations(nominal, truth, progress=progress)
+    else:
+        raise CalibrationError(
+            f"{nominal.name}: pass its true configurations (the Par4's: par4.true_par4_configurations)"
+        )
     poses = np.stack([measure_pose(T, rng, pose_noise, frames) for T in tc.poses])
     return LimitRecording(
         poses=poses,
@@ -221,6 +240,7 @@ def simulate_limit_recording(
         joint_values=tc.joint_values.copy(),
         skipped=list(tc.skipped),
         frames=frames,
+        at_limit=None if tc.at_limit is None else tc.at_limit.copy(),
     )
 
 

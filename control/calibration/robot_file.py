@@ -2,7 +2,9 @@
 
 The file keeps the nominal robot's kind, planar flag, leg radius and the raw sections other parts own
 (``[camera]``, ``[control]``, ``[drives]``); it replaces the joint centres by the identified ones and,
-where the method identified them, the leg lengths at the limits (per leg). Written with a small TOML
+where the method identified them, the leg lengths at the limits (per leg). For the Par4 it writes the
+model completed from the identified sphere centres (:func:`jointfree.control.calibration.par4.calibrated_par4`:
+motor azimuths, attachments, per-arm stop angles as joint limits, forearm length; the rest nominal). Written with a small TOML
 emitter (numbers, strings, booleans, lists and tables: all a robot file holds), then read back
 through ``load_robot`` so that a file that would not load is never left behind.
 """
@@ -18,6 +20,7 @@ import numpy as np
 from jointfree.control.calibration.data import CalibrationResult
 from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.control.kinematics.distance_leg import DistanceLegRobot
+from jointfree.control.kinematics.par4 import Par4Robot
 from jointfree.errors import CalibrationError, ConfigError
 
 
@@ -77,16 +80,64 @@ def calibrated_robot_toml(result: CalibrationResult, nominal: DistanceLegRobot, 
     return "\n".join(lines) + "\n"
 
 
+def par4_robot_toml(robot: Par4Robot, provenance: str) -> str:
+    """The TOML text of a Par4 model (motors on one base circle at z = 0, as the file format has them)."""
+    radius = np.linalg.norm(robot.motor_points_m[:, :2], axis=1)
+    on_circle = robot.motor_points_m - radius.mean() * np.stack(
+        [np.cos(robot.motor_angles_rad), np.sin(robot.motor_angles_rad), np.zeros(4)], axis=1
+    )
+    if np.abs(on_circle).max() > 1e-9:
+        raise CalibrationError(
+            f"{robot.name}: the Par4 file format puts the motors on one base circle at z = 0; these are not"
+        )
+    lines = [f"# {line}" for line in provenance.splitlines()]
+    lines += [
+        f"name = {_value(robot.name)}",
+        f"kind = {_value(robot.kind)}",
+        "",
+        "[geometry]",
+        f"base_radius = {_value(float(radius.mean()))}",
+        "# ψ_i, deg (identified: the horizontal direction of the chord between the stop centres)",
+        f"motor_angles_deg = {_value([float(v) for v in np.degrees(robot.motor_angles_rad)])}",
+        f"arm_length = {_value(robot.arm_length_m)}",
+        "# inverse-variance mean of the identified per-arm forearm lengths",
+        f"forearm_length = {_value(robot.forearm_length_m)}",
+        f"forearm_width = {_value(robot.forearm_width_m)}",
+        f"nacelle_rod = {_value([float(v) for v in robot.rod_m])}",
+        "# c_i, m: they absorb the identified A_0i − c_i (only that difference is observable)",
+        f"nacelle_attachments = {_rows(robot.attachments_m)}",
+        f"amplification = {_value(robot.amplification)}",
+        f"nacelle_angle_limit_deg = {_value(float(np.degrees(robot.nacelle_angle_limit_rad)))}",
+        f"elbow = {_value('out' if robot.elbow == -1 else 'in')}",
+        "# per arm [lower stop, upper stop], rad: the identified geometric stop angles",
+        f"joint_limits = {_rows(robot.joint_limits)}",
+        f"leg_radius = {_value(robot.leg_radius_m)}",
+        "",
+        "[home]",
+        f"pose = {_value([float(v) for v in robot.components(robot.home_T)])}",
+    ]
+    for name, table in robot.sections.items():
+        _table(lines, name, table)
+    return "\n".join(lines) + "\n"
+
+
 def write_calibrated_robot(
     path: str | Path, result: CalibrationResult, nominal: ParallelRobot, provenance: str
 ) -> ParallelRobot:
     """Write the calibrated robot file and return it loaded back (proof that the loop can load it)."""
     from jointfree.robots import load_robot
 
-    if not isinstance(nominal, DistanceLegRobot):
-        raise CalibrationError(f"{nominal.name}: calibrated files are written for distance-leg robots")
+    if isinstance(nominal, Par4Robot):
+        from jointfree.control.calibration.par4 import calibrated_par4
+
+        text = par4_robot_toml(calibrated_par4(result, nominal), provenance)
+    elif isinstance(nominal, DistanceLegRobot):
+        text = calibrated_robot_toml(result, nominal, provenance)
+    else:
+        raise CalibrationError(
+            f"{nominal.name}: calibrated files are written for distance-leg robots and the Par4"
+        )
     p = Path(path)
-    text = calibrated_robot_toml(result, nominal, provenance)
     try:
         p.write_text(text)
     except OSError as exc:

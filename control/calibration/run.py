@@ -20,6 +20,14 @@ from jointfree.control.calibration.methods import (
     calibrate_pairs,
     calibrate_rough_limits,
 )
+from jointfree.control.calibration.par4 import (
+    DEFAULT_LEVELS,
+    PAR4_LIMIT_METHODS,
+    PAR4_METHODS,
+    make_par4_truth,
+    sphere_centres,
+    true_par4_configurations,
+)
 from jointfree.control.calibration.procedure import (
     DEFAULT_FRAMES,
     PAPER_POSE_NOISE,
@@ -32,6 +40,7 @@ from jointfree.control.calibration.procedure import (
 from jointfree.control.calibration.robot_file import write_calibrated_robot
 from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.control.kinematics.distance_leg import DistanceLegRobot
+from jointfree.control.kinematics.par4 import Par4Robot
 from jointfree.errors import CalibrationError
 
 LIMIT_METHODS: dict[str, Callable[[LimitRecording, DistanceLegRobot], CalibrationResult]] = {
@@ -52,9 +61,19 @@ class CalibrationRun:
 
 
 def solve(
-    recording: LimitRecording | DifferentialRecording, nominal: DistanceLegRobot, method: str
+    recording: LimitRecording | DifferentialRecording, nominal: ParallelRobot, method: str
 ) -> CalibrationResult:
-    """Dispatch to the method's function (see :mod:`methods`)."""
+    """Dispatch to the method's function (see :mod:`methods`, and :mod:`par4` for the Par4)."""
+    if isinstance(nominal, Par4Robot):
+        if method not in PAR4_METHODS:
+            raise CalibrationError(
+                f"{method}: not available for the Par4 (expected one of {', '.join(PAR4_METHODS)})"
+            )
+        if not isinstance(recording, LimitRecording):
+            raise CalibrationError(f"{method}: needs a limit recording")
+        return PAR4_LIMIT_METHODS[method](recording, nominal)
+    if not isinstance(nominal, DistanceLegRobot):
+        raise CalibrationError(_unsupported(nominal))
     if method == "differential":
         if not isinstance(recording, DifferentialRecording):
             raise CalibrationError("differential: needs a differential recording (twists), not limit poses")
@@ -66,12 +85,111 @@ def solve(
     return LIMIT_METHODS[method](recording, nominal)
 
 
+def _unsupported(nominal: ParallelRobot) -> str:
+    return (
+        f"{nominal.name} ({nominal.kind}): self-calibration is implemented for distance-leg robots "
+        "(hexapod, cable robots) and the Par4"
+    )
+
+
+def default_truth(nominal: ParallelRobot) -> str:
+    """``real`` (the measured hexapod) for distance-leg robots, ``perturbed`` for the Par4 (none measured)."""
+    return "perturbed" if isinstance(nominal, Par4Robot) else "real"
+
+
+def _check_arguments(
+    nominal: ParallelRobot, method: str, frames: int, pose_noise: tuple[float, float], levels: int
+) -> None:
+    if not isinstance(nominal, (DistanceLegRobot, Par4Robot)):
+        raise CalibrationError(_unsupported(nominal))
+    allowed = PAR4_METHODS if isinstance(nominal, Par4Robot) else METHODS
+    if method not in allowed:
+        raise CalibrationError(
+            f"{nominal.name}: method {method!r} not available (expected one of {', '.join(allowed)})"
+        )
+    if frames < 1:
+        raise CalibrationError(f"--frames must be >= 1, got {frames}")
+    if min(pose_noise) < 0:
+        raise CalibrationError(f"--pose-noise must be >= 0, got {list(pose_noise)}")
+    if levels < 2:
+        raise CalibrationError(f"--levels must be >= 2 (the two stops), got {levels}")
+
+
+def _simulate(
+    nominal: ParallelRobot,
+    method: str,
+    truth: str,
+    rng: np.random.Generator,
+    pose_noise: tuple[float, float],
+    frames: int,
+    levels: int,
+    progress: Progress | None,
+) -> tuple[LimitRecording | DifferentialRecording, Truth]:
+    """The simulated procedure (no drivers): the true robot, its configurations, measured poses."""
+    if isinstance(nominal, Par4Robot):
+        truth_model = make_par4_truth(nominal, truth)
+        tc = true_par4_configurations(nominal, truth_model, levels=levels, progress=progress)
+        rec = simulate_limit_recording(
+            nominal, truth_model, rng, pose_noise=pose_noise, frames=frames, true_configurations=tc
+        )
+        return rec, truth_model
+    assert isinstance(nominal, DistanceLegRobot)
+    truth_model = make_truth(nominal, truth)
+    if method == "differential":
+        return simulate_differential_recording(
+            nominal, truth_model, rng, pose_noise=pose_noise, frames=frames, progress=progress
+        ), truth_model
+    return simulate_limit_recording(
+        nominal, truth_model, rng, pose_noise=pose_noise, frames=frames, progress=progress
+    ), truth_model
+
+
+def true_parameters(nominal: ParallelRobot, robot: ParallelRobot) -> tuple[np.ndarray, np.ndarray]:
+    """The (A, B) (n, 3) each that a calibration result estimates, of ``robot`` (nominal or truth).
+
+    Distance-leg robots: the joint centres A_i (fixed frame), B_i (mobile frame). Par4: the sphere
+    centres d_lo, d_hi (fixed frame) at the stops of ``nominal`` (the plant's stops, in ``robot``'s
+    joint coordinate).
+    """
+    if isinstance(nominal, Par4Robot):
+        assert isinstance(robot, Par4Robot)
+        c = sphere_centres(robot)
+        return c[:, 0], c[:, 1]
+    assert isinstance(robot, DistanceLegRobot)
+    return robot.base_joints_m, robot.platform_joints_m
+
+
+def truth_report(result: CalibrationResult, nominal: ParallelRobot, truth: Truth) -> dict[str, Any]:
+    """Errors vs the simulator's truth: the largest, the nominal model's, in reported std, per leg."""
+    tA, tB = true_parameters(nominal, truth.robot)
+    nA, nB = true_parameters(nominal, nominal)
+    eA, eB = result.errors_vs(tA, tB)
+    z = np.concatenate(
+        [
+            (np.abs(result.base_joints_m - tA) / result.base_std_m).ravel(),
+            (np.abs(result.platform_joints_m - tB) / result.platform_std_m).ravel(),
+        ]
+    )
+    out: dict[str, Any] = {
+        "max_error_vs_truth_m": float(max(eA.max(), eB.max())),
+        "nominal_max_error_vs_truth_m": float(
+            max(np.linalg.norm(nA - tA, axis=1).max(), np.linalg.norm(nB - tB, axis=1).max())
+        ),
+        "max_error_in_std": float(z.max()),
+        "leg_errors": [(float(a), float(b)) for a, b in zip(eA, eB)],
+    }
+    if isinstance(truth.robot, Par4Robot):
+        L = np.asarray(result.extra["forearm_lengths_m"], dtype=float)
+        out["forearm_length_max_error_vs_truth_m"] = float(np.abs(L - truth.robot.forearm_length_m).max())
+    return out
+
+
 def run_calibration(
     nominal: ParallelRobot,
     method: str,
     *,
     sim: bool = True,
-    truth: str = "real",
+    truth: str | None = None,
     pose_noise: tuple[float, float] = PAPER_POSE_NOISE,
     frames: int = DEFAULT_FRAMES,
     seed: int = 0,
@@ -80,24 +198,19 @@ def run_calibration(
     record_path: Path | None = None,
     out_path: Path | None = None,
     progress: Progress | None = None,
+    levels: int = DEFAULT_LEVELS,
 ) -> CalibrationRun:
     """Record (simulated, or read from ``data_path``), solve with ``method``, and report.
 
     The report holds the keys of issue 8 (``method``, ``n_configurations``, ``residual_rms``, ``legs``
     and, in simulation, ``max_error_vs_truth_m``) and more (skipped configurations, conditioning, the
-    error of the nominal model for comparison, where the calibrated file went).
+    error of the nominal model for comparison, where the calibrated file went; for the Par4 what A and B
+    mean, ``A_meaning`` / ``B_meaning``). ``truth`` defaults to :func:`default_truth`; ``levels`` is the
+    Par4 procedure's joint values per arm (see :func:`~jointfree.control.calibration.par4.true_par4_configurations`).
     """
-    if not isinstance(nominal, DistanceLegRobot):
-        raise CalibrationError(
-            f"{nominal.name} ({nominal.kind}): self-calibration is implemented for distance-leg robots "
-            "(hexapod, cable robots)"
-        )
-    if method not in METHODS:
-        raise CalibrationError(f"unknown method {method!r} (expected one of {', '.join(METHODS)})")
-    if frames < 1:
-        raise CalibrationError(f"--frames must be >= 1, got {frames}")
-    if min(pose_noise) < 0:
-        raise CalibrationError(f"--pose-noise must be >= 0, got {list(pose_noise)}")
+    _check_arguments(nominal, method, frames, pose_noise, levels)
+    truth = default_truth(nominal) if truth is None else truth
+    is_par4 = isinstance(nominal, Par4Robot)
     truth_model: Truth | None = None
     recording: LimitRecording | DifferentialRecording
     if data_path is not None:
@@ -124,6 +237,7 @@ def run_calibration(
             pose_noise=pose_noise,
             frames=frames,
             progress=progress,
+            levels=levels,
         )
         if any(forbidden.values()):
             raise CalibrationError(
@@ -132,16 +246,9 @@ def run_calibration(
         # The simulator's plant: true joints, stops at the nominal limit lengths (no joint offsets).
         truth_model = Truth(f"{truth} (HIL plant)", true_robot, np.zeros(nominal.n_legs))
     elif sim:
-        truth_model = make_truth(nominal, truth)
-        rng = np.random.default_rng(seed)
-        if method == "differential":
-            recording = simulate_differential_recording(
-                nominal, truth_model, rng, pose_noise=pose_noise, frames=frames, progress=progress
-            )
-        else:
-            recording = simulate_limit_recording(
-                nominal, truth_model, rng, pose_noise=pose_noise, frames=frames, progress=progress
-            )
+        recording, truth_model = _simulate(
+            nominal, method, truth, np.random.default_rng(seed), pose_noise, frames, levels, progress
+        )
     else:
         raise CalibrationError(
             "calibrating real hardware is not wired yet (it needs the robot's drives and a live camera "
@@ -157,34 +264,28 @@ def run_calibration(
         "skipped": result.skipped,
         "residual_rms": result.residual_rms,
         "residual_unit": result.residual_unit,
+        "A_meaning": result.meaning["A"],
+        "B_meaning": result.meaning["B"],
         "legs": result.legs_json(),
         "condition_max": float(np.max(result.condition)),
         "max_std_m": float(max(result.base_std_m.max(), result.platform_std_m.max())),
     }
+    if is_par4 and isinstance(recording, LimitRecording):
+        if data_path is None:
+            report["levels"] = levels
+        # Which of the 2^4 configurations with every arm at a stop were visited (the rest are skipped).
+        report["all_at_a_stop"] = [lab for lab in recording.labels if set(lab) <= {"+", "-"}]
     if sim and data_path is None:
         assert truth_model is not None
         report.update(
             sim=True, drivers=drivers, truth=truth, seed=seed, frames=frames, pose_noise=list(pose_noise)
         )
-        tA, tB = truth_model.robot.base_joints_m, truth_model.robot.platform_joints_m
-        eA, eB = result.errors_vs(tA, tB)
-        report["max_error_vs_truth_m"] = float(max(eA.max(), eB.max()))
-        report["nominal_max_error_vs_truth_m"] = float(
-            max(
-                np.linalg.norm(nominal.base_joints_m - tA, axis=1).max(),
-                np.linalg.norm(nominal.platform_joints_m - tB, axis=1).max(),
-            )
-        )
-        z = np.concatenate(
-            [
-                (np.abs(result.base_joints_m - tA) / result.base_std_m).ravel(),
-                (np.abs(result.platform_joints_m - tB) / result.platform_std_m).ravel(),
-            ]
-        )
-        report["max_error_in_std"] = float(z.max())
-        for row, ea, eb in zip(report["legs"], eA, eB):
-            row["A_error_vs_truth_m"] = float(ea)
-            row["B_error_vs_truth_m"] = float(eb)
+        report["truth_name"] = truth_model.name
+        errors = truth_report(result, nominal, truth_model)
+        for row, (ea, eb) in zip(report["legs"], errors.pop("leg_errors")):
+            row["A_error_vs_truth_m"] = ea
+            row["B_error_vs_truth_m"] = eb
+        report.update(errors)
     if out_path is not None:
         provenance = (
             f"{nominal.name} calibrated by `jointfree calibrate --method {method}` from "
@@ -194,8 +295,9 @@ def run_calibration(
                 if sim and data_path is None
                 else ""
             )
-            + f".\nResidual RMS {result.residual_rms:.3g} {result.residual_unit}; largest joint-centre std "
-            f"{report['max_std_m'] * 1e3:.3f} mm."
+            + f".\nResidual RMS {result.residual_rms:.3g} {result.residual_unit}; largest "
+            + ("sphere-centre" if is_par4 else "joint-centre")
+            + f" std {report['max_std_m'] * 1e3:.3f} mm."
         )
         write_calibrated_robot(out_path, result, nominal, provenance)
         report["out"] = str(out_path)

@@ -1,4 +1,4 @@
-"""``jointfree calibrate``: joint-free self-calibration (paper 000 §4, §5.2) of a distance-leg robot.
+"""``jointfree calibrate``: joint-free self-calibration (paper 000 §4, §5.2) of a distance-leg robot or the Par4.
 
 Simulated (``--sim``): the 2^n stretched/tucked configurations of the simulated robot (true geometry
 ``--truth real``: the real hexapod of ../shared/data/real/hexapod_geometry.json; the config stays
@@ -7,6 +7,13 @@ nominal), measured with ``--pose-noise`` per camera frame averaged over ``--fram
 (simulated CiA 402 drives on a virtual CAN bus, 1 kHz plant): legs are driven into their stops and the
 stall is detected from the camera pose — slow (minutes of simulated motion). ``--data FILE``
 calibrates from a recorded limit recording. ``--out FILE`` writes the calibrated robot TOML.
+
+Par4 (``--robot par4``; methods pairs, joint-values, rough-limits): A and B are the centres of the
+spheres the forearm's nacelle point moves on with the arm at its lower / upper stop (A = E_lo − c,
+B = E_hi − c, fixed frame: only that difference is observable, the nacelle parts only translate). The
+procedure visits a grid of ``--levels`` joint values per arm (only 6 of the 16 all-at-a-stop
+configurations are reachable); the truth is ``--truth perturbed``, a seeded perturbation of the nominal
+Par4 (no measured Par4 geometry exists).
 """
 
 from __future__ import annotations
@@ -21,10 +28,13 @@ from rich.table import Table
 
 from jointfree.cli.common import parse_floats, print_json
 from jointfree.control.calibration.methods import METHODS
+from jointfree.control.calibration.par4 import DEFAULT_LEVELS
 from jointfree.control.calibration.procedure import DEFAULT_FRAMES, PAPER_POSE_NOISE
 from jointfree.control.calibration.run import run_calibration
 from jointfree.errors import ConfigError
 from jointfree.robots import load_robot
+
+SKIPPED_SHOWN = 20  # unreachable configurations named in the table output (the JSON has all)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -46,7 +56,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "drives on a virtual CAN bus, the production CANopen bank; stall detection from the camera)",
     )
     p.add_argument(
-        "--truth", choices=("nominal", "real"), default="real", help="the simulator's true geometry"
+        "--truth",
+        choices=("nominal", "real", "perturbed"),
+        default=None,
+        help="the simulator's true geometry (default: real for the hexapod — hexapod_geometry.json; "
+        "perturbed for the Par4 — a seeded perturbation of the nominal one)",
+    )
+    p.add_argument(
+        "--levels",
+        type=int,
+        default=DEFAULT_LEVELS,
+        help=f"Par4: joint values per arm in the procedure's grid, the stops included (default {DEFAULT_LEVELS})",
     )
     p.add_argument(
         "--pose-noise",
@@ -75,6 +95,8 @@ def _run(args: argparse.Namespace) -> int:
         )
     if args.frames < 1:
         raise ConfigError("command line", "--frames", f"expected an integer >= 1, got {args.frames}")
+    if args.levels < 2:
+        raise ConfigError("command line", "--levels", f"expected an integer >= 2, got {args.levels}")
     robot = load_robot(args.robot)
     console = Console(stderr=True)
     with Progress(
@@ -105,6 +127,7 @@ def _run(args: argparse.Namespace) -> int:
             record_path=args.record,
             out_path=args.out,
             progress=progress,
+            levels=args.levels,
         )
     report = run.report
     if args.json:
@@ -133,9 +156,14 @@ def _run(args: argparse.Namespace) -> int:
     out.print(
         f"residual RMS {report['residual_rms']:.3g} {report['residual_unit']}; condition ≤ {report['condition_max']:.3g}"
     )
+    out.print(f"A: {report['A_meaning']}\nB: {report['B_meaning']}")
     if report["skipped"]:
+        shown = report["skipped"][:SKIPPED_SHOWN]
+        more = len(report["skipped"]) - len(shown)
         out.print(
-            f"skipped {len(report['skipped'])} unreachable configurations: " + "; ".join(report["skipped"])
+            f"skipped {len(report['skipped'])} unreachable configurations: "
+            + "; ".join(shown)
+            + (f"; … and {more} more (--json lists them all)" if more > 0 else "")
         )
     if "max_error_vs_truth_m" in report:
         out.print(
