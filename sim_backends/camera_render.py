@@ -7,39 +7,50 @@ front hides the one behind (paper 001 §8).
 * Undistorted drawing. On an ideal pinhole, every quantity the renderer needs at a pixel is an affine
   function of the pixel (u, v), or a ratio of two: the signed distance to a limb line or an outline edge
   (the image of a plane through the camera centre), the inverse depth of a plane, the plate coordinates
-  (a homography). So objects are drawn with a few whole-array operations on their own pixels only.
+  (a homography). So objects are drawn with a few whole-array operations on their own pixels only, and
+  the z-buffer holds inverse depths (affine: no division per pixel).
 * Lens distortion: the scene is drawn on an undistorted canvas (same K, grown to the undistorted
   footprint of the image) and bent by one ``cv2.remap`` through a map computed once per camera from
   ``cv2.undistortPoints`` (iterated), over the box that was drawn only — a straight leg is curved in the
   image as it is in a real one.
 * Legs: finite cylinders of radius R. Their silhouette is bounded by the two limb edges of paper 003
-  eqs 6–7 (interpretation-plane normals n¹, n²); the pixels are exact row spans of the silhouette (one
-  ``np.repeat``); each pixel's coverage of each limb is the exact area of the pixel square on the inner
-  side of the limb line (box filter), so a rendered edge sits where the analytic projection puts it, to
-  a small fraction of a pixel (the limb-edge test: ≤ 0.3 px; measured ≤ 0.02 px on the hexapod). The ends are the lines
-  through the images of the end points across the axis, with a 1 px ramp. Depth: the plane through the
-  axis facing the camera. Shading is Lambert + ambient with the surface normal taken from the pixel's
-  lateral position between the two limbs (exact under orthographic viewing, within 0.002 of N·L at the
-  default views).
+  eqs 6–7 (interpretation-plane normals n¹, n²); the pixels are exact row spans of the silhouette, laid
+  out as a sheared grid (one column per image row, no mask); each pixel's coverage of each limb is the
+  exact area of the pixel square on the inner side of the limb line (box filter), evaluated only in the
+  first and last pixels of every span where it can differ from 1, so a rendered edge sits where the
+  analytic projection puts it, to a small fraction of a pixel (the limb-edge test: ≤ 0.3 px; measured
+  ≤ 0.02 px on the hexapod). The ends are the lines through the images of the end points across the
+  axis, with a 1 px ramp. Depth: the plane through the axis facing the camera. Shading is Lambert +
+  ambient with the surface normal taken from the pixel's lateral position between the two limbs (exact
+  under orthographic viewing, within 0.002 of N·L at the default views).
 * Plate and pattern: a convex plate in the pattern plane, its outline anti-aliased from the signed
-  distance to its nearest edge; the print (chessboard or AprilTag 36h11 cells from
-  ``cv2.aruco.generateImageMarker``) is a texture (about 2 texels per pixel, cached per scale) box-filtered
-  over the pixel's footprint on the plate, warped by one ``cv2.warpPerspective``.
-* Background: plain or a smooth random texture (static: made and blurred once); optional occluders (a
-  card in front of a leg).
-* Lens: a Gaussian point-spread function (``optics_blur_px``, default 0.7 px), over the drawn box.
+  distance to its nearest edge (evaluated in a band along the outline; cv2.fillConvexPoly inside); the
+  print (chessboard or AprilTag 36h11 cells from ``cv2.aruco.generateImageMarker``) is a texture (about
+  2 texels per pixel, cached per scale) box-filtered over the pixel's footprint on the plate, warped by
+  one ``cv2.warpPerspective``.
+* Background: plain or a smooth random texture (static: made once); optional occluders (a card in
+  front of a leg).
+* Lens: a Gaussian point-spread function (``optics_blur_px``, default 0.7 px). The scene is drawn on the
+  unblurred background into a persistent buffer (reset only where the last frame drew) and blurred over
+  the drawn box only; the rest of the frame is the background blurred once — together exactly the
+  full-frame blur of the scene.
 * Sensor: exposure gain, Gaussian read noise (drawn from a seeded bank of noise fields shifted at random
   — a full-frame normal draw per frame would cost more than the whole render), rounding to uint8, in one
-  ``cv2.addWeighted``.
+  ``cv2.addWeighted``. :meth:`Renderer.render` exposes the drawn box only; outside it the frame is one
+  of a bank of pre-exposed background frames (see there).
+* Frame to frame: the same scene as the last frame (a robot at rest, bit for bit) is not drawn again;
+  only its sensor noise is new.
 
-Cost (CPU, 1024×768, median over 50 poses, on a loaded 2-core machine): hexapod ≈ 9 ms per frame
-(18 ms with the former per-pixel path), with the industrial camera's distortion ≈ 9 ms (21–27 ms).
+Cost (CPU, 1024×768, default options, ``jointfree.sim_backends.render_bench``; a 2-core VM shared with
+other work): see that module — numpy's per-call cost (≈ 100 calls per leg) and the gathers into the
+frame dominate; the 1–1.5 ms budget of issue 11 is not reached.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -50,6 +61,12 @@ from jointfree.vision.camera_setup import CameraSetup
 
 _NOISE_BANK = 4
 _NOISE_PAD = 64
+_PLATE_BAND_PX = 2  # half-width of the plate outline's band (see Renderer._plate_coverage)
+_COS_30 = math.cos(math.radians(30.0))
+# A leg's limb coverage is evaluated in bands along its row spans when both limb lines have |∂d/∂u| at
+# least this (else over the whole span; see Renderer._draw_leg_undistorted).
+_BAND_MIN_SLOPE = 0.35
+_EXPOSED_BANK = 16  # pre-exposed background frames (see Renderer.render)
 
 
 @dataclass(frozen=True)
@@ -105,11 +122,18 @@ def _box_coverage(
     b = np.maximum(np.minimum(ca, cb), 0.005)
     full = np.float32(0.5) * (a + b)
     lin = np.float32(0.5) * (a - b)
-    dc = np.clip(d, -full, full)
+    dc = _clamp(d, -full, full)
     acc = np.square(dc + full)
     acc -= np.square(np.maximum(dc + lin, 0.0))
     acc -= np.square(np.maximum(dc - lin, 0.0))
     return np.asarray(acc * (np.float32(0.5) / (a * b)), dtype=np.float32)
+
+
+def _clamp(x: np.ndarray, lo: Any, hi: Any, out: np.ndarray | None = None) -> np.ndarray:
+    """min(max(x, lo), hi) elementwise (np.clip's Python-level dispatch costs several µs a call, more
+    than the work on a leg's band)."""
+    y = np.maximum(x, lo, out=out)
+    return np.minimum(y, hi, out=y)
 
 
 def _psf_ksize(sigma: float) -> int:
@@ -184,6 +208,8 @@ class Renderer:
         self.options = options or RenderOptions()
         W, H = self.model.width, self.model.height
         self.shape = (H, W)
+        Ki = self.model.K_inv  # as plain floats, for the per-object set-up
+        self._k_inv = (float(Ki[0, 0]), float(Ki[0, 1]), float(Ki[0, 2]), float(Ki[1, 1]), float(Ki[1, 2]))
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         px = np.column_stack([u.ravel(), v.ravel()])
         xy = self.model.normalize(px)
@@ -218,18 +244,42 @@ class Renderer:
         # legs (measured with the project's LegEdgeTracker); this lighting keeps it under 0.25 px.
         self._light = np.array([-0.15, 0.05, -1.0]) / np.linalg.norm([-0.15, 0.05, -1.0])
         rng = np.random.default_rng(seed)
-        self._background = self._make_background(rng)
+        # The scene is drawn on the unblurred background; the lens blur then covers what was drawn, and
+        # the static rest of the frame is the background blurred once, here.
+        self._background_raw = self._make_background(rng)
+        self._background = self._background_raw
         if self.options.optics_blur_px > 0:
             ks = _psf_ksize(self.options.optics_blur_px)
-            self._background = cv2.GaussianBlur(self._background, (ks, ks), self.options.optics_blur_px)
+            self._background = cv2.GaussianBlur(self._background_raw, (ks, ks), self.options.optics_blur_px)
         self._touched: list[tuple[int, int, int, int]] = []  # boxes drawn in the current frame
-        self._depth = np.full(H * W, np.inf, dtype=np.float32)  # z-buffer (depth z, m), see render_radiance
+        # z-buffer of inverse depths 1/z (1/m; 0: nothing drawn) — affine in the pixel for every plane, so
+        # the fast paths test and store it without a division; see _draw.
+        self._inv_depth = np.zeros(H * W, dtype=np.float32)
         # The noise bank only with noise (the canvas of a distorted camera has none of its own).
         self._noise_bank = (
             rng.standard_normal((_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32)
             if self.options.sensor_noise_dn > 0
             else np.zeros((0, 0, 0), np.float32)
         )
+        # Frame buffers (see render): the radiance drawn in place, reset where the last frame drew; the
+        # exposed-background bank, each frame's noise at its own fixed shift of the noise bank.
+        self._radiance: np.ndarray | None = None
+        self._dirty: list[tuple[int, int, int, int]] = []  # half-open boxes that differ from background
+        self._exposed_bg: list[np.ndarray | None] = [None] * _EXPOSED_BANK
+        self._exposed_bg_shift = [
+            (int(rng.integers(_NOISE_BANK)), *(int(v) for v in rng.integers(0, _NOISE_PAD, 2)))
+            for _ in range(_EXPOSED_BANK)
+        ]
+        self._exposed_plain: np.ndarray | None = None
+        # The last frame's scene (its inputs and _draw's result) and its lens-blurred box.
+        self._last_scene: (
+            tuple[
+                tuple[bytes, bytes, tuple[tuple[int, float], ...]],
+                tuple[np.ndarray, tuple[int, int, int, int] | None],
+            ]
+            | None
+        ) = None
+        self._lens_cache: tuple[tuple[int, int, int, int], np.ndarray] | None = None
         pat = setup.pattern
         hx, hy = pat.half_extent_m()
         if plate_outline_pattern is None:
@@ -326,69 +376,81 @@ class Renderer:
         g = np.sqrt(gu * gu + gv * gv) + np.float32(1e-20)
         return -f / g, np.abs(gu) / g, np.abs(gv) / g
 
-    def _shade(self, normal_dot_light: np.ndarray, albedo: float | np.ndarray) -> np.ndarray:
+    def _shade(self, normal_dot_light: np.ndarray, albedo: float) -> np.ndarray:
+        """Lambert + ambient: albedo·(ambient + (1 − ambient)·clip(N·L, 0, 1)) → new float32 array, DN."""
         a = self.options.ambient
-        return np.asarray(albedo * (a + (1.0 - a) * np.clip(normal_dot_light, 0.0, 1.0)), dtype=np.float32)
+        ndl = _clamp(normal_dot_light, np.float32(0.0), np.float32(1.0))
+        ndl *= np.float32(albedo * (1.0 - a))
+        ndl += np.float32(albedo * a)
+        return np.asarray(ndl, dtype=np.float32)
 
-    def _spans(self, cons: np.ndarray, v_lo: float, v_hi: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The pixels (u, v) with e0·u + e1·v + c ≥ 0 for every row (e0, e1, c) of ``cons`` (k, 3), rows
-        ``v_lo``..``v_hi``: a convex region, one span per image row. Returns flat indices (N,) and the
-        pixels' u, v (N,) float32 — built with one np.repeat, no mask to scan (undistorted camera only)."""
+    def _span_grid(
+        self, cons: list[tuple[float, float, float]], v_lo: float, v_hi: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool] | None:
+        """The pixels (u, v) with e0·u + e1·v + c ≥ 0 for every (e0, e1, c) of ``cons``, rows
+        ``v_lo``..``v_hi`` (a convex region, one span per image row), as a sheared grid: row j of the
+        grid is image row v[j], pixels u0[j] … u0[j] + K − 1 with K the longest span, so that every span
+        lies in its grid row, a per-pixel affine quantity is one broadcast (no mask, no np.repeat) and
+        the composite's gathers and scatters run along image rows. The grid's extra pixels lie outside
+        the region: the caller's coverage must be exactly 0 there (constraints grown by more than the
+        box filter's reach). Returns (flat indices (n, K) intp, v (n,) float64, u0 (n,) float64, k = 0 …
+        K − 1 (K,) float32, the span lengths (n,) float32, whether some window had to start before its
+        span (at the image's right border)) or None (undistorted camera only)."""
         H, W = self.shape
         v0, v1 = max(math.ceil(v_lo), 0), min(math.floor(v_hi), H - 1)
-        empty = (np.zeros(0, np.intp), np.zeros(0, np.float32), np.zeros(0, np.float32))
         if v1 < v0:
-            return empty
+            return None
         rows = np.arange(v0, v1 + 1, dtype=np.float64)
-        e0, e1, c = cons[:, 0:1], cons[:, 1:2], cons[:, 2:3]
-        rhs = -c - e1 * rows  # e0·u ≥ rhs
-        flat = np.abs(e0[:, 0]) < 1e-12
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bound = rhs / np.where(flat[:, None], 1.0, e0)
-        lo = np.max(np.where(e0 > 1e-12, bound, -np.inf), axis=0, initial=-np.inf)
-        hi = np.min(np.where(e0 < -1e-12, bound, np.inf), axis=0, initial=np.inf)
-        if flat.any():  # a constraint on v alone empties the rows it excludes
-            bad = np.any((rhs > 0) & flat[:, None], axis=0)
-            hi = np.where(bad, -np.inf, hi)
-        ulo = np.ceil(np.clip(lo, -1.0, W)).astype(np.int64)
-        uhi = np.floor(np.clip(hi, -1.0, W)).astype(np.int64)
-        ulo = np.maximum(ulo, 0)
-        uhi = np.minimum(uhi, W - 1)
-        cnt = np.maximum(uhi - ulo + 1, 0)
-        n = int(cnt.sum())
-        if n == 0:
-            return empty
-        rows_i = rows.astype(np.int64)
-        start = np.cumsum(cnt) - cnt
-        u = np.arange(n, dtype=np.int64) + np.repeat(ulo - start, cnt)
-        v = np.repeat(rows_i, cnt)
-        nz = np.flatnonzero(cnt)
-        self._touched.append(
-            (int(rows_i[nz[0]]), int(rows_i[nz[-1]]), int(ulo[nz].min()), int(uhi[nz].max()))
-        )
-        return v * W + u, u.astype(np.float32), v.astype(np.float32)
+        C = np.asarray(cons, dtype=np.float64)  # (k, 3)
+        f = C[:, 1:2] * rows
+        f += C[:, 2:3]  # e1·v + c per constraint and row: the span is e0·u ≥ −f
+        e0 = C[:, 0].tolist()
+        pos = [i for i, e in enumerate(e0) if e > 1e-12]
+        neg = [i for i, e in enumerate(e0) if e < -1e-12]
+        flat = [i for i, e in enumerate(e0) if abs(e) <= 1e-12]  # on v alone: empties the rows it excludes
+        lo = np.maximum((f[pos] / -C[pos, :1]).max(axis=0), 0.0) if pos else np.zeros_like(rows)
+        hi = np.minimum((f[neg] / -C[neg, :1]).min(axis=0), W - 1.0) if neg else np.full_like(rows, W - 1.0)
+        if flat:
+            hi[(f[flat] < 0).any(axis=0)] = -1.0
+        ulo = np.ceil(lo)
+        uhi = np.floor(hi)
+        nz = np.flatnonzero(uhi >= ulo)
+        if nz.size == 0:
+            return None
+        i0, i1 = int(nz[0]), int(nz[-1]) + 1  # a convex region: no empty row in between
+        rows, ulo, uhi = rows[i0:i1], ulo[i0:i1], uhi[i0:i1]
+        count = uhi - ulo
+        count += 1.0
+        K = int(count.max())
+        u_max = float(ulo.max())
+        clipped = u_max > W - K  # some window must start before its span (the image's right border)
+        u0 = np.minimum(ulo, float(W - K)) if clipped else ulo
+        u_lo = min(float(ulo.min()), float(W - K))
+        self._touched.append((int(rows[0]), int(rows[-1]), int(u_lo), int(min(u_max, W - K)) + K - 1))
+        start = rows * W
+        start += u0
+        idx = start.astype(np.intp)[:, None] + np.arange(K, dtype=np.intp)
+        return idx, rows, u0, np.arange(K, dtype=np.float32), count.astype(np.float32), clipped
 
-    def _plane_line_px(self, n: np.ndarray) -> tuple[float, float, float]:
+    def _plane_line_px(self, n: np.ndarray | tuple[float, float, float]) -> tuple[float, float, float]:
         """(a, b, c) of the signed pixel distance a·u + b·v + c (> 0 where n·(x, y, 1) < 0) to the image
         line of the plane through the camera centre with normal ``n`` (3,) — undistorted camera."""
-        Ki = self.model.K_inv
+        k00, k01, k02, k11, k12 = self._k_inv
         n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
-        A = n0 * Ki[0, 0]
-        B = n0 * Ki[0, 1] + n1 * Ki[1, 1]
-        C = n0 * Ki[0, 2] + n1 * Ki[1, 2] + n2
+        A = n0 * k00
+        B = n0 * k01 + n1 * k11
+        C = n0 * k02 + n1 * k12 + n2
         g = math.hypot(A, B) + 1e-300
         return -A / g, -B / g, -C / g
 
-    def _affine_px(self, n: np.ndarray, scale: float) -> tuple[float, float, float]:
+    def _affine_px(
+        self, n: np.ndarray | tuple[float, float, float], scale: float
+    ) -> tuple[float, float, float]:
         """(a, b, c) with a·u + b·v + c = scale·(n·(x, y, 1)) for an undistorted camera (x, y: the
         pixel's normalized coordinates), so that every plane-through-the-centre quantity is affine."""
-        Ki = self.model.K_inv
+        k00, k01, k02, k11, k12 = self._k_inv
         n0, n1, n2 = float(n[0]), float(n[1]), float(n[2])
-        return (
-            scale * n0 * Ki[0, 0],
-            scale * (n0 * Ki[0, 1] + n1 * Ki[1, 1]),
-            scale * (n0 * Ki[0, 2] + n1 * Ki[1, 2] + n2),
-        )
+        return (scale * n0 * k00, scale * (n0 * k01 + n1 * k11), scale * (n0 * k02 + n1 * k12 + n2))
 
     def _draw_leg_undistorted(
         self,
@@ -398,7 +460,7 @@ class Renderer:
         h_unit: np.ndarray,
         hn: float,
         color: np.ndarray,
-        depth: np.ndarray,
+        inv_depth: np.ndarray,
     ) -> bool:
         """The leg P0→P1 (camera frame, limb normals ``n`` (2, 3)) on an undistorted camera: its pixels
         as exact row spans, and every per-pixel quantity an affine function of the pixel (u, v) or a
@@ -406,9 +468,13 @@ class Renderer:
         plane through the axis facing the camera. False when an end hugs the near plane (the caller
         then draws it by the general path)."""
         R = self.radius_m
-        d = P1 - P0
-        L = _norm3(d)
-        u = d / L
+        # Set-up in plain floats (numpy's per-call cost dominates on 3-vectors).
+        ax, ay, az = P0.tolist()
+        bx, by, bz = P1.tolist()
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        L = math.sqrt(dx * dx + dy * dy + dz * dz)
+        ux, uy, uz = dx / L, dy / L, dz / L
+        u = np.array([ux, uy, uz])
         l1 = self._plane_line_px(n[0])
         l2 = self._plane_line_px(n[1])
         grow = 1.0  # the box filter reaches ≤ 0.71 px past a line
@@ -416,56 +482,99 @@ class Renderer:
         # The ends: lines through the images of P0 and P1, images of the planes through the camera
         # centre most across the axis; inside towards the other end; a 1 px coverage ramp.
         ends = []
-        for Pa, Pb in ((P0, P1), (P1, P0)):
-            pa = Pa / _norm3(Pa)
-            nc = float(u @ pa) * pa - u
-            if _norm3(nc) < 1e-9:
+        for (pax, pay, paz), (pbx, pby, pbz) in (((ax, ay, az), (bx, by, bz)), ((bx, by, bz), (ax, ay, az))):
+            pn = math.sqrt(pax * pax + pay * pay + paz * paz)
+            qx, qy, qz = pax / pn, pay / pn, paz / pn
+            up = ux * qx + uy * qy + uz * qz
+            nc = (up * qx - ux, up * qy - uy, up * qz - uz)
+            if math.sqrt(nc[0] ** 2 + nc[1] ** 2 + nc[2] ** 2) < 1e-9:
                 continue  # seen end-on
-            if float(nc @ Pb) > 0:
-                nc = -nc
+            if nc[0] * pbx + nc[1] * pby + nc[2] * pbz > 0:
+                nc = (-nc[0], -nc[1], -nc[2])
             e = self._plane_line_px(nc)
             ends.append(e)
             cons.append((e[0], e[1], e[2] + grow))
         # Rows: the projection of the prism over the squares circumscribing the end discs.
-        e1 = _cross3(u, np.array([1.0, 0.0, 0.0]) if abs(float(u[0])) < 0.9 else np.array([0.0, 1.0, 0.0]))
-        e1 /= _norm3(e1)
-        e2 = _cross3(u, e1)
-        corners = np.array(
-            [P + a * e1 + b * e2 for P in (P0, P1) for a, b in ((R, R), (R, -R), (-R, R), (-R, -R))]
-        )
-        if not np.all(corners[:, 2] > 1e-3):
-            return False
-        vpx = self.model.project(corners)[:, 1]
-        idx, uf, vf = self._spans(np.array(cons), float(vpx.min()) - grow, float(vpx.max()) + grow)
-        if idx.size == 0:
+        ex, ey, ez = (0.0, uz, -uy) if abs(ux) < 0.9 else (-uz, 0.0, ux)  # u × x̂ or u × ŷ
+        en = math.sqrt(ex * ex + ey * ey + ez * ez)
+        ex, ey, ez = ex / en, ey / en, ez / en
+        fy, fz = uz * ex - ux * ez, ux * ey - uy * ex  # (u × e)_y, _z
+        fyv, cyv = self.model.K[1, 1], self.model.K[1, 2]
+        v_lo, v_hi = math.inf, -math.inf
+        for py_, pz_ in ((ay, az), (by, bz)):
+            for sa, sb in ((R, R), (R, -R), (-R, R), (-R, -R)):
+                cz = pz_ + sa * ez + sb * fz
+                if cz <= 1e-3:
+                    return False
+                v = fyv * (py_ + sa * ey + sb * fy) / cz + cyv
+                v_lo, v_hi = min(v_lo, v), max(v_hi, v)
+        grid = self._span_grid(cons, v_lo - grow, v_hi + grow)
+        if grid is None:
             return True
-        d1 = np.float32(l1[0]) * uf
-        d1 += np.float32(l1[1]) * vf
-        d1 += np.float32(l1[2])
-        d2 = np.float32(l2[0]) * uf
-        d2 += np.float32(l2[1]) * vf
-        d2 += np.float32(l2[2])
-        cov = _box_coverage(d1, np.float32(abs(l1[0])), np.float32(abs(l1[1])))
-        cov *= _box_coverage(d2, np.float32(abs(l2[0])), np.float32(abs(l2[1])))
-        for a, b, c in ends:
-            de = np.float32(a) * uf
-            de += np.float32(b) * vf
-            de += np.float32(c + 0.5)
-            np.clip(de, 0.0, 1.0, out=de)
-            cov *= de
-        # Depth z of the plane through the axis facing the camera (w·X = w·P0): 1/z is affine.
+        idx, v_rows, u_first, kk, count, clipped = grid
+        ng, Kg = idx.shape
+        # The limb on the left of every span (inside towards +u) and the one on its right.
+        left, right = (l1, l2) if l1[0] > 0 else (l2, l1)
+        # A limb's factor differs from 1 only where its distance is below the box filter's reach
+        # (a + b)/2 ≤ 0.71 px; the span starts (ends) where the left (right) limb's distance is ≥ −1 px
+        # (the grown constraint), and it grows by |a| per pixel along the span: so the left factor
+        # lives in the first ⌈1.71/|a|⌉ pixels of every span and the right one in the last as many.
+        kb_l = math.ceil(1.71 / max(left[0], 1e-6))
+        kb_r = math.ceil(1.71 / max(-right[0], 1e-6))
+        banded = (
+            not clipped
+            and left[0] >= _BAND_MIN_SLOPE
+            and right[0] <= -_BAND_MIN_SLOPE
+            and Kg > max(kb_l, kb_r)
+        )
+        # Every per-pixel quantity is affine, a·u + b·v + c = a·k + (a·u0 + b·v + c) down a grid column:
+        # the per-column parts of all of them in one product, then one broadcast add.
         w = _cross3(u, h_unit)  # D/‖D‖: from the camera to the axis' closest point
-        a, b, c = self._affine_px(w, 1.0 / float(w @ P0))
-        iz = np.float32(a) * uf
-        iz += np.float32(b) * vf
-        iz += np.float32(c)
-        t = np.divide(np.float32(1.0), iz)
-        # Shading as the general path: sin ψ = (d² − d¹)/(d¹ + d²)·cosθ, Lambert + ambient.
         cos_t = math.sqrt(max(1.0 - (R / hn) ** 2, 0.0))
-        lat = d2 - d1
-        lat /= np.maximum(d1 + d2, np.float32(1e-3))
-        lat *= np.float32(cos_t)
-        np.clip(lat, -1.0, 1.0, out=lat)
+        far = (0.0, 0.0, 10.0)  # a missing end (seen end-on): no ramp
+        quantities = [
+            *((a, b, c + 0.5) for a, b, c in ends),
+            *([far] * (2 - len(ends))),
+            self._affine_px(w, 1.0 / float(w @ P0)),  # 1/z of the plane through the axis facing the camera
+            tuple(cos_t * (q2 - q1) for q1, q2 in zip(l1, l2)),  # (d² − d¹)·cosθ
+            tuple(q1 + q2 for q1, q2 in zip(l1, l2)),  # d¹ + d²
+        ]
+        if not banded:
+            quantities += [l1, l2]
+        M = np.vstack([u_first, v_rows, np.ones(ng)])  # (3, n)
+        qa = np.asarray(quantities)
+        Q = (qa[:, :1].astype(np.float32) * kk)[:, None, :]  # (q, 1, K)
+        Q = Q + (qa @ M).astype(np.float32)[:, :, None]  # (q, n, K)
+        ramps = Q[:2]
+        _clamp(ramps, np.float32(0.0), np.float32(1.0), out=ramps)
+        if banded:
+            cov = np.less(kk, count[:, None]).astype(np.float32)  # the spans' own pixels (the grid is wider)
+            # Down-column positions: the left band's grid rows 0 … kb_l − 1, the right band's
+            # count − 1 − m; a span shorter than the right band sends its extra entries to its grid's
+            # last row, past the span (coverage already 0). Both bands in one box-filter evaluation.
+            pr = (count - np.float32(1.0))[:, None] - kk[:kb_r]  # (n, kb_r)
+            pr = np.where(pr >= 0, pr, np.float32(Kg - 1))
+            at = np.concatenate([np.broadcast_to(kk[:kb_l], (ng, kb_l)), pr], axis=1)
+            lines = np.repeat(np.array([left, right]), [kb_l, kb_r], axis=0)  # (kb_l + kb_r, 3)
+            lines32 = lines.astype(np.float32)
+            d = at * lines32[:, 0]
+            d += (lines @ M).T.astype(np.float32)
+            f = _box_coverage(d, np.abs(lines32[:, 0]), np.abs(lines32[:, 1]))
+            cov[:, :kb_l] *= f[:, :kb_l]
+            cf = cov.reshape(-1)
+            flat = np.arange(ng)[:, None] * Kg + pr.astype(np.intp)
+            cf[flat] *= f[:, kb_l:]
+        else:
+            cov = _box_coverage(Q[5], np.float32(abs(l1[0])), np.float32(abs(l1[1])))
+            cov *= _box_coverage(Q[6], np.float32(abs(l2[0])), np.float32(abs(l2[1])))
+        cov *= ramps[0]
+        cov *= ramps[1]
+        iz, lat, den = Q[2], Q[3], Q[4]
+        # Shading as the general path: sin ψ = (d² − d¹)/(d¹ + d²)·cosθ, Lambert + ambient (the sum and
+        # the difference of two affine distances are affine).
+        np.maximum(den, np.float32(1e-3), out=den)
+        lat /= den
+        _clamp(lat, np.float32(-1.0), np.float32(1.0), out=lat)
         lt = self._light
         ndl = np.square(lat)
         np.subtract(np.float32(1.0), ndl, out=ndl)
@@ -473,10 +582,13 @@ class Renderer:
         ndl *= np.float32(-w @ lt)
         lat *= np.float32(-h_unit @ lt)
         ndl += lat
-        self._composite(idx, cov, self._shade(ndl, self.options.leg_albedo_dn), t, color, depth)
+        r0, r1, c0, c1 = self._touched[-1]  # this leg's box (from _span_grid)
+        first = not any(a <= r1 and r0 <= b and c <= c1 and c0 <= d for a, b, c, d in self._touched[:-1])
+        shade = self._shade(ndl, self.options.leg_albedo_dn)
+        self._composite(idx, cov, shade, iz, color, inv_depth, first_in_box=first)
         return True
 
-    def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
+    def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
         R = self.radius_m
         clipped = self._clip_to_frustum(P0, P1, R)
         if clipped is None:
@@ -497,7 +609,9 @@ class Renderer:
         u = np.array([ux, uy, uz])
         h = np.array([hx, hy, hz])
         n = _limb_pair(ux, uy, uz, hx / hn, hy / hn, hz / hn, R / hn)  # paper 003 eqs 6–7, (2, 3)
-        if not self.model.has_distortion and self._draw_leg_undistorted(P0, P1, n, h / hn, hn, color, depth):
+        if not self.model.has_distortion and self._draw_leg_undistorted(
+            P0, P1, n, h / hn, hn, color, inv_depth
+        ):
             return
         # Conservative mask: the outline of the silhouette (the two limb lines, the axis extended by R
         # past each end for the caps), sampled so that distortion bends it, grown by 2 px.
@@ -552,7 +666,8 @@ class Renderer:
             np.sqrt(1.0 - lat * lat) * np.float32(-w @ lt) + lat * np.float32(-h_unit @ lt),
             self.options.leg_albedo_dn,
         )
-        self._composite(idx, cov, shade, t, color, depth)
+        # Inverse depth for the z-buffer; where t ≤ 0 (behind the camera) it stays ≤ 0: never in front.
+        self._composite(idx, cov, shade, np.divide(np.float32(1.0), t), color, inv_depth)
 
     def _axial_m_per_px(self, P0: np.ndarray, u: np.ndarray, L: float) -> float:
         """An upper bound of the axial length (m) one pixel spans near the ends of the axis P0 + s u."""
@@ -570,20 +685,20 @@ class Renderer:
         (Liang–Barsky on 5 planes), or None. Keeps the projections of what is drawn finite and inside
         the domain where the distortion model is meaningful."""
         x0, x1, y0, y1 = self._frustum
-        near = 0.02
-        # Half-spaces a·P + pad ≥ 0 through the camera centre (side planes) and z ≥ near.
-        planes = (
-            (np.array([1.0, 0.0, -x0]), pad_m),
-            (np.array([-1.0, 0.0, x1]), pad_m),
-            (np.array([0.0, 1.0, -y0]), pad_m),
-            (np.array([0.0, -1.0, y1]), pad_m),
-            (np.array([0.0, 0.0, 1.0]), -near),
-        )
+        p0x, p0y, p0z = P0.tolist()
+        dx, dy, dz = (P1 - P0).tolist()
         t_lo, t_hi = 0.0, 1.0
-        d = P1 - P0
-        for a, off in planes:
-            f0 = float(a @ P0) + off
-            fd = float(a @ d)
+        # Half-spaces a·P + off ≥ 0: four side planes through the camera centre, and z ≥ 2 cm
+        # (plain floats: numpy's per-call cost dominates on 3-vectors).
+        for (px_, py_, pz_), off in (
+            ((1.0, 0.0, -x0), pad_m),
+            ((-1.0, 0.0, x1), pad_m),
+            ((0.0, 1.0, -y0), pad_m),
+            ((0.0, -1.0, y1), pad_m),
+            ((0.0, 0.0, 1.0), -0.02),
+        ):
+            f0 = px_ * p0x + py_ * p0y + pz_ * p0z + off
+            fd = px_ * dx + py_ * dy + pz_ * dz
             if abs(fd) < 1e-15:
                 if f0 < 0:
                     return None
@@ -595,6 +710,7 @@ class Renderer:
                 t_hi = min(t_hi, t)
             if t_hi <= t_lo:
                 return None
+        d = P1 - P0
         return P0 + t_lo * d, P0 + t_hi * d
 
     def _composite(
@@ -602,17 +718,31 @@ class Renderer:
         idx: np.ndarray,
         cov: np.ndarray,
         value: np.ndarray,
-        t: np.ndarray,
+        iz: np.ndarray,
         color: np.ndarray,
-        depth: np.ndarray,
+        inv_depth: np.ndarray,
+        *,
+        first_in_box: bool = False,
     ) -> None:
-        """Over-composite ``value`` with coverage ``cov`` where the surface (depth ``t``) is in front; a
-        pixel it covers at least half becomes that surface's depth in the z-buffer."""
-        dz = depth[idx]
-        front = (t > 0) & (t < dz)
+        """Over-composite ``value`` with coverage ``cov`` at the flat pixel indices ``idx`` where the
+        surface (inverse depth ``iz``, 1/m) is in front of the z-buffer ``inv_depth`` (inverse depths, 0:
+        empty); a pixel it covers at least half takes that surface's inverse depth. All arrays of
+        ``idx``'s shape; ``cov`` and ``value`` are consumed. ``first_in_box``: nothing was drawn in this
+        frame where ``idx`` points (the z-buffer is 0 there), so the depth test is skipped."""
         old = color[idx]
-        color[idx] = np.where(front, old + cov * (value - old), old)
-        depth[idx] = np.where(front & (cov >= 0.5), t, dz)
+        if first_in_box:
+            cov *= iz > 0  # in front of the camera
+            dz = None
+        else:
+            dz = inv_depth[idx]
+            cov *= iz > dz  # in front only (iz ≤ 0: behind the camera, never)
+        value -= old
+        value *= cov
+        value += old
+        color[idx] = value
+        # cov ≥ ½ implies in front (iz > dz): the new value is max(dz, iz) there, dz elsewhere.
+        taken = iz * (cov >= 0.5)
+        inv_depth[idx] = taken if dz is None else np.maximum(dz, taken)
 
     def _print_texture(
         self, texels_per_cell: float, box_cells: tuple[float, float]
@@ -639,7 +769,7 @@ class Renderer:
         return tex, k
 
     def _draw_plate_undistorted(
-        self, Rm: np.ndarray, O: np.ndarray, V: np.ndarray, color: np.ndarray, depth: np.ndarray
+        self, Rm: np.ndarray, O: np.ndarray, V: np.ndarray, color: np.ndarray, inv_depth: np.ndarray
     ) -> None:
         """The plate on an undistorted camera, dense over its bounding box: the coverage of its outline
         from the signed distance to its nearest edge (affine per edge), the print by one
@@ -648,7 +778,8 @@ class Renderer:
         in the camera frame. (``cv2.fillConvexPoly`` with LINE_AA was tried for the outline: it grows
         the polygon by about half a pixel, 45 DN steps along the outline against the exact path.)"""
         H, W = self.shape
-        px = self.model.project(V)
+        h = V @ self.model.K.T  # the pinhole projection (all z > 0: checked by the caller)
+        px = h[:, :2] / h[:, 2:]
         u0 = max(math.floor(float(px[:, 0].min())) - 1, 0)
         u1 = min(math.ceil(float(px[:, 0].max())) + 1, W - 1)
         v0 = max(math.floor(float(px[:, 1].min())) - 1, 0)
@@ -668,7 +799,8 @@ class Renderer:
         # The pixel's footprint on the plate at its centre (as the general path, per pixel there):
         # |∂q/∂u| + |∂q/∂v| along the plate's x and y, from the homography, m.
         cell = self._cell_m
-        pc = self.model.project(O[None])[0] - [u0, v0]
+        ho = self.model.K @ O
+        pc = (float(ho[0] / ho[2]) - u0, float(ho[1] / ho[2]) - v0)
         q3 = np.column_stack([[pc[0], pc[0] + 1.0, pc[0]], [pc[1], pc[1], pc[1] + 1.0], np.ones(3)]) @ Hq.T
         q = q3[:, :2] / q3[:, 2:]
         foot = np.abs(q[1] - q[0]) + np.abs(q[2] - q[0])
@@ -693,37 +825,75 @@ class Renderer:
         light = float(self._shade(np.array([float(-N @ self._light)], np.float32), 1.0)[0])
         # 1/z = N·r / N·O, affine in the pixel.
         a, b, c = self._affine_px(N, 1.0 / NO)
-        iz = (np.float32(a) * np.arange(u0, u1 + 1, dtype=np.float32))[None, :] + (
-            np.float32(c) + np.float32(b) * np.arange(v0, v1 + 1, dtype=np.float32)
-        )[:, None]
-        t = np.divide(np.float32(1.0), iz)
+        iz = np.add(
+            (np.float32(a) * np.arange(u0, u1 + 1, dtype=np.float32))[None, :],
+            (np.float32(c) + np.float32(b) * np.arange(v0, v1 + 1, dtype=np.float32))[:, None],
+        )
         ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
-        zt = depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
-        # Coverage of the outline: the signed distance to the nearest edge (the edges are planes
-        # through the camera centre: affine in the pixel), a 1 px ramp (the box filter of an
-        # axis-aligned edge, symmetric for any: the outline stays where the geometry puts it).
-        cu = np.arange(u0, u1 + 1, dtype=np.float32)
-        cv_ = np.arange(v0, v1 + 1, dtype=np.float32)
-        centre = V.mean(axis=0)
-        cov = None
+        zt = inv_depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
+        cov = self._plate_coverage(V, px, u0, v0, th, tw)
+        cov *= np.greater(iz, zt)  # in front only (iz > 0 wherever the plate covers: it faces the camera)
+        # ct += cov·(light·albedo − ct), the z-buffer takes the plate where it covers at least half —
+        # OpenCV's loops on the box's strided view (numpy's are 3× slower there; copyto/where 20×).
+        part = cv2.multiply(cv2.addWeighted(albedo, light, ct, -1.0, 0.0), cov)
+        cv2.add(ct, part, dst=ct)
+        cv2.copyTo(iz, np.greater_equal(cov, np.float32(0.5)).view(np.uint8), zt)
+
+    def _plate_coverage(
+        self, V: np.ndarray, px: np.ndarray, u0: int, v0: int, th: int, tw: int
+    ) -> np.ndarray:
+        """Coverage (th, tw) float32 of the plate outline over the box at (u0, v0): the signed distance to
+        the nearest edge + ½, clipped to [0, 1] (the edges are planes through the camera centre: affine
+        in the pixel; a 1 px ramp, the box filter of an axis-aligned edge, symmetric for any: the outline
+        stays where the geometry puts it). ``V`` (m, 3): the outline, camera frame; ``px`` (m, 2): its
+        image. The distance is evaluated only in a band of ±``_PLATE_BAND_PX`` px around the outline
+        (cv2.polylines); inside it the coverage is 1 (cv2.fillConvexPoly), outside 0. Exact where every
+        corner of the image outline is wider than 2·asin(1 / (2·band)) (24° for the 2.5 px band; the
+        narrower case evaluates the whole box)."""
         m = len(V)
+        centre = V.mean(axis=0)
+        lines = np.empty((m, 3))
         for i in range(m):
             ne = _cross3(V[i], V[(i + 1) % m])
             if float(ne @ centre) > 0:
                 ne = -ne  # inside on the negative side
-            la, lb, lc = self._plane_line_px(ne)
-            de = (np.float32(la) * cu)[None, :] + (np.float32(lc + 0.5) + np.float32(lb) * cv_)[:, None]
-            cov = de if cov is None else np.minimum(cov, de, out=cov)
-        assert cov is not None
-        np.clip(cov, 0.0, 1.0, out=cov)
-        cov *= ((t > 0) & (t < zt)).astype(np.float32)
-        albedo *= light
-        albedo -= ct
-        albedo *= cov
-        ct += albedo
-        np.copyto(zt, t, where=cov >= 0.5)
+            lines[i] = self._plane_line_px(ne)
+        lines[:, 2] += 0.5
+        # The image outline's corners (plain floats: a handful of vertices).
+        pl = px.tolist()
+        sharp = False
+        for i in range(m):
+            (x0, y0), (x1, y1), (x2, y2) = pl[i - 1], pl[i], pl[(i + 1) % m]
+            ax, ay, bx, by = x0 - x1, y0 - y1, x2 - x1, y2 - y1
+            la, lb = math.hypot(ax, ay), math.hypot(bx, by)
+            if min(la, lb) < 1.0 or (ax * bx + ay * by) > _COS_30 * la * lb:
+                sharp = True  # a corner narrower than 30°, or a degenerate edge
+        if sharp:
+            # A sharp or degenerate corner: the dense evaluation over the box.
+            cu = np.arange(u0, u0 + tw, dtype=np.float32)
+            cv_ = np.arange(v0, v0 + th, dtype=np.float32)
+            cov = np.full((th, tw), np.inf, np.float32)
+            for la, lb, lc in lines:
+                de = (np.float32(la) * cu)[None, :] + (np.float32(lc) + np.float32(lb) * cv_)[:, None]
+                np.minimum(cov, de, out=cov)
+            return np.clip(cov, 0.0, 1.0, out=cov)
+        pts = np.round((px - [u0, v0]) * 16.0).astype(np.int32)
+        cov = np.zeros((th, tw), np.float32)
+        cv2.fillConvexPoly(cov, pts, 1.0, lineType=cv2.LINE_8, shift=4)
+        band = np.zeros((th, tw), np.uint8)
+        cv2.polylines(band, [pts], True, 1, thickness=2 * _PLATE_BAND_PX + 1, lineType=cv2.LINE_8, shift=4)
+        nz = cv2.findNonZero(band)
+        if nz is not None:
+            q = nz.reshape(-1, 2)
+            # Signed distances to every edge line + ½, (m, n), the box offset folded into the constants
+            # (the minimum over the outer axis: numpy reduces a short inner axis 10× slower).
+            off = lines[:, 2] + lines[:, 0] * u0 + lines[:, 1] * v0
+            de = lines[:, :2].astype(np.float32) @ q.T.astype(np.float32)
+            de += off.astype(np.float32)[:, None]
+            cov.reshape(-1)[q[:, 1] * tw + q[:, 0]] = _clamp(de.min(axis=0), 0.0, 1.0)
+        return cov
 
-    def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, depth: np.ndarray) -> None:
+    def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
         Rm, O = cam_T_pattern[:3, :3], cam_T_pattern[:3, 3]
         N = Rm[:, 2]  # plate normal (into the plate, away from the printed face)
         if float(N @ O) <= 0:
@@ -733,10 +903,10 @@ class Renderer:
         if np.any(V[:, 2] <= 1e-3):
             return
         # A lens with distortion renders on its undistorted canvas (see _make_canvas): never here.
-        self._draw_plate_undistorted(Rm, O, V, color, depth)
+        self._draw_plate_undistorted(Rm, O, V, color, inv_depth)
 
     def _draw_occluder(
-        self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, depth: np.ndarray
+        self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, inv_depth: np.ndarray
     ) -> None:
         """A flat card in front of the middle ``fraction`` of the leg P0→P1 (camera frame), facing the camera."""
         a = P0 + (0.5 - fraction / 2) * (P1 - P0)
@@ -759,8 +929,10 @@ class Renderer:
             ys, xs = idx // self.shape[1], idx % self.shape[1]
             self._touched.append((int(ys.min()), int(ys.max()), int(xs.min()), int(xs.max())))
         cov = mask.ravel()[idx].astype(np.float32) / 255.0
-        t = np.full(idx.size, float(np.mean(V[:, 2])), np.float32)
-        self._composite(idx, cov, np.full(idx.size, self.options.occluder_dn, np.float32), t, color, depth)
+        iz = np.full(idx.size, 1.0 / float(np.mean(V[:, 2])), np.float32)
+        self._composite(
+            idx, cov, np.full(idx.size, self.options.occluder_dn, np.float32), iz, color, inv_depth
+        )
 
     def _make_canvas(self, seed: int) -> None:
         """A lens with distortion: an undistorted renderer (same K, a canvas grown to the undistorted
@@ -797,8 +969,8 @@ class Renderer:
         yn = Kci[1, 1] * vc + Kci[1, 2]
         pd = self.model.project(np.column_stack([xn.ravel(), yn.ravel(), np.ones(xn.size)]))
         pd = np.where(np.isfinite(pd), pd, -10.0).astype(np.float32)
-        canvas._background = cv2.remap(
-            self._background,
+        canvas._background = canvas._background_raw = cv2.remap(
+            self._background_raw,
             pd[:, 0].reshape(Hc, Wc),
             pd[:, 1].reshape(Hc, Wc),
             cv2.INTER_LINEAR,
@@ -833,44 +1005,100 @@ class Renderer:
             min(math.ceil(float(pd[:, 0].max())) + margin + 1, W),
         )
 
-    def render_radiance(
+    def _restore(self) -> np.ndarray:
+        """The persistent drawing buffer (H, W) float32 DN — the unblurred scene — reset to the unblurred
+        background where the last frame drew (only there: a full-frame copy per frame would cost a
+        third of the frame's budget)."""
+        if self._radiance is None:
+            self._radiance = self._background_raw.copy()  # lazily: a canvas gets its background late
+        buf = self._radiance
+        for r0, r1, c0, c1 in self._dirty:
+            buf[r0:r1, c0:c1] = self._background_raw[r0:r1, c0:c1]
+        self._dirty = []
+        return buf
+
+    def _lens(self, buf: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        """The lens blur of the drawing buffer over ``box`` (r0, r1, c0, c1, half-open) → (r1 − r0,
+        c1 − c0) float32, read-only: blurred from the box grown by the kernel's radius, so that it
+        equals the full-frame blur of the buffer there (OpenCV's border rule applies at the image's
+        edges only, as for the static background). Kept until the buffer is redrawn."""
+        if self._lens_cache is not None and self._lens_cache[0] == box:
+            return self._lens_cache[1]
+        part = self._blur_box(buf, box)
+        self._lens_cache = (box, part)
+        return part
+
+    def _blur_box(self, buf: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+        r0, r1, c0, c1 = box
+        sigma = self.options.optics_blur_px
+        if sigma <= 0:
+            return buf[r0:r1, c0:c1]
+        H, W = self.shape
+        ks = _psf_ksize(sigma)
+        g = ks // 2
+        g0, g1, h0, h1 = max(r0 - g, 0), min(r1 + g, H), max(c0 - g, 0), min(c1 + g, W)
+        blurred = cv2.GaussianBlur(buf[g0:g1, h0:h1], (ks, ks), sigma)
+        return blurred[r0 - g0 : r1 - g0, c0 - h0 : c1 - h0]
+
+    def _draw(
         self,
         base_T_platform: np.ndarray,
         segments_base: np.ndarray,
-        occluded_legs: dict[int, float] | None = None,
-    ) -> np.ndarray:
-        """Noise-free image (H, W) float32 in DN at the TRUE pose, legs ``segments_base`` (n, 2, 3) in the
-        base frame (TRUE geometry). ``occluded_legs``: 0-based leg → fraction of its length hidden by a card."""
+        occluded_legs: dict[int, float] | None,
+    ) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
+        """Draw the frame's scene into the persistent drawing buffer, unblurred → (buffer (H, W) float32
+        DN, the half-open box (r0, r1, c0, c1) outside which the blurred frame is the static blurred
+        background — everything drawn, grown by the lens kernel's reach — or None when nothing was
+        drawn). The buffer is valid until the next call. The same scene as the last call (bit for bit:
+        a robot at rest) is not drawn again — only the sensor noise changes between such frames."""
+        key = (
+            np.asarray(base_T_platform, dtype=np.float64).tobytes(),
+            np.asarray(segments_base, dtype=np.float64).tobytes(),
+            tuple(sorted((occluded_legs or {}).items())),
+        )
+        if self._last_scene is not None and self._last_scene[0] == key:
+            return self._last_scene[1]
+        self._lens_cache = None
+        drawn = self._draw_scene(base_T_platform, segments_base, occluded_legs)
+        self._last_scene = (key, drawn)
+        return drawn
+
+    def _draw_scene(
+        self,
+        base_T_platform: np.ndarray,
+        segments_base: np.ndarray,
+        occluded_legs: dict[int, float] | None,
+    ) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
+        """:meth:`_draw` without the check for an unchanged scene."""
         H, W = self.shape
         sigma = self.options.optics_blur_px
+        reach = int(np.ceil(4.0 * sigma)) + 1 if sigma > 0 else 0
         if self._canvas is not None:
-            # Distortion: draw on the undistorted canvas, remap what was drawn, then the lens blur.
-            canvas_img = self._canvas.render_radiance(base_T_platform, segments_base, occluded_legs)
-            img = self._background.copy()
+            # Distortion: draw on the undistorted canvas, remap what was drawn into this image.
+            canvas_img, _ = self._canvas._draw(base_T_platform, segments_base, occluded_legs)
+            img = self._restore()
             self._touched = []
-            if self._canvas._touched:
-                m = 2 + (int(np.ceil(4.0 * sigma)) + 1 if sigma > 0 else 0)
-                r0, r1, c0, c1 = self._remapped_box(self._canvas._touched, m)
-                self._touched = [(r0, r1 - 1, c0, c1 - 1)]
-                part = cv2.remap(
-                    canvas_img,
-                    self._map_u[r0:r1, c0:c1],
-                    self._map_v[r0:r1, c0:c1],
-                    cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE,
-                )
-                if sigma > 0:
-                    ks = _psf_ksize(sigma)
-                    part = cv2.GaussianBlur(part, (ks, ks), sigma)
-                img[r0:r1, c0:c1] = part
-            return img
-        color = self._background.ravel().copy()
+            if not self._canvas._touched:
+                return img, None
+            r0, r1, c0, c1 = self._remapped_box(self._canvas._touched, 2 + reach)
+            self._touched = [(r0, r1 - 1, c0, c1 - 1)]
+            img[r0:r1, c0:c1] = cv2.remap(
+                canvas_img,
+                self._map_u[r0:r1, c0:c1],
+                self._map_v[r0:r1, c0:c1],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
+            self._dirty = [(r0, r1, c0, c1)]
+            return img, (r0, r1, c0, c1)
+        img = self._restore()
+        color = img.reshape(-1)
         # The z-buffer persists between frames: only the boxes the last frame drew in are reset (every
         # depth write lies in a box recorded in _touched before it is made).
-        depth = self._depth
-        d2 = depth.reshape(H, W)
+        inv_depth = self._inv_depth
+        d2 = inv_depth.reshape(H, W)
         for r0, r1, c0, c1 in self._touched:
-            d2[r0 : r1 + 1, c0 : c1 + 1] = np.inf
+            d2[r0 : r1 + 1, c0 : c1 + 1] = 0.0
         self._touched = []
         cam_T_base = self.setup.cam_T_base(base_T_platform)
         seg = segments_base @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
@@ -881,23 +1109,57 @@ class Renderer:
         items.append((float(cam_T_pattern[2, 3]), -1))
         for _, i in sorted(items, reverse=True):
             if i < 0:
-                self._draw_plate(cam_T_pattern, color, depth)
+                self._draw_plate(cam_T_pattern, color, inv_depth)
             else:
-                self._draw_leg(seg[i, 0], seg[i, 1], color, depth)
+                self._draw_leg(seg[i, 0], seg[i, 1], color, inv_depth)
         for i, frac in (occluded_legs or {}).items():
             if 0 <= i < len(seg) and frac > 0:
-                self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, depth)
-        img = color.reshape(H, W)
-        if sigma > 0 and self._touched:
-            # The lens: a symmetric PSF, so edges stay where the geometry puts them. The static
-            # background was blurred once; only the box around what was drawn is blurred here.
-            m = int(np.ceil(4.0 * sigma)) + 1
-            t = np.array(self._touched)
-            r0, r1 = max(int(t[:, 0].min()) - m, 0), min(int(t[:, 1].max()) + m + 1, H)
-            c0, c1 = max(int(t[:, 2].min()) - m, 0), min(int(t[:, 3].max()) + m + 1, W)
-            ks = _psf_ksize(sigma)
-            img[r0:r1, c0:c1] = cv2.GaussianBlur(np.ascontiguousarray(img[r0:r1, c0:c1]), (ks, ks), sigma)
-        return img
+                self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, inv_depth)
+        if not self._touched:
+            return img, None
+        t = np.array(self._touched)
+        r0, r1 = max(int(t[:, 0].min()) - reach, 0), min(int(t[:, 1].max()) + reach + 1, H)
+        c0, c1 = max(int(t[:, 2].min()) - reach, 0), min(int(t[:, 3].max()) + reach + 1, W)
+        self._dirty = [(r0, r1, c0, c1)]
+        return img, (r0, r1, c0, c1)
+
+    def render_radiance(
+        self,
+        base_T_platform: np.ndarray,
+        segments_base: np.ndarray,
+        occluded_legs: dict[int, float] | None = None,
+    ) -> np.ndarray:
+        """Noise-free image (H, W) float32 in DN at the TRUE pose, legs ``segments_base`` (n, 2, 3) in the
+        base frame (TRUE geometry), lens blur included. ``occluded_legs``: 0-based leg → fraction of its
+        length hidden by a card. A new array (the caller owns it); :meth:`render` avoids the copy."""
+        return self._compose(*self._draw(base_T_platform, segments_base, occluded_legs))
+
+    def _compose(self, buf: np.ndarray, box: tuple[int, int, int, int] | None) -> np.ndarray:
+        """The blurred frame (H, W) float32 from the drawing buffer and its drawn box (see _draw)."""
+        out = self._background.copy()
+        if box is not None:
+            r0, r1, c0, c1 = box
+            out[r0:r1, c0:c1] = self._lens(buf, box)
+        return out
+
+    def _exposed_background(self, j: int) -> np.ndarray:
+        """Background frame ``j`` of the exposed-background bank, (H, W) uint8: the static (blurred)
+        background with read noise from the noise bank at a fixed shift, exposed at gain 1, made on first
+        use. See :meth:`render`."""
+        e = self._exposed_bg[j]
+        if e is None:
+            H, W = self.shape
+            k, oy, ox = self._exposed_bg_shift[j]
+            e = cv2.addWeighted(
+                self._background,
+                1.0,
+                self._noise_bank[k, oy : oy + H, ox : ox + W],
+                float(self.options.sensor_noise_dn),
+                0.0,
+                dtype=cv2.CV_8U,
+            )
+            self._exposed_bg[j] = e
+        return e
 
     def expose(self, radiance: np.ndarray, rng: np.random.Generator, gain: float = 1.0) -> np.ndarray:
         """Sensor: exposure ``gain``, read noise (σ = ``options.sensor_noise_dn``), rounding → (H, W) uint8."""
@@ -923,8 +1185,33 @@ class Renderer:
         gain: float = 1.0,
         occluded_legs: dict[int, float] | None = None,
     ) -> np.ndarray:
-        """One grey uint8 frame (H, W): :meth:`render_radiance` then :meth:`expose`."""
-        return self.expose(self.render_radiance(base_T_platform, segments_base, occluded_legs), rng, gain)
+        """One grey uint8 frame (H, W): :meth:`render_radiance` then :meth:`expose`, without their
+        full-frame float passes. Outside the box drawn this frame the radiance is the static background,
+        so there the exposed frame at gain 1 is one of ``_EXPOSED_BANK`` pre-exposed background frames
+        (chosen at random: the background's read noise cycles through that many independent fields,
+        each a proper draw); inside the box it is exposed with noise from the noise bank at a random
+        shift, as :meth:`expose` does. Other gains take the general path."""
+        buf, box = self._draw(base_T_platform, segments_base, occluded_legs)
+        s = self.options.sensor_noise_dn
+        if gain != 1.0:
+            return self.expose(self._compose(buf, box), rng, gain)
+        if s > 0:
+            out = self._exposed_background(int(rng.integers(_EXPOSED_BANK))).copy()
+        else:
+            if self._exposed_plain is None:
+                self._exposed_plain = self.expose(self._background, rng, 1.0)
+            out = self._exposed_plain.copy()
+        if box is not None:
+            r0, r1, c0, c1 = box
+            part = self._lens(buf, box)
+            if s > 0:
+                k = int(rng.integers(_NOISE_BANK))
+                oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
+                noise = self._noise_bank[k, oy + r0 : oy + r1, ox + c0 : ox + c1]
+                out[r0:r1, c0:c1] = cv2.addWeighted(part, 1.0, noise, float(s), 0.0, dtype=cv2.CV_8U)
+            else:
+                out[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(part, 0.0))
+        return out
 
 
 def plate_outline_for(setup: CameraSetup, robot_platform_points: np.ndarray, margin_m: float) -> np.ndarray:
