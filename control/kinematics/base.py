@@ -15,7 +15,9 @@ Conventions (one place for all of them):
 
 from __future__ import annotations
 
+import struct
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +29,26 @@ from jointfree.errors import KinematicsError
 
 AXIS_NAMES = ("x", "y", "z", "rx", "ry", "rz")
 TWIST_NAMES = ("vx", "vy", "vz", "wx", "wy", "wz")
+
+
+_PACKERS: dict[int, struct.Struct] = {}
+
+
+def pack(values: Sequence[float], shape: tuple[int, ...] | None = None) -> np.ndarray:
+    """A new float64 array (``shape``, default flat) holding a flat sequence of Python floats.
+
+    The per-cycle kernels (D_inv, the laws' fused models) compute a few dozen to a few hundred numbers
+    on Python floats — cheaper than numpy calls on 3-vectors — and then need them as one array.
+    ``np.array(list)`` inspects every element's type (≈ 40 ns each: 8 µs for 200 numbers); packing
+    them as C doubles straight into the array's buffer (``struct``) costs a fraction of that.
+    """
+    n = len(values)
+    packer = _PACKERS.get(n)
+    if packer is None:
+        packer = _PACKERS[n] = struct.Struct(f"{n}d")
+    out = np.empty(n if shape is None else shape)
+    packer.pack_into(out, 0, *values)  # type: ignore[arg-type]  # ndarray is a writable buffer; stubs lack __buffer__
+    return out
 
 
 def skew(v: np.ndarray) -> np.ndarray:

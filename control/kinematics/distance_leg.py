@@ -11,12 +11,13 @@ Geometry (config ``[geometry]``): ``base_joints`` A_i (n, 3) in the fixed frame,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from jointfree.config import Section
-from jointfree.control.kinematics.base import ParallelRobot
+from jointfree.control.kinematics.base import ParallelRobot, pack
 from jointfree.errors import KinematicsError
 
 SPATIAL_AXES = (0, 1, 2, 3, 4, 5)
@@ -47,20 +48,27 @@ class DistanceLegRobot(ParallelRobot):
         return np.linalg.norm(self.leg_vectors(T), axis=1)
 
     def dinv(self, T: np.ndarray) -> np.ndarray:
-        R = T[:3, :3]
-        L = self.platform_joints_m @ R.T + T[:3, 3] - self.base_joints_m
-        q = np.sqrt(np.einsum("ij,ij->i", L, L))
-        if q.min() < 1e-9:
-            raise KinematicsError(f"{self.name}: a leg has zero length, D_inv undefined")
-        u_m = (L / q[:, None]) @ R  # rows: Rᵀ u_i, the leg directions in the mobile frame
-        b = self.platform_joints_m
-        full = np.empty((len(q), 6))
-        full[:, :3] = u_m
-        # B_i × u_i written out: np.cross costs ~10 numpy calls on (n, 3) arrays, and this runs every cycle.
-        full[:, 3] = b[:, 1] * u_m[:, 2] - b[:, 2] * u_m[:, 1]
-        full[:, 4] = b[:, 2] * u_m[:, 0] - b[:, 0] * u_m[:, 2]
-        full[:, 5] = b[:, 0] * u_m[:, 1] - b[:, 1] * u_m[:, 0]
-        return full if len(self.twist_axes) == 6 else full[:, list(self.twist_axes)]
+        """Rows [u_mᵀ, (B_i × u_m)ᵀ] over ``twist_axes``, u_m = Rᵀ(R·B_i + t − A_i)/q_i (mobile frame).
+
+        On Python floats and packed once (see :func:`.base.pack`): this runs every control cycle, and
+        numpy calls on (n, 3) arrays cost more than the few dozen multiplications per leg."""
+        (r00, r01, r02, t0), (r10, r11, r12, t1), (r20, r21, r22, t2) = T[:3].tolist()
+        axes = self.twist_axes
+        spatial = axes == SPATIAL_AXES
+        rows: list[float] = []
+        for (b0, b1, b2), (a0, a1, a2) in zip(self.platform_joints_m.tolist(), self.base_joints_m.tolist()):
+            d0 = r00 * b0 + r01 * b1 + r02 * b2 + t0 - a0
+            d1 = r10 * b0 + r11 * b1 + r12 * b2 + t1 - a1
+            d2 = r20 * b0 + r21 * b1 + r22 * b2 + t2 - a2
+            q = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if q < 1e-9:
+                raise KinematicsError(f"{self.name}: a leg has zero length, D_inv undefined")
+            m0 = (r00 * d0 + r10 * d1 + r20 * d2) / q  # Rᵀ u: the leg direction in the mobile frame
+            m1 = (r01 * d0 + r11 * d1 + r21 * d2) / q
+            m2 = (r02 * d0 + r12 * d1 + r22 * d2) / q
+            full = (m0, m1, m2, b1 * m2 - b2 * m1, b2 * m0 - b0 * m2, b0 * m1 - b1 * m0)
+            rows.extend(full if spatial else [full[k] for k in axes])
+        return pack(rows, (len(rows) // len(axes), len(axes)))
 
     def leg_segments(self, T: np.ndarray) -> np.ndarray:
         B_fixed = (self.platform_joints_m @ T[:3, :3].T) + T[:3, 3]

@@ -25,6 +25,7 @@ Config (``kind = "five_bar"``)::
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +37,7 @@ from jointfree.control.kinematics.config_helpers import (
     sign_choice,
     sign_list,
 )
-from jointfree.control.kinematics.planar_two_leg import PLANAR_XY_AXES, PlanarTwoLegRobot, wrap_angle
+from jointfree.control.kinematics.planar_two_leg import PLANAR_XY_AXES, PlanarTwoLegRobot
 from jointfree.errors import KinematicsError
 
 
@@ -60,6 +61,13 @@ class FiveBarRobot(PlanarTwoLegRobot):
         v_perp = np.stack([-np.sin(q), np.cos(q)], axis=1)  # eq 21
         return self.proximal_lengths_m[:, None] * v_perp
 
+    def proximal_xy(self, q1: float, q2: float) -> tuple[tuple[float, float, float, float], ...]:
+        out = []
+        for q, (ax, ay), l1 in zip((q1, q2), self.base_points_m.tolist(), self.proximal_lengths_m.tolist()):
+            c, s = math.cos(q), math.sin(q)
+            out.append((ax + l1 * c, ay + l1 * s, -l1 * s, l1 * c))  # B_i = A_i + l1_i v_i, B_i' = l1_i v_i⊥
+        return tuple(out)
+
     def eq17_coefficients(self, C: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(a_i, b_i, c_i) of eq 17 for the point C (2,), each (2,)."""
         x, y = float(C[0]), float(C[1])
@@ -67,16 +75,30 @@ class FiveBarRobot(PlanarTwoLegRobot):
         l1, l2 = self.proximal_lengths_m, self.distal_lengths_m
         return -2 * l1 * dx, -2 * l1 * y * np.ones(2), dx**2 + y**2 + l1**2 - l2**2
 
-    def ikm_point(self, C: np.ndarray) -> np.ndarray:
-        a, b, c = self.eq17_coefficients(C)
-        disc = b**2 - c**2 + a**2
-        if np.any(disc < 0):
-            leg = int(np.argmin(disc)) + 1
+    def ikm_xy(self, x: float, y: float) -> tuple[float, float]:
+        """Eq 17 per leg on Python floats (the working mode picks the root), wrapped to (−π, π]."""
+        q: list[float] = []
+        discs: list[float] = []
+        for delta, l1, l2, sign in zip(
+            self.base_points_m[:, 0].tolist(),
+            self.proximal_lengths_m.tolist(),
+            self.distal_lengths_m.tolist(),
+            self.working_modes,
+        ):
+            dx = x - delta
+            a, b, c = -2 * l1 * dx, -2 * l1 * y, dx * dx + y * y + l1 * l1 - l2 * l2
+            disc = b * b - c * c + a * a
+            discs.append(disc)
+            if disc >= 0:
+                q.append(
+                    math.pi - (math.pi - 2 * math.atan2(-b + sign * math.sqrt(disc), c - a)) % (2 * math.pi)
+                )
+        if len(q) < 2:
+            leg = int(np.argmin(discs)) + 1
             raise KinematicsError(
-                f"{self.name}: C=({C[0]:.4g}, {C[1]:.4g}) is out of reach of leg {leg} (eq 17 has no real root)"
+                f"{self.name}: C=({x:.4g}, {y:.4g}) is out of reach of leg {leg} (eq 17 has no real root)"
             )
-        signs = np.asarray(self.working_modes, dtype=float)
-        return wrap_angle(2 * np.arctan2(-b + signs * np.sqrt(disc), c - a))
+        return q[0], q[1]
 
     def eq16_residuals(self, C: np.ndarray, q: np.ndarray) -> np.ndarray:
         """(x − δ_i − l1_i cos q_i)² + (y − l1_i sin q_i)² − l2_i², (2,): zero on the mechanism (eq 16)."""

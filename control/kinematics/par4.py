@@ -29,17 +29,34 @@ Models:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from jointfree.config import Section
-from jointfree.control.kinematics.base import ParallelRobot
+from jointfree.control.kinematics.base import ParallelRobot, pack
 from jointfree.control.kinematics.config_helpers import check_home, read_joint_limits
 from jointfree.errors import KinematicsError
 
 PAR4_AXES = (0, 1, 2, 5)
 ROD_CHAINS = (0, 1)  # chains 1 and 2 hang on the rod's far end D_21 (0-based indices)
+
+
+class Par4Chains(NamedTuple):
+    """The Par4's state at one pose, on Python floats (see :meth:`Par4Robot.chains`).
+
+    Attributes:
+        theta: nacelle rod angle θ, rad. rod: E D_21 = R_z(θ)·e (fixed frame, m), for chains 1 and 2.
+        rotation: the pose's rotation matrix rows.
+        arms: per chain (q, x_p0i (3), y_p0i (3), N_i (3), N_i − A_0i (3), cos ψ_i, sin ψ_i).
+    """
+
+    theta: float
+    rod: tuple[float, float, float]
+    rotation: tuple[tuple[float, float, float], ...]
+    arms: list[tuple[float, ...]]
 
 
 @dataclass(kw_only=True)
@@ -96,13 +113,15 @@ class Par4Robot(ParallelRobot):
         that R is a z rotation (this runs in every FK iteration: a general rotation-vector conversion
         would dominate the cost).
         """
-        R = T[:3, :3]
-        tilt = max(abs(R[0, 2]), abs(R[1, 2]), abs(R[2, 0]), abs(R[2, 1]))
+        (r00, _, r02), (r10, _, r12), (r20, r21, _) = T[:3, :3].tolist()
+        return self._theta(r00, r10, max(abs(r02), abs(r12), abs(r20), abs(r21)))
+
+    def _theta(self, r00: float, r10: float, tilt: float) -> float:
         if tilt > 1e-9:
             raise KinematicsError(
                 f"{self.name}: the tool only turns about z, got a tilted rotation (|R_xz| etc. = {tilt:.3g})"
             )
-        phi = float(np.arctan2(R[1, 0], R[0, 0]))
+        phi = math.atan2(r10, r00)
         theta = phi / self.amplification
         if abs(theta) > self.nacelle_angle_limit_rad:
             raise KinematicsError(
@@ -124,24 +143,53 @@ class Par4Robot(ParallelRobot):
         theta = self.nacelle_angle(T)
         return T[:3, 3] + self.rod_vectors(theta) + self.attachments_m
 
-    # -- models -----------------------------------------------------------------------------------
-    def ikm(self, T: np.ndarray) -> np.ndarray:
-        p = self.nacelle_points(T) - self.motor_points_m
-        r = self.radial()
-        p_r = np.einsum("ij,ij->i", p, r)
-        p_z = p[:, 2]
+    def chains(self, T: np.ndarray) -> Par4Chains:
+        """Everything the per-cycle models need at a pose, on Python floats: the IKM per chain in closed
+        form (eq 40) with the arm frames, and the rod. Raises like :meth:`ikm`.
+
+        The models (IKM, D_inv, the laws' leg lines) run every control cycle on four chains: numpy
+        calls on (4, 3) arrays would cost more than the arithmetic."""
+        (r00, r01, r02, ex), (r10, r11, r12, ey), (r20, r21, r22, ez) = T[:3].tolist()
+        theta = self._theta(r00, r10, max(abs(r02), abs(r12), abs(r20), abs(r21)))
+        c, s = math.cos(theta), math.sin(theta)
+        e0, e1, e2 = self.rod_m.tolist()
+        rod = (c * e0 - s * e1, s * e0 + c * e1, e2)
         l, L = self.arm_length_m, self.forearm_length_m
-        K = (np.einsum("ij,ij->i", p, p) + l**2 - L**2) / (2 * l)
-        rho = np.hypot(p_r, p_z)
-        ratio = K / np.maximum(rho, 1e-300)
-        if np.any(np.abs(ratio) > 1):
-            leg = int(np.argmax(np.abs(ratio))) + 1
+        l2_L2 = l * l - L * L
+        elbow = self.elbow
+        arms: list[tuple[float, ...]] = []
+        ratios: list[float] = []
+        for i, ((a0, a1, a2), (c0, c1, c2), psi) in enumerate(
+            zip(self.motor_points_m.tolist(), self.attachments_m.tolist(), self.motor_angles_rad.tolist())
+        ):
+            n0, n1, n2 = ex + c0, ey + c1, ez + c2  # N_i = E + [R_z(θ)e] + c_i
+            if i in ROD_CHAINS:
+                n0, n1, n2 = n0 + rod[0], n1 + rod[1], n2 + rod[2]
+            p0, p1, p2 = n0 - a0, n1 - a1, n2 - a2
+            cr, sr = math.cos(psi), math.sin(psi)
+            p_r = p0 * cr + p1 * sr
+            K = (p0 * p0 + p1 * p1 + p2 * p2 + l2_L2) / (2 * l)
+            ratio = K / max(math.hypot(p_r, p2), 1e-300)
+            ratios.append(ratio)
+            if abs(ratio) > 1:
+                continue
+            # p_r cos q − p_z sin q = ρ cos(q + γ) = K
+            q = -math.atan2(p2, p_r) + elbow * math.acos(ratio)
+            cq, sq = math.cos(q), math.sin(q)
+            # x_p0i = cos q r̂ − sin q ẑ, y_p0i = −sin q r̂ − cos q ẑ
+            arms.append((q, cq * cr, cq * sr, -sq, -sq * cr, -sq * sr, -cq, n0, n1, n2, p0, p1, p2, cr, sr))
+        if len(arms) < 4:
+            leg = int(np.argmax(np.abs(ratios))) + 1
             raise KinematicsError(
                 f"{self.name}: pose out of reach of chain {leg} (arm cannot meet its forearm)"
             )
-        gamma = np.arctan2(p_z, p_r)
-        # p_r cos q − p_z sin q = ρ cos(q + γ) = K.
-        return -gamma + self.elbow * np.arccos(ratio)
+        return Par4Chains(
+            theta=theta, rod=rod, rotation=((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)), arms=arms
+        )
+
+    # -- models -----------------------------------------------------------------------------------
+    def ikm(self, T: np.ndarray) -> np.ndarray:
+        return np.array([arm[0] for arm in self.chains(T).arms])
 
     def observed_bars(self, T: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """(4, 2, 3): [A¹_1i, A¹_2i], the observed forearm bars, fixed frame."""
@@ -153,20 +201,26 @@ class Par4Robot(ParallelRobot):
         return np.stack([lower, upper], axis=1)
 
     def dinv(self, T: np.ndarray) -> np.ndarray:
-        q = self.ikm(T)
-        bars = self.observed_bars(T, q)
-        u = (bars[:, 1] - bars[:, 0]) / self.forearm_length_m
-        _, y = self.arm_directions(q)
-        G1 = -self.arm_length_m * y  # Table V: G_1i = −l y_p0i
-        denom = np.einsum("ij,ij->i", u, G1)
-        if np.any(np.abs(denom) < 1e-12):
-            raise KinematicsError(f"{self.name}: serial singularity (a forearm is aligned with its arm)")
-        ED = self.rod_vectors(self.nacelle_angle(T))
-        # u_iᵀ G¹_2i τ = u_iᵀ V_E + u_iᵀ(Ω × ED_i) = u_iᵀ V_E + (ED_i × u_i)ᵀ Ω.
-        R = T[:3, :3]
-        row_v = -(u @ R) / denom[:, None]  # per unit of mobile-frame v
-        row_w = -np.cross(ED, u)[:, 2] / self.amplification / denom  # per unit of ω_z
-        return np.hstack([row_v, row_w[:, None]])
+        """Rows −u_iᵀG¹_2i/(u_iᵀG_1i) (Table V), u_i = (N_i − A_0i − l x_p0i)/L the forearm direction."""
+        st = self.chains(T)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = st.rotation
+        l, inv_L, kappa = self.arm_length_m, 1.0 / self.forearm_length_m, self.amplification
+        rows: list[float] = []
+        for i, (_, x0, x1, x2, y0, y1, y2, _, _, _, p0, p1, p2, _, _) in enumerate(st.arms):
+            u0, u1, u2 = (p0 - l * x0) * inv_L, (p1 - l * x1) * inv_L, (p2 - l * x2) * inv_L
+            denom = -l * (u0 * y0 + u1 * y1 + u2 * y2)  # u_iᵀ G_1i, G_1i = −l y_p0i
+            if abs(denom) < 1e-12:
+                raise KinematicsError(f"{self.name}: serial singularity (a forearm is aligned with its arm)")
+            k = -1.0 / denom
+            # u_iᵀ G¹_2i τ = u_iᵀ R v + (ED_i × u_i)_z ω_z/κ (ED_i = 0 on chains 3, 4)
+            w = (st.rod[0] * u1 - st.rod[1] * u0) / kappa if i in ROD_CHAINS else 0.0
+            rows += [
+                k * (u0 * r00 + u1 * r10 + u2 * r20),
+                k * (u0 * r01 + u1 * r11 + u2 * r21),
+                k * (u0 * r02 + u1 * r12 + u2 * r22),
+                k * w,
+            ]
+        return pack(rows, (4, 4))
 
     def leg_segments(self, T: np.ndarray) -> np.ndarray:
         return self.observed_bars(T)

@@ -21,12 +21,13 @@ Shared here, per paper 003 §3.1 (eqs 14–23), written for any proximal element
 
 from __future__ import annotations
 
+import math
 from abc import abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from jointfree.control.kinematics.base import FkResult, ParallelRobot
+from jointfree.control.kinematics.base import FkResult, ParallelRobot, pack
 from jointfree.errors import KinematicsError
 
 PLANAR_XY_AXES = (0, 1)
@@ -68,8 +69,17 @@ class PlanarTwoLegRobot(ParallelRobot):
         """dB_i/dq_i, (2, 2), m per joint unit."""
 
     @abstractmethod
+    def ikm_xy(self, x: float, y: float) -> tuple[float, float]:
+        """Closed-form IKM (q_1, q_2) of the end-effector point C = (x, y), in the configured working
+        modes, on Python floats (it runs every control cycle); raises KinematicsError out of reach."""
+
+    @abstractmethod
+    def proximal_xy(self, q1: float, q2: float) -> tuple[tuple[float, float, float, float], ...]:
+        """Per leg (B_x, B_y, B'_x, B'_y): B_i(q_i) and dB_i/dq_i on Python floats, m and m per joint unit."""
+
     def ikm_point(self, C: np.ndarray) -> np.ndarray:
         """Closed-form IKM (2,) of the end-effector point C (2,), in the configured working modes."""
+        return np.array(self.ikm_xy(float(C[0]), float(C[1])))
 
     # -- shared -----------------------------------------------------------------------------------
     @staticmethod
@@ -84,17 +94,25 @@ class PlanarTwoLegRobot(ParallelRobot):
         B_1B_2 belongs to the other assembly mode, which this robot reaches only through a Type 2
         singularity. Rejecting it keeps FK∘IKM the identity over the workspace.
         """
-        C = self.point(T)
-        q = self.ikm_point(C)
-        B = self.proximal_points(q)
-        side = _cross2(B[1] - B[0], C - B[0])
-        scale = float(np.linalg.norm(B[1] - B[0]) * np.min(self.distal_lengths_m))
+        return np.array(self.leg_state(T)[0])
+
+    def leg_state(
+        self, T: np.ndarray
+    ) -> tuple[tuple[float, float], tuple[tuple[float, float, float, float], ...], float, float]:
+        """((q_1, q_2), per leg (B_x, B_y, B'_x, B'_y), C_x, C_y) at a pose, on Python floats, after the
+        assembly-mode check of :meth:`ikm` (what D_inv and the laws' leg lines need every cycle)."""
+        cx, cy = T[0, 3].item(), T[1, 3].item()
+        q = self.ikm_xy(cx, cy)
+        legs = self.proximal_xy(*q)
+        (b1x, b1y, _, _), (b2x, b2y, _, _) = legs
+        side = (b2x - b1x) * (cy - b1y) - (b2y - b1y) * (cx - b1x)
+        scale = math.hypot(b2x - b1x, b2y - b1y) * min(self.distal_lengths_m.tolist())
         if side * self.assembly_mode <= 1e-12 * max(scale, 1e-12):
             raise KinematicsError(
-                f"{self.name}: C=({C[0]:.4g}, {C[1]:.4g}) is not in the configured assembly mode "
+                f"{self.name}: C=({cx:.4g}, {cy:.4g}) is not in the configured assembly mode "
                 f"({sign_word(self.assembly_mode)}): beyond or on a Type 2 singularity"
             )
-        return q
+        return q, legs, cx, cy
 
     def distal_units(self, T: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """u_i = (C − B_i)/l2_i, (2, 2): unit directions of the distal links in the fixed plane."""
@@ -111,12 +129,20 @@ class PlanarTwoLegRobot(ParallelRobot):
         return A, Bm
 
     def dinv(self, T: np.ndarray) -> np.ndarray:
-        A, Bm = self.matrices(T)
-        diag = np.diag(Bm)
-        if np.any(np.abs(diag) < 1e-12):
-            raise KinematicsError(f"{self.name}: Type 1 singularity, D_inv undefined at C={self.point(T)}")
-        # Ċ (fixed frame) = R[:2,:2]·(vx, vy)_mobile; planar poses have R = I but stay exact otherwise.
-        return -(A / diag[:, None]) @ np.asarray(T[:2, :2], dtype=float)
+        """Rows −(l2_i u_iᵀ)/B_ii · R (eq 18: A τ + B q̇ = 0), on Python floats (two legs, two DOF)."""
+        _, legs, cx, cy = self.leg_state(T)
+        (m00, m01), (m10, m11) = T[:2, :2].tolist()
+        rows: list[float] = []
+        for bx, by, dbx, dby in legs:
+            ax, ay = cx - bx, cy - by  # A row: l2_i u_i = C − B_i
+            diag = -(ax * dbx + ay * dby)  # B_ii = −l2_i u_iᵀ B_i'
+            if abs(diag) < 1e-12:
+                raise KinematicsError(
+                    f"{self.name}: Type 1 singularity, D_inv undefined at C={self.point(T)}"
+                )
+            # Ċ (fixed frame) = R[:2,:2]·(vx, vy)_mobile; planar poses have R = I but stay exact otherwise.
+            rows += [-(ax * m00 + ay * m10) / diag, -(ax * m01 + ay * m11) / diag]
+        return pack(rows, (2, 2))
 
     def type1_measure(self, T: np.ndarray) -> float:
         """min_i |u_iᵀ B̂_i'| in [0, 1]: 0 at a Type 1 (serial) singularity."""

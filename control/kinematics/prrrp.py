@@ -29,6 +29,7 @@ Config (``kind = "prrrp"``)::
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,16 +63,31 @@ class PrrrpRobot(PlanarTwoLegRobot):
     def proximal_derivatives(self, q: np.ndarray) -> np.ndarray:
         return np.tile(self.rail_direction, (2, 1))
 
-    def ikm_point(self, C: np.ndarray) -> np.ndarray:
-        d = np.asarray(C, dtype=float) - self.rail_origins_m
-        p = d @ self.rail_direction
-        disc = p**2 - np.einsum("ij,ij->i", d, d) + self.distal_lengths_m**2
-        if np.any(disc < 0):
-            leg = int(np.argmin(disc)) + 1
+    def proximal_xy(self, q1: float, q2: float) -> tuple[tuple[float, float, float, float], ...]:
+        ex, ey = self.rail_direction.tolist()
+        (o1x, o1y), (o2x, o2y) = self.rail_origins_m.tolist()
+        return (o1x + q1 * ex, o1y + q1 * ey, ex, ey), (o2x + q2 * ex, o2y + q2 * ey, ex, ey)
+
+    def ikm_xy(self, x: float, y: float) -> tuple[float, float]:
+        """q_i = eᵀd_i + s_i √((eᵀd_i)² − |d_i|² + l_i²), d_i = C − O_i, on Python floats."""
+        ex, ey = self.rail_direction.tolist()
+        q: list[float] = []
+        discs: list[float] = []
+        for (ox, oy), l, sign in zip(
+            self.rail_origins_m.tolist(), self.distal_lengths_m.tolist(), self.working_modes
+        ):
+            dx, dy = x - ox, y - oy
+            p = dx * ex + dy * ey
+            disc = p * p - (dx * dx + dy * dy) + l * l
+            discs.append(disc)
+            if disc >= 0:
+                q.append(p + sign * math.sqrt(disc))
+        if len(q) < 2:
+            leg = int(np.argmin(discs)) + 1
             raise KinematicsError(
-                f"{self.name}: C=({C[0]:.4g}, {C[1]:.4g}) is farther than link {leg} from its rail"
+                f"{self.name}: C=({x:.4g}, {y:.4g}) is farther than link {leg} from its rail"
             )
-        return p + np.asarray(self.working_modes, dtype=float) * np.sqrt(disc)
+        return q[0], q[1]
 
     def workspace_half_range(self) -> np.ndarray:
         reach = float(np.min(self.distal_lengths_m))

@@ -16,9 +16,9 @@ camera extrinsics. A law that cannot control the robot at all (leg directions on
 Every law has the form of the papers: an error e (k,) with ė = N·τ, the twist τ = −λ(‖e‖)·N⁺·e
 (mobile/platform frame, over ``robot.twist_axes``), then q̇ = D_inv(T̂)·τ, where T̂ is the platform
 pose *estimated from the measurement* (pattern pose for pose servoing, the leg features through the
-robot model for leg servoing — see each law). N⁺e is solved through the eigen-decomposition of the
-small (dof × dof) NᵀN, which also gives cond(N) for the monitor, rather than a pseudo-inverse of the
-stacked (k × dof) matrix.
+robot model for leg servoing — see each law). N⁺e is solved through the normal equations of the
+small (dof × dof) NᵀN, whose eigenvalues also give cond(N) for the monitor (:func:`solve_twist`), rather
+than a pseudo-inverse of the stacked (k × dof) matrix.
 
 Runtime trouble never raises: the law returns zero motion with ``stop_reason`` set (``tracking_lost``,
 ``bad_measurement``, ``pose_estimate_failed``, ``controller_singularity``, ``robot_singularity``,
@@ -36,7 +36,7 @@ import numpy as np
 
 from jointfree.control.kinematics.base import ParallelRobot, inverse_pose
 from jointfree.control.laws.conditioning import ConditioningMonitor
-from jointfree.control.laws.fastpath import lsq_twist, measurement_finite, square_solve
+from jointfree.control.laws.fastpath import gram_cond, lsq_twist, measurement_finite, square_solve
 from jointfree.control.laws.fastpath import matrix_cond as fast_matrix_cond
 from jointfree.control.laws.gains import ConstantGain, Gain
 from jointfree.control.laws.limits import Limits
@@ -117,9 +117,9 @@ class CameraExtrinsics:
 
     def base_T_platform_from_pattern(self, cam_T_pattern: np.ndarray) -> np.ndarray:
         """Platform pose from a measured pattern pose (paper 000 eqs 16–17)."""
-        if self.mount == "eye_to_hand":
-            return self.base_T_cam @ cam_T_pattern @ self.pattern_T_platform
-        return self.base_T_pattern @ inverse_pose(cam_T_pattern) @ self.cam_T_platform_fixed
+        if self.mount == "eye_to_hand":  # np.dot: for 2-D arrays the @ of numpy, less call overhead
+            return np.dot(np.dot(self.base_T_cam, cam_T_pattern), self.pattern_T_platform)
+        return np.dot(np.dot(self.base_T_pattern, inverse_pose(cam_T_pattern)), self.cam_T_platform_fixed)
 
     def cam_T_pattern_from_platform(self, base_T_platform: np.ndarray) -> np.ndarray:
         """The pattern pose the camera sees when the platform is at ``base_T_platform``."""
@@ -197,12 +197,13 @@ class StepFailure(Exception):
 
 
 def solve_twist(N: np.ndarray, e: np.ndarray, *, square: bool = False) -> tuple[np.ndarray, float]:
-    """(N⁺e (dof,), cond(N)). Via the small NᵀN (dof×dof) eigen-decomposition; rank-deficient
+    """(N⁺e (dof,), cond(N)). Via the small NᵀN (dof×dof): its eigenvalues give cond(N), Cholesky the
+    solve when they show it well conditioned, its eigen-decomposition otherwise; rank-deficient
     directions (eigenvalue below 1e-12 of the largest) are left out, as a pseudo-inverse would.
-    ``square``: N is square and invertible by construction — solved by LU, cond from its singular
-    values (zeros and inf when singular). LAPACK is called directly (see :mod:`.fastpath`)."""
+    ``square``: N is square and invertible by construction — solved by LU, cond as the monitor's
+    (:func:`.fastpath.gram_cond`; zeros and inf when singular). LAPACK is called directly (see :mod:`.fastpath`)."""
     if square:
-        return square_solve(N, e)
+        return square_solve(N, e, gram=True)
     return lsq_twist(N, e)
 
 
@@ -309,19 +310,19 @@ class Law(ABC):
         except KinematicsError as exc:
             return self._stopped(STOP_KINEMATICS, str(exc), np.zeros(0), None)
         e = step.error
-        err_norm = math.sqrt(float(e @ e))
+        err_norm = math.sqrt(float(np.dot(e, e)))
         tau0, cond_n = solve_twist(step.N, e, square=step.square)
         try:
             D = self.robot.dinv(step.base_T_platform)
         except KinematicsError as exc:
             return self._stopped(STOP_KINEMATICS, str(exc), e, step.base_T_platform, cond_n)
-        cond_d = matrix_cond(D)
+        cond_d = gram_cond(D)
         slowdown, reason, message = self.monitor.assess(cond_n, cond_d)
         if reason is not None:
             return self._stopped(reason, message, e, step.base_T_platform, cond_n, cond_d)
         lam = self.gain(err_norm)
         twist = -lam * tau0
-        qdot = D @ twist
+        qdot = np.dot(D, twist)
         limits = self.limits
         s = 1.0
         if (

@@ -32,9 +32,9 @@ from jointfree.control.laws.base import (
     StepFailure,
 )
 from jointfree.control.laws.conditioning import ConditioningMonitor
-from jointfree.control.laws.fastpath import CameraLegModel, edge_model, gn_step, move, skew
+from jointfree.control.laws.fastpath import CameraLegModel, LegFeatureKind, gn_step, move, skew
 from jointfree.control.laws.gains import Gain
-from jointfree.control.laws.interaction import LineModel, edges_to_image, lines_from_edges, skew_batch
+from jointfree.control.laws.interaction import edges_to_image, lines_from_edges, skew_batch
 from jointfree.control.laws.limits import Limits
 from jointfree.errors import ConfigError, KinematicsError
 from jointfree.vision.features import Measurement
@@ -55,6 +55,8 @@ class LegLaw(Law):
     geodesic: bool = True
     #: residual RMS of the pose estimate above which the law stops (unit of the features)
     max_estimate_rms: float = 0.02
+    #: the camera model's feature kind (:meth:`.fastpath.CameraLegModel.features`)
+    feature_kind: LegFeatureKind = "directions"
 
     def __init__(
         self,
@@ -69,7 +71,6 @@ class LegLaw(Law):
         initial_guess_T: np.ndarray | None = None,
         estimator_iterations: int = 1,
     ) -> None:
-        self.line_model = LineModel(robot)
         n = robot.n_legs
         self.legs = np.arange(n) if legs is None else np.asarray(sorted(set(int(i) for i in legs)))
         if self.legs.size == 0 or self.legs.min() < 0 or self.legs.max() >= n:
@@ -98,28 +99,47 @@ class LegLaw(Law):
     def describe_features(self) -> str:
         return self.required_features
 
-    def _camera_lines(self, T: np.ndarray) -> tuple[np.ndarray, ...]:
-        """(u, h (legs, 3), M_u, M_h (legs, 3, dof)) of the observed legs at T, camera frame."""
-        return self.cam_model.jacobians(T)
+    def model_flat(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s (k,), J (k, dof)) predicted at pose T, camera frame: :meth:`model_features` flattened, the
+        layout the pose estimate and the law work in (rows leg-major, 3 per feature vector)."""
+        return self.cam_model.features(T, self.feature_kind)
 
     def model_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(s (legs, vectors_per_leg, 3), J (legs, vectors_per_leg, 3, dof)) predicted at pose T, camera frame."""
-        raise NotImplementedError
+        s, J = self.model_flat(T)
+        n, v = len(self.legs), self.vectors_per_leg
+        return s.reshape(n, v, 3), J.reshape(n, v, 3, J.shape[-1])
 
     def measured_features(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
         """(s (legs, vectors_per_leg, 3), valid (legs, vectors_per_leg) bool) from a measurement."""
+        s, valid = self.measured_flat(m)
+        n, v = len(self.legs), self.vectors_per_leg
+        return s.reshape(n, v, 3), np.ones((n, v), dtype=bool) if valid is None else valid
+
+    def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
+        """(s (k,), valid (legs, vectors_per_leg) bool or None when every feature is valid)."""
         raise NotImplementedError
 
     def _desired(self, base_T_target: np.ndarray) -> np.ndarray:
         s, _ = self.model_features(base_T_target)
-        # e = s × s_d = −[s_d]× s and N = −[s_d]× J: the same matrix every frame, kept
-        self._neg_skew_d = -skew(s) if self.geodesic else None
+        # e = s × s_d = −[s_d]× s and N = −[s_d]× J: the same matrix every frame, kept — as one
+        # block-diagonal (k, k) matrix, so that e and N are one matmul each
+        self._neg_skew_d = None
+        if self.geodesic:
+            blocks = -skew(s.reshape(-1, 3))
+            m = blocks.shape[0]
+            M = np.zeros((m, 3, m, 3))
+            M[np.arange(m), :, np.arange(m), :] = blocks
+            self._neg_skew_d = M.reshape(3 * m, 3 * m)
+        self._desired_flat = s.reshape(-1).copy()
         return s
 
-    def estimator_features(self, m: Measurement) -> tuple[Any, np.ndarray, np.ndarray]:
-        """(model function T → (s, J), measured s, valid) the pose estimate fits; default: the law's own."""
-        s, valid = self.measured_features(m)
-        return self.model_features, s, valid
+    def estimator_features(
+        self, m: Measurement, s: np.ndarray, valid: np.ndarray | None
+    ) -> tuple[Any, np.ndarray, np.ndarray | None]:
+        """(model function T → (s (k,), J (k, dof)), measured s (k,), valid or None) the pose estimate
+        fits, given the law's own measured features; default: the law's own."""
+        return self.model_flat, s, valid
 
     def _interaction(self, J: np.ndarray, s_d: np.ndarray) -> np.ndarray:
         """N (rows, dof) for the error e(s, s_d), given the features' interaction J (…, 3, dof)."""
@@ -135,8 +155,8 @@ class LegLaw(Law):
     def estimate_pose(
         self, model: Any, s_meas: np.ndarray, rows: np.ndarray | None, what: str
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Gauss–Newton fit of ``model(T) → (s, J)`` to measured features; returns (T̂, s(T̂), J(T̂)).
-        ``rows``: boolean mask of the valid feature rows, or None when every row is valid."""
+        """Gauss–Newton fit of ``model(T) → (s (k,), J (k, dof))`` to measured features (k,); returns
+        (T̂, s(T̂), J(T̂)). ``rows``: boolean mask of the valid feature rows, or None when all are valid."""
         cold = self._T_est is None
         T = self._initial_guess.copy() if self._T_est is None else self._T_est
         # Warm: at least ``estimator_iterations`` steps, more (≤ 10) while a step still exceeds
@@ -145,18 +165,17 @@ class LegLaw(Law):
         # frame costs one model evaluation when the robot is slow, two or three when it is fast.
         max_iter = 50 if cold else 10
         min_iter = 1 if cold else max(1, self.estimator_iterations)
-        target = s_meas.reshape(-1) if rows is None else s_meas.reshape(-1)[rows]
+        target = s_meas if rows is None else s_meas[rows]
         axes = self._twist_axes
-        dof = len(axes)
         for it in range(max_iter):
             s, J = model(T)
             if rows is None:
-                r = target - s.reshape(-1)
-                step = gn_step(J.reshape(-1, dof), r)
+                r = target - s
+                step = gn_step(J, r)
             else:
-                r = target - s.reshape(-1)[rows]
-                step = gn_step(J.reshape(-1, dof)[rows], r)
-            norm = math.sqrt(float(step @ step))
+                r = target - s[rows]
+                step = gn_step(J[rows], r)
+            norm = math.sqrt(float(np.dot(step, step)))
             if norm < 1e-10 or (not cold and it + 1 >= min_iter and norm < 1e-4):
                 if norm >= 1e-10:
                     T = move(T, step, axes)
@@ -164,7 +183,7 @@ class LegLaw(Law):
             if norm > 0.1:  # damped: keeps a cold start from jumping to another assembly mode
                 step *= 0.1 / norm
             T = move(T, step, axes)
-        rms = math.sqrt(float(r @ r) / r.size) if r.size else math.inf
+        rms = math.sqrt(float(np.dot(r, r)) / r.size) if r.size else math.inf
         if not rms <= self.max_estimate_rms:
             self._T_est = None
             raise StepFailure(
@@ -175,22 +194,24 @@ class LegLaw(Law):
         return T, s, J
 
     def _step(self, measurement: Measurement) -> Step:
-        s_meas, valid = self.measured_features(measurement)
+        s_meas, valid = self.measured_flat(measurement)
         dof = self.robot.dof
         rows: np.ndarray | None = None  # None: every row (all features valid, no fancy indexing)
-        if not valid.all():
+        if valid is not None and not valid.all():
             rows = np.repeat(valid.reshape(-1), 3)
             legs_seen = int(np.sum(np.any(valid, axis=1)))
             if np.sum(rows) < dof or legs_seen == 0:
                 raise StepFailure(STOP_TRACKING, f"only {legs_seen} of {len(self.legs)} legs measured")
-        elif 3 * valid.size < dof:
+        elif s_meas.size < dof:
             raise StepFailure(STOP_TRACKING, f"only {len(self.legs)} of {len(self.legs)} legs measured")
-        model, s_est, valid_est = self.estimator_features(measurement)
+        model, s_est, valid_est = self.estimator_features(measurement, s_meas, valid)
         try:
-            if model == self.model_features:  # bound methods: equal, never identical
+            if model == self.model_flat:  # bound methods: equal, never identical
                 T_hat, _, J = self.estimate_pose(model, s_est, rows, self.required_features)
             else:
-                rows_est = None if valid_est.all() else np.repeat(valid_est.reshape(-1), 3)
+                rows_est = None
+                if valid_est is not None and not valid_est.all():
+                    rows_est = np.repeat(valid_est.reshape(-1), 3)
                 T_hat, _, J_est = self.estimate_pose(model, s_est, rows_est, "leg lines")
                 J = self._interaction_from_estimator(J_est, T_hat)
         except KinematicsError as exc:
@@ -202,18 +223,19 @@ class LegLaw(Law):
             ) from None
         M = self._neg_skew_d
         if M is not None:  # geodesic: e = s × s_d = −[s_d]× s, N = −[s_d]× J
-            e = np.einsum("...ab,...b->...a", M, s_meas).reshape(-1)
-            N = np.matmul(M, J).reshape(-1, dof)
+            e = np.dot(M, s_meas)
+            N = np.dot(M, J)
         else:
-            e = (s_meas - self._desired_features).reshape(-1)
-            N = J.reshape(-1, dof)
+            e = s_meas - self._desired_flat
+            N = J
         if rows is None:
             return Step(error=e, N=N, base_T_platform=T_hat)
         return Step(error=e[rows], N=N[rows], base_T_platform=T_hat)
 
     def _interaction_from_estimator(self, J_est: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
-        """The law's feature interaction at T̂ when the estimate fitted other features (default: evaluate)."""
-        return self.model_features(T_hat)[1]
+        """The law's feature interaction (k, dof) at T̂ when the estimate fitted other features
+        (default: evaluate)."""
+        return self.model_flat(T_hat)[1]
 
     def _legs_array(self, name: str, a: np.ndarray | None, shape_tail: tuple[int, ...]) -> np.ndarray:
         if a is None:
@@ -225,15 +247,19 @@ class LegLaw(Law):
             )
         return a if self._all_legs else a[self.legs]
 
-    def _edges_valid(self, m: Measurement) -> np.ndarray:
+    def _edges_valid(self, m: Measurement) -> np.ndarray | None:
+        """(legs, 2) bool validity of the observed legs' edges, or None when every edge is valid (or
+        the measurement says nothing): the common case then skips the masking."""
         if m.edge_valid is None:
-            return np.ones((len(self.legs), 2), dtype=bool)
+            return None
         v = np.asarray(m.edge_valid, dtype=bool)
         if v.shape != (self.robot.n_legs, 2):
             raise StepFailure(
                 "bad_measurement", f"edge_valid has shape {v.shape}, expected {(self.robot.n_legs, 2)}"
             )
-        return v if self._all_legs else v[self.legs]
+        if not self._all_legs:
+            v = v[self.legs]
+        return None if v.all() else v
 
 
 class LegDirectionLaw(LegLaw):
@@ -248,6 +274,7 @@ class LegDirectionLaw(LegLaw):
     required_features = "directions"
     vectors_per_leg = 1
     geodesic = True
+    feature_kind = "directions"
     #: "auto": the pose T̂ for M_i and D_inv comes from the leg lines when the measurement has them
     #: (moments, or edges) — well posed everywhere the real robot is regular (paper 003 §4.2) — and
     #: from the directions alone (the hidden robot's forward model, ill-posed near its singularities)
@@ -263,22 +290,24 @@ class LegDirectionLaw(LegLaw):
         super().__init__(*args, **kwargs)
 
     def _line_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u_c, h_c, Mu_c, Mh_c = self._camera_lines(T)
-        return np.stack([u_c, h_c], axis=1), np.stack([Mu_c, Mh_c], axis=1)
+        return self.cam_model.features(T, "lines")
 
     def _interaction_from_estimator(self, J_est: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
-        if J_est.shape[1] == 2:  # fitted the lines (u, h): the direction rows M_u are already there
-            return J_est[:, :1]
+        n = len(self.legs)
+        if J_est.shape[0] == 6 * n:  # fitted the lines (u, h): the direction rows M_u are already there
+            return J_est.reshape(n, 2, 3, -1)[:, 0].reshape(3 * n, -1)
         return super()._interaction_from_estimator(J_est, T_hat)
 
-    def estimator_features(self, m: Measurement) -> tuple[Any, np.ndarray, np.ndarray]:
+    def estimator_features(
+        self, m: Measurement, s: np.ndarray, valid: np.ndarray | None
+    ) -> tuple[Any, np.ndarray, np.ndarray | None]:
         has_lines = (m.directions is not None and m.moments is not None) or m.edges is not None
         if self.pose_from == "directions" or (self.pose_from == "auto" and not has_lines):
-            return super().estimator_features(m)
+            return super().estimator_features(m, s, valid)
         if not has_lines:
             raise StepFailure(STOP_TRACKING, "pose_from='lines' but the measurement has no moments or edges")
-        s, valid = _measured_lines(self, m)
-        return self._line_features, s, valid
+        s_lines, valid_lines = _measured_lines(self, m)
+        return self._line_features, s_lines, valid_lines
 
     # cond(N) of leg directions is ~5–40 over the shipped robots' workspaces (hexapod, Par4,
     # five-bar) and grows without bound at the hidden robot's singularities; paper 003's Table 1
@@ -288,21 +317,15 @@ class LegDirectionLaw(LegLaw):
     def describe_features(self) -> str:
         return "leg directions"
 
-    def model_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u_c, _, Mu_c, _ = self._camera_lines(T)
-        return u_c[:, None, :], Mu_c[:, None, :, :]
-
-    def measured_features(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
+    def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
+        edge_valid = self._edges_valid(m)
+        valid = None if edge_valid is None else np.all(edge_valid, axis=1)[:, None]
         if m.directions is not None:
             u = self._legs_array("directions", m.directions, (3,))
-            valid = np.ones((len(self.legs), 1), dtype=bool)
-            if m.edge_valid is not None:
-                valid[:, 0] = np.all(self._edges_valid(m), axis=1)
         else:
             edges = self._legs_array("directions (or edges)", m.edges, (2, 3))
             u, _ = lines_from_edges(edges, self.robot.leg_radius_m)
-            valid = np.all(self._edges_valid(m), axis=1)[:, None]
-        return u[:, None, :], valid
+        return u.reshape(-1), valid
 
 
 class LegEdgeLaw(LegLaw):
@@ -317,6 +340,7 @@ class LegEdgeLaw(LegLaw):
     required_features = "edges"
     vectors_per_leg = 2
     geodesic = True
+    feature_kind = "edges"
 
     # Edge normals barely move with depth: cond(N) is ~100–700 over the shipped robots' workspaces
     # with every leg seen (hexapod, Par4), more with legs hidden. Thresholds sit above that.
@@ -336,22 +360,22 @@ class LegEdgeLaw(LegLaw):
         self.image_K = image_K
         super().__init__(*args, **kwargs)
 
-    def model_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u_c, h_c, Mu_c, Mh_c = self._camera_lines(T)
-        edges, L = edge_model(u_c, h_c, self.robot.leg_radius_m, Mu_c, Mh_c)
-        if self.image_K is not None:
-            n_im, L_im = edges_to_image(self.image_K, edges, L)
-            assert L_im is not None
-            return n_im, L_im
-        return edges, L
+    def model_flat(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s, J = self.cam_model.features(T, "edges")
+        if self.image_K is None:
+            return s, J
+        n, dof = len(self.legs), J.shape[-1]
+        n_im, L_im = edges_to_image(self.image_K, s.reshape(n, 2, 3), J.reshape(n, 2, 3, dof))
+        assert L_im is not None
+        return n_im.reshape(-1), L_im.reshape(-1, dof)
 
-    def measured_features(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
+    def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
         edges = self._legs_array("edges", m.edges, (2, 3))
         valid = self._edges_valid(m)
         if self.image_K is not None:
-            safe = np.where(valid[..., None], edges, np.array([1.0, 0.0, 0.0]))  # lost edges may hold zeros
-            edges = edges_to_image(self.image_K, safe)[0]
-        return edges, valid
+            safe = edges if valid is None else np.where(valid[..., None], edges, np.array([1.0, 0.0, 0.0]))
+            edges = edges_to_image(self.image_K, safe)[0]  # lost edges may hold zeros: a stand-in above
+        return edges.reshape(-1), valid
 
 
 class PluckerLineLaw(LegLaw):
@@ -368,30 +392,27 @@ class PluckerLineLaw(LegLaw):
     required_features = "lines"
     vectors_per_leg = 2
     geodesic = False
+    feature_kind = "lines"
     max_estimate_rms = 0.05
 
     def describe_features(self) -> str:
         return "leg lines (Plücker coordinates)"
 
-    def model_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u_c, h_c, Mu_c, Mh_c = self._camera_lines(T)
-        return np.stack([u_c, h_c], axis=1), np.stack([Mu_c, Mh_c], axis=1)
-
-    def measured_features(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
+    def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
         return _measured_lines(self, m)
 
 
-def _measured_lines(law: LegLaw, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
-    """Measured leg lines (legs, 2, 3) = (u, h) and validity (legs, 2), from directions+moments or edges."""
+def _measured_lines(law: LegLaw, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
+    """Measured leg lines, flat (6·legs,) = (u_i, h_i) per leg, and validity (legs, 2) or None when all
+    are valid, from directions+moments or from the edges."""
+    edge_valid = law._edges_valid(m)
+    ok = None if edge_valid is None else np.all(edge_valid, axis=1)
     if m.directions is not None and m.moments is not None:
         u = law._legs_array("directions", m.directions, (3,))
         h = law._legs_array("moments", m.moments, (3,))
-        ok = np.ones(len(law.legs), dtype=bool)
-        if m.edge_valid is not None:
-            ok = np.all(law._edges_valid(m), axis=1)
     else:
         edges = law._legs_array("lines (directions and moments, or edges)", m.edges, (2, 3))
-        ok = np.all(law._edges_valid(m), axis=1)
-        dummy = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # lost legs: any finite stand-in, masked below
-        u, h = lines_from_edges(np.where(ok[:, None, None], edges, dummy), law.robot.leg_radius_m)
-    return np.stack([u, h], axis=1), np.stack([ok, ok], axis=1)
+        if ok is not None:  # lost legs: any finite stand-in, masked by the validity
+            edges = np.where(ok[:, None, None], edges, np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
+        u, h = lines_from_edges(edges, law.robot.leg_radius_m)
+    return np.concatenate([u, h], axis=1).reshape(-1), None if ok is None else np.stack([ok, ok], axis=1)

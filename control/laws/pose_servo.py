@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from jointfree.control.kinematics.base import ParallelRobot, inverse_pose
+from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, pack
 from jointfree.control.laws.base import STOP_TRACKING, Law, Step, StepFailure
 from jointfree.control.laws.conditioning import ConditioningMonitor
 from jointfree.control.laws.gains import Gain
@@ -114,15 +114,15 @@ def pose_error_and_interaction(
     # W² = r rᵀ − θ² I
     w00, w11, w22 = r0 * r0 - th2, r1 * r1 - th2, r2 * r2 - th2
     w01, w02, w12 = r0 * r1, r0 * r2, r1 * r2
-    s = np.array([t0, t1, t2, r0, r1, r2])
-    L = np.array(
-        [
-            [-1.0, 0.0, 0.0, 0.0, -t2, t1],
-            [0.0, -1.0, 0.0, t2, 0.0, -t0],
-            [0.0, 0.0, -1.0, -t1, t0, 0.0],
-            [0.0, 0.0, 0.0, -1.0 - coef * w00, -0.5 * r2 - coef * w01, 0.5 * r1 - coef * w02],
-            [0.0, 0.0, 0.0, 0.5 * r2 - coef * w01, -1.0 - coef * w11, -0.5 * r0 - coef * w12],
-            [0.0, 0.0, 0.0, -0.5 * r1 - coef * w02, 0.5 * r0 - coef * w12, -1.0 - coef * w22],
-        ]
-    )
-    return s, L
+    sL = pack(
+        (
+            t0, t1, t2, r0, r1, r2,
+            -1.0, 0.0, 0.0, 0.0, -t2, t1,
+            0.0, -1.0, 0.0, t2, 0.0, -t0,
+            0.0, 0.0, -1.0, -t1, t0, 0.0,
+            0.0, 0.0, 0.0, -1.0 - coef * w00, -0.5 * r2 - coef * w01, 0.5 * r1 - coef * w02,
+            0.0, 0.0, 0.0, 0.5 * r2 - coef * w01, -1.0 - coef * w11, -0.5 * r0 - coef * w12,
+            0.0, 0.0, 0.0, -0.5 * r1 - coef * w02, 0.5 * r0 - coef * w12, -1.0 - coef * w22,
+        )
+    )  # fmt: skip
+    return sL[:6], sL[6:].reshape(6, 6)
