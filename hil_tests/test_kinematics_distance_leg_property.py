@@ -7,7 +7,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from jointfree import load_robot
@@ -44,6 +44,8 @@ def geometry_file(seed: int, n_legs: int, planar: bool) -> str:
     n_legs=st.integers(6, 9),
     planar=st.booleans(),
 )
+# Near-singular 3-leg planar geometry (cond 4.6e3): FK from home lands on another assembly mode 1.9 mm away.
+@example(seed=0, n_legs=6, planar=True)
 def test_random_geometries_roundtrip_and_differentiate(seed: int, n_legs: int, planar: bool) -> None:
     if planar:
         n_legs -= 3  # 3–6 legs for 3 DOF
@@ -59,7 +61,12 @@ def test_random_geometries_roundtrip_and_differentiate(seed: int, n_legs: int, p
         return  # a random geometry may be (near) singular: nothing to differentiate there
     q = robot.ikm(T)
     T_fk = robot.fkm(q, robot.home_T)
-    np.testing.assert_allclose(T_fk, T, atol=1e-9)
+    # FK always inverts the IKM. A non-redundant robot has several assembly modes, and near a singularity
+    # they come close to each other: there, FK from home may rightly find another one, so the pose is
+    # compared only where the geometry is well conditioned.
+    np.testing.assert_allclose(robot.ikm(T_fk), q, atol=1e-9)
+    if np.linalg.cond(D) < 1e3:
+        np.testing.assert_allclose(T_fk, T, atol=1e-9)
     h = 1e-6
     D_fd = np.zeros_like(D)
     for k in range(robot.dof):
