@@ -2,12 +2,13 @@
 
 ``render_timing(quick)`` renders the hexapod and the Par4 seen by their default camera (1024×768,
 default :class:`~jointfree.sim_backends.camera_render.RenderOptions`: textured background, sensor noise,
-lens blur, the chessboard plate) at home and at poses sampled over the workspace, built exactly as the
-simulated camera builds its renderer (plate outline from the platform's attachment points), and times
-``Renderer.render`` — radiance, lens blur and exposure, i.e. the simulated camera's work per frame.
-The poses are cycled forwards and backwards so that consecutive frames are neighbours (the renderer's
-caches see what a servo shows them). The budget is about 1–1.5 ms per frame: the simulator must run
-≥ 10× real time with a 25–30 fps rendered camera, the vision and the law sharing the rest.
+lens blur, the chessboard plate) at home and at poses sampled over the workspace, with the renderer built
+as the simulated camera builds it (plate outline from the platform's attachment points), and times
+``Renderer.render``: radiance, lens blur and exposure, the simulated camera's work per frame. The poses
+are independent random samples, walked forwards then backwards, so no two consecutive frames are equal
+and the renderer's at-rest cache never hits: this is the cost of a moving robot. The budget is about
+1–1.5 ms per frame: the simulator must run ≥ 10× real time with a 25–30 fps rendered camera, the vision
+and the law sharing the rest.
 
 Keys (s per frame): ``render_median_s_<robot>``, ``render_p99_s_<robot>`` (wall, ``perf_counter``),
 ``render_cpu_median_s_<robot>``, ``render_cpu_p99_s_<robot>`` (process CPU time) and
