@@ -23,10 +23,10 @@ from typing import Any
 
 import can
 import numpy as np
-from can.interfaces.virtual import VirtualBus
 
 from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.errors import ConfigError
+from jointfree.sim_backends.hil import VirtualChannelBus
 
 # --------------------------------------------------------------------------------------------------
 # Fault specifications
@@ -156,7 +156,7 @@ class VirtualCanTap:
     session's ``can.log`` and the first stop command on the bus (the stop latency) come from it."""
 
     def __init__(self, channel: str) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+        self.bus = VirtualChannelBus(channel=channel, receive_own_messages=False)
 
     def drain(self) -> list[can.Message]:
         out: list[can.Message] = []
@@ -284,12 +284,20 @@ class SimConfig:
     :func:`default_start_target`), ``gain`` or ``adaptive`` ("L0,LINF,K"), ``camera`` "geometric" or
     "rendered", ``noise_px`` (rounding grid of the edges' image-border points, px: paper 003 §5.1),
     ``pixel_noise_px`` (Gaussian σ on those points, px), ``pose_noise`` (m, rad), ``effects`` (TOML path; None = friction
-    deadband; "none" or "ideal" = no effect), ``inject`` (fault specs).
+    deadband; "none" or "ideal" = no effect; also a list of ``EffectSpec``), ``inject`` (fault specs).
     ``fps`` overrides the camera rate; ``converge_*`` the convergence test; ``limits`` a table of
     supervisor limits (see :func:`jointfree.control.supervisor.limits_from_section`).
+
+    Two robots: ``robot`` is the WORLD's (the plant's hard stops, the drives, the camera placement, and
+    the nominal geometry a ``truth`` perturbs); ``model`` (a robot name or TOML file, e.g. a calibrated
+    one; None = ``robot``) is the CONTROLLER's kinematic model (law, supervisor limits, pose estimate,
+    IKM of the measured pose). ``truth`` (``"nominal"``, ``"real"``, a robot file; None = nominal) is
+    the plant's TRUE geometry (:func:`jointfree.sim_backends.plant.truth_robot`); the true platform
+    starts exactly at ``start`` (IKM of the true geometry). ``robot`` and ``model`` may also be
+    :class:`ParallelRobot` objects (test API).
     """
 
-    robot: str = "gough_stewart"
+    robot: str | Any = "gough_stewart"
     law: str = "pose"
     start: Any = None
     target: Any = None
@@ -300,7 +308,7 @@ class SimConfig:
     noise_px: float = 0.0
     pixel_noise_px: float = 0.0
     pose_noise: tuple[float, float] | None = None
-    effects: str | None = None
+    effects: str | Sequence[Any] | None = None
     seed: int = 0
     inject: list[FaultSpec] = field(default_factory=list)
     fps: float | None = None
@@ -309,8 +317,9 @@ class SimConfig:
     converge_hold_s: float | None = 0.5
     tail_s: float = 0.2
     limits: dict[str, Any] = field(default_factory=dict)
-    truth: str | None = None
+    truth: str | Any | None = None
     can_channel: str | None = None
+    model: str | Any | None = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -539,7 +548,7 @@ def _limits_for(
     )
 
 
-class FaultableVirtualBus(VirtualBus):
+class FaultableVirtualBus(VirtualChannelBus):
     """The controller's python-can virtual bus, whose interface can be made to fail (``bus-off``):
     every send then raises ``can.CanOperationError``, as a real interface in bus-off does."""
 
@@ -773,13 +782,16 @@ class RenderedLegVision:
     """
 
     def __init__(self, robot: ParallelRobot, setup: Any, law_ref: list[Any], initial_T: np.ndarray) -> None:
-        from jointfree.vision.edge_tracker import EdgeTracker
+        from jointfree.vision.edge_tracker import EdgeTracker, LegEdgeTracker
 
         self.robot = robot
         self.setup = setup
         self.law_ref = law_ref
         self.T_guess = np.array(initial_T, dtype=float)
         self.tracker = EdgeTracker(setup.model)
+        # Its leg-level checks (limb pairs, lonely edges, outlying residuals): a straight border next
+        # to a leg (a card, a shadow) found by the re-acquisition is refused, never reported.
+        self.legs = LegEdgeTracker(setup.model, robot.leg_radius_m)
         self.last: np.ndarray | None = None  # (n, 2, 3) last valid normals
         self.last_valid: np.ndarray | None = None
         # The platform plate hides the legs behind it: its outline (pattern plane) lets the tracker judge
@@ -797,14 +809,15 @@ class RenderedLegVision:
     def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Model limb normals (n, 2, 3), their normalized image extents (n, 2, 2, 2) and the leg axis
         segments (n, 2, 3), all in the camera frame, at the pose estimate ``T``."""
-        from jointfree.vision.lines import limb_normals, limb_segments, transform_lines
+        from jointfree.vision.lines import limb_normals, plucker_from_points
 
         cam_T_base = self.cam_T_base
-        u, h = self.robot.leg_lines(T)
-        u_c, h_c = transform_lines(cam_T_base, u, h)
-        normals = limb_normals(u_c, h_c, self.robot.leg_radius_m)  # (n, 2, 3)
         seg_cam = self.robot.leg_segments(T) @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
-        limbs = limb_segments(seg_cam[:, 0], seg_cam[:, 1], self.robot.leg_radius_m)  # (n, 2, 2, 3)
+        u_c, h_c = plucker_from_points(seg_cam[:, 0], seg_cam[:, 1])  # = robot.leg_lines, camera frame
+        R = np.reshape(np.asarray(self.robot.leg_radius_m, dtype=float), (-1, 1, 1, 1))
+        normals = limb_normals(u_c, h_c, self.robot.leg_radius_m)  # (n, 2, 3)
+        # Each limb is the axis shifted by R·nʲ (as lines.limb_segments), from the normals just made.
+        limbs = seg_cam[:, None, :, :] + R * normals[:, :, None, :]  # (n, 2 edges, 2 ends, 3)
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = limbs[..., :2] / limbs[..., 2:3]
         return normals, xy, seg_cam
@@ -820,6 +833,7 @@ class RenderedLegVision:
         return visible_site_mask(self.setup.model, seg_cam, edges, extents, occluders_cam=[plate_cam])
 
     def __call__(self, frame: Any) -> Any:
+        from jointfree.vision.edge_tracker import measurable_edges
         from jointfree.vision.features import Measurement
         from jointfree.vision.lines import align_sign, lines_from_edges
 
@@ -840,10 +854,14 @@ class RenderedLegVision:
         flat_pred = pred.reshape(-1, 3)
         flat_ext = extents.reshape(-1, 2, 2)
         mask = self._visible_sites(T, seg_cam, flat_pred, flat_ext)
+        # An edge the model predicts hidden (behind the plate or a nearer leg) is out of sight, not
+        # lost: no full-frame re-acquisition for it.
+        fresh &= measurable_edges(mask, self.tracker.params).reshape(n, 2)
         if np.any(fresh):
             res = self.tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1), site_mask=mask)
         else:
             res = self.tracker.track(frame.image, flat_pred, flat_ext, site_mask=mask)
+        self.legs.check(res, pred, extents, self.last_valid)
         normals = np.asarray(res.normals, dtype=float).reshape(n, 2, 3)
         valid = np.asarray(res.valid, dtype=bool).reshape(n, 2)
         self.last = np.where(valid[..., None], normals, pred)
@@ -885,6 +903,22 @@ def _rendered_pattern_measure(setup: Any) -> Callable[[Any], Any]:
     return measure
 
 
+def rendered_vision(
+    law_name: str,
+    model: ParallelRobot,
+    setup: Any,
+    law_ref: list[Any],
+    initial_T: np.ndarray | None,
+) -> Callable[[Any], Any]:
+    """The loop's vision on grey images for ``law_name``: the pattern pose (``cv2.solvePnP``) for pose
+    servoing, the moving-edge tracker (:class:`RenderedLegVision`, predicted through the controller's
+    ``model`` at the pose estimate of ``law_ref[0]``, starting from ``initial_T`` — home when None)
+    for the leg laws. Frame → Measurement."""
+    if law_name == "pose":
+        return _rendered_pattern_measure(setup)
+    return RenderedLegVision(model, setup, law_ref, initial_T if initial_T is not None else model.home_T)
+
+
 @dataclass
 class PreparedSim:
     """A validated simulated run, nothing built yet (see :func:`prepare_sim`)."""
@@ -901,6 +935,14 @@ class PreparedSim:
     period: float
     limits: Any
     resolved: dict[str, Any]
+    model: ParallelRobot | None = None
+    """The controller's kinematic model (None: ``robot``)."""
+    q0: np.ndarray | None = None
+    """True joint positions at the start (n,), m or rad: IKM of the TRUE geometry at ``start_T``."""
+
+    @property
+    def controller_robot(self) -> ParallelRobot:
+        return self.model if self.model is not None else self.robot
 
 
 def prepare_sim(cfg: SimConfig) -> PreparedSim:
@@ -914,7 +956,8 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
     from jointfree.vision.camera_setup import load_camera_setup
 
     # -- validate everything first ------------------------------------------------------------
-    robot = load_robot(cfg.robot)
+    robot = cfg.robot if isinstance(cfg.robot, ParallelRobot) else load_robot(cfg.robot)
+    model = _controller_model(cfg, robot)
     if cfg.camera not in ("geometric", "rendered"):
         raise ConfigError("command line", "--camera", f"expected geometric or rendered, got {cfg.camera!r}")
     if cfg.camera == "rendered" and (cfg.noise_px or cfg.pixel_noise_px or cfg.pose_noise):
@@ -928,6 +971,9 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
     target_c = _components(cfg.target, "--target", robot) if cfg.target is not None else d_target
     start_T = _pose_inside(robot, start_c, "--start")
     target_T = _pose_inside(robot, target_c, "--target")
+    if model is not robot:
+        _pose_inside(model, target_c, "--target")  # the controller must be able to reach it too
+    q0 = _true_start_joints(robot, cfg.truth, start_T)
     for f in cfg.inject:
         f.check_argument(n_axes=robot.n_legs, n_legs=robot.n_legs)
         if f.kind == "controller-kill":
@@ -939,14 +985,17 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
             )
     if cfg.effects is None:
         effects: list[Any] = [EffectSpec("deadband", None, DEFAULT_FRICTION_DEADBAND)]
+    elif isinstance(cfg.effects, (list, tuple)):
+        effects = [e if isinstance(e, EffectSpec) else EffectSpec(*e) for e in cfg.effects]
     elif str(cfg.effects) in ("none", "ideal"):
         effects = []
     else:
-        effects = load_effects(cfg.effects)
+        effects = load_effects(str(cfg.effects))
+    # The camera is the world's: it is placed for the world's robot and does not move with the model.
     setup = load_camera_setup(robot)
     # The law is built at once (refusing an uncontrollable one before anything exists); leg laws get
     # their initial pose guess from the pattern on the first frame (below) and are built again then.
-    law = build_law(cfg, robot, setup, target_T, None)
+    law = build_law(cfg, model, setup, target_T, None)
     fps = cfg.fps
     for name, value in (
         ("--noise-px", cfg.noise_px),
@@ -975,17 +1024,83 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
         overrides["fps"] = float(fps)
     fps_used = float(fps) if fps is not None else _setup_fps(setup)
     period = 1.0 / fps_used
-    limits = _limits_for(robot, law, cfg.law, period, dict(cfg.limits), "sim options")
+    limits = _limits_for(model, law, cfg.law, period, dict(cfg.limits), "sim options")
     hb_ms = max(a.drive.producer_heartbeat_ms for a in resolve_axes(robot))
     if "heartbeat_timeout_s" not in cfg.limits and hb_ms > 0:
         # 3.5 producer periods: one lost heartbeat frame is tolerated, a silent drive is not.
         limits.heartbeat_timeout_s = 3.5 * hb_ms / 1000.0
     resolved = _sim_resolved(cfg, robot, start_c, target_c, effects, law, limits)
     resolved["camera"]["fps"] = fps_used
+    resolved["model"] = {
+        "name": model.name,
+        "source": model.source,
+        "same_as_robot": model is robot,
+    }
 
     return PreparedSim(
-        robot, start_c, target_c, start_T, target_T, effects, setup, law, overrides, period, limits, resolved
+        robot,
+        start_c,
+        target_c,
+        start_T,
+        target_T,
+        effects,
+        setup,
+        law,
+        overrides,
+        period,
+        limits,
+        resolved,
+        model=None if model is robot else model,
+        q0=q0,
     )
+
+
+def _controller_model(cfg: SimConfig, robot: ParallelRobot) -> ParallelRobot:
+    """The controller's kinematic model: ``cfg.model`` (a robot name, file or object) or the world's
+    robot. It must describe the same machine: same kind, leg count and pose components."""
+    from jointfree.robots import load_robot
+
+    if cfg.model is None:
+        return robot
+    model = cfg.model if isinstance(cfg.model, ParallelRobot) else load_robot(cfg.model)
+    if (model.kind, model.n_legs, tuple(model.pose_names)) != (
+        robot.kind,
+        robot.n_legs,
+        tuple(robot.pose_names),
+    ):
+        raise ConfigError(
+            "command line",
+            "--model",
+            f"{model.name} ({model.kind}, {model.n_legs} legs) is not a model of {robot.name} "
+            f"({robot.kind}, {robot.n_legs} legs)",
+        )
+    return model
+
+
+def _true_start_joints(robot: ParallelRobot, truth: Any, start_T: np.ndarray) -> np.ndarray:
+    """True joint positions (n,) that put the TRUE platform at ``start_T``; ConfigError when they are
+    outside the plant's hard stops (the world robot's joint limits)."""
+    from jointfree.errors import KinematicsError
+    from jointfree.sim_backends.plant import truth_robot
+
+    true_robot, _ = truth_robot(robot, truth)
+    if true_robot is robot:
+        return np.asarray(robot.ikm(start_T), dtype=float)
+    try:
+        q0 = np.asarray(true_robot.ikm(start_T), dtype=float)
+    except KinematicsError as exc:
+        raise ConfigError(
+            "command line", "--start", f"outside the workspace of the true robot: {exc}"
+        ) from None
+    lo, hi = np.asarray(robot.joint_limits, dtype=float).reshape(-1, 2).T
+    if np.any(q0 < lo) or np.any(q0 > hi):
+        raise ConfigError(
+            "command line",
+            "--start",
+            f"puts the true joints at {np.round(q0, 4).tolist()}, outside the hard stops "
+            f"{np.asarray(robot.joint_limits).tolist()}",
+        )
+    return q0
 
 
 def run_sim(
@@ -1014,15 +1129,15 @@ def run_sim(
 
     wall0 = time.perf_counter()
     prep = prepare_sim(cfg)  # everything validated before anything is built
-    robot, start_T, target_T, effects, setup, law = (
+    robot, target_T, effects, setup, law = (
         prep.robot,
-        prep.start_T,
         prep.target_T,
         prep.effects,
         prep.setup,
         prep.law,
     )
     overrides, period, limits, resolved = prep.overrides, prep.period, prep.limits, prep.resolved
+    model = prep.controller_robot  # the controller's kinematics; ``robot`` is the world's
     law_ref: list[Any] = []
 
     # -- build the world, the drives' bus, the controller's bank ----------------------------------
@@ -1041,7 +1156,7 @@ def run_sim(
             effects=effects,
             seed=cfg.seed,
             truth=cfg.truth,
-            q0=robot.ikm(start_T),
+            q0=prep.q0,
         )
         camera = make_sim_camera(
             world.plant.truth,
@@ -1056,6 +1171,10 @@ def run_sim(
         barrier = NotifierBarrier(bank.network, tap.bus)
         bank.configure()
         bank.enable()
+        # From here on the bank never waits for a drive's answer (commands, halt and quick stop only
+        # send; the run ends without a blocking disable): the world's synchronous pump at each step
+        # handles every frame, and the background pump thread would only burn CPU polling.
+        world.simbus.stop_thread()
         if session_dir is not None:
             session = SessionWriter(Path(session_dir), resolved, can_channel="can0")
         vision_faults = FaultyVision(_geometric_measure)
@@ -1099,17 +1218,12 @@ def run_sim(
             if m0 is not None and getattr(m0, "cam_T_pattern", None) is not None:
                 # A measured pose has noise in the axes the robot cannot move (Par4's tilt, a planar
                 # robot's z): keep only the robot's own pose components for the model's first guess.
-                initial_T = robot.pose(robot.components(pose_estimator(robot, setup)(m0)))
+                initial_T = model.pose(model.components(pose_estimator(model, setup)(m0)))
         if cfg.law != "pose":
-            law = build_law(cfg, robot, setup, target_T, initial_T)
+            law = build_law(cfg, model, setup, target_T, initial_T)
         law_ref.append(law)
         if cfg.camera == "rendered":
-            if cfg.law == "pose":
-                measure_fn = _rendered_pattern_measure(setup)
-            else:
-                measure_fn = RenderedLegVision(
-                    robot, setup, law_ref, initial_T if initial_T is not None else robot.home_T
-                )
+            measure_fn = rendered_vision(cfg.law, model, setup, law_ref, initial_T)
         vision_faults.measure = measure_fn
         lockstep.step(period)
         options = LoopOptions(
@@ -1125,14 +1239,14 @@ def run_sim(
         )
         sup = Supervisor(limits)
         loop = ServoLoop(
-            robot=robot,
+            robot=model,
             clock=ctrl_clock,
             camera=camera,
             measure=vision_faults,
             law=law,
             bank=bank,
             supervisor=sup,
-            pose_of=pose_estimator(robot, setup),
+            pose_of=pose_estimator(model, setup),
             target_T=target_T,
             options=options,
             world=lockstep,
@@ -1144,9 +1258,8 @@ def run_sim(
             keep_alive=bank.service,
         )
         result = loop.run()
-        summary = _summary(
-            cfg.robot, robot, cfg.law, result, cfg.inject, lockstep, world, camera, wall0, clock
-        )
+        summary = _summary(robot, cfg.law, result, cfg.inject, lockstep, world, wall0)
+        summary["model"] = model.name
         return _finish_run(session, summary, result, session_dir)
     finally:
         if session is not None:
@@ -1243,7 +1356,9 @@ def _sim_resolved(
             "pose_noise": list(cfg.pose_noise) if cfg.pose_noise else [0.0, 0.0],
         },
         "effects": {
-            "source": cfg.effects or "default friction",
+            "source": "default friction"
+            if cfg.effects is None
+            else ("list" if isinstance(cfg.effects, (list, tuple)) else str(cfg.effects)),
             "list": [[e.type, e.actuator or 0, e.value] for e in effects],
         },
         "inject": [str(f) for f in cfg.inject],
@@ -1265,16 +1380,13 @@ def _sim_resolved(
 
 
 def _summary(
-    robot_arg: str,
     robot: ParallelRobot,
     law_name: str,
     result: Any,
     faults: Sequence[FaultSpec],
     lockstep: LockstepWorld | None,
     world: Any,
-    camera: Any,
     wall0: float,
-    clock: Any,
 ) -> dict[str, Any]:
     import time
 
@@ -1486,7 +1598,7 @@ def run_servo(
             keep_alive=bank.service,
         )
         result = loop.run()
-        summary = _summary(robot.name, robot, setup.law_name, result, [], None, None, camera, wall0, clock)
+        summary = _summary(robot, setup.law_name, result, [], None, None, wall0)
         summary["setup"] = setup.source
         return _finish_run(session, summary, result, session_dir)
     finally:

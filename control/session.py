@@ -68,6 +68,34 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
+def _json_default(obj: Any) -> Any:
+    """``json.dumps`` hook for what :func:`jsonable` converts that JSON itself does not know."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+def json_line(record: dict[str, Any]) -> str:
+    """One compact JSON line of ``record``: exactly ``json.dumps(jsonable(record))``, but the common
+    case — string keys, no NaN or infinity — is encoded in one pass of the C encoder (the per-cycle log
+    is written every frame); a record with a non-finite number (null in JSON) or a non-string key takes
+    :func:`jsonable` first."""
+    if all(type(k) is str for k in record):
+        try:
+            return json.dumps(record, separators=(",", ":"), allow_nan=False, default=_json_default)
+        except ValueError:  # a NaN or an infinity somewhere: JSON null, as jsonable writes it
+            pass
+    return json.dumps(jsonable(record), separators=(",", ":"), allow_nan=False)
+
+
 def _toml_key(key: str) -> str:
     if key and all(c.isalnum() or c in "_-" for c in key):
         return key
@@ -155,7 +183,7 @@ class SessionWriter:
 
     def write_cycle(self, record: dict[str, Any]) -> None:
         """Append one cycle record and flush it (a crash loses at most the line being written)."""
-        self._cycles.write(json.dumps(jsonable(record), separators=(",", ":"), allow_nan=False) + "\n")
+        self._cycles.write(json_line(record) + "\n")
         self._cycles.flush()
         self.cycles_written += 1
 

@@ -35,6 +35,7 @@ default SDO timeout (0.3 s, one retry) is 45× the slowest real round trip in
 
 from __future__ import annotations
 
+import functools
 import logging
 import struct
 import threading
@@ -58,6 +59,10 @@ from jointfree.drivers.axis import INT32_RANGE, AxisScaling
 from jointfree.drivers.bank import AxisHealth, BankHealth, EmcyRecord, check_velocities
 from jointfree.drivers.cia402 import Command, State
 from jointfree.errors import BusError, BusTimeout, ConfigError, DriveFault
+
+# The bank decodes each drive's last statusword several times a cycle (health, command checks); a
+# statusword takes few distinct values, and decoding walks the State enum (≈ 5 µs): memoised.
+_decode_state = functools.lru_cache(maxsize=1024)(cia402.decode_state)
 
 log = logging.getLogger(__name__)
 
@@ -593,7 +598,7 @@ class CanopenBank:
             self._status_cond.notify_all()
 
     def _state(self, rt: _AxisRuntime) -> State | None:
-        return None if rt.statusword is None else cia402.decode_state(rt.statusword)
+        return None if rt.statusword is None else _decode_state(rt.statusword)
 
     def _state_name(self, rt: _AxisRuntime) -> str:
         s = self._state(rt)

@@ -13,6 +13,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from jointfree.bench import BENCHMARKS, time_call, time_stages
 
@@ -57,9 +58,31 @@ def test_every_issue_key_has_a_registered_benchmark() -> None:
         "law_vs_straightforward",
         "tracker_vs_fullframe",
         "sim_realtime",
+        "render",
         "calibration",
         "diagnose",
     } <= set(BENCHMARKS)
+
+
+def test_sim_realtime_reports_the_simulator_and_the_hil_loop_apart(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The four issue keys, each finite and positive, and the JSON says what each one measures."""
+    import jointfree.bench_suite as suite
+
+    monkeypatch.setitem(suite.SIM_PLAN, True, {"geometric": (0.3, 1), "rendered": (2 / 30, 1)})
+    monkeypatch.setitem(suite.HIL_PLAN, True, {"geometric": 0.3, "rendered": 0.15})
+    out = BENCHMARKS["sim_realtime"](True)
+    for key in (
+        "sim_realtime_factor_geometric",
+        "sim_realtime_factor_rendered",
+        "hil_realtime_factor_geometric",
+        "hil_realtime_factor_rendered",
+    ):
+        assert isinstance(out[key], float) and math.isfinite(out[key]) and out[key] > 0, key
+        assert set(out[f"{key}_by_law"]) == {"pose", "leg-edge"}
+    what = out["realtime_factor_measures"]
+    assert "without a bus" in what["sim_realtime_factor"] and "renderer" in what["sim_realtime_factor"]
+    assert "CanopenBank" in what["hil_realtime_factor"] and "virtual bus" in what["hil_realtime_factor"]
+    assert out["sim_runs_geometric"]["pose"].startswith("10 frames at 30 fps")
 
 
 def test_table_output_names_the_machine() -> None:

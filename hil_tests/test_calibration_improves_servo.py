@@ -31,7 +31,6 @@ from jointfree import load_robot
 from jointfree.control.calibration import servo_comparison as sc
 from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.errors import ConfigError
-from jointfree.vision.camera_setup import load_camera_setup
 
 REAL_DATA_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 pytestmark = pytest.mark.skipif(
@@ -52,7 +51,6 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
         "nominal": nominal,
         "calibrated": calibrated,
         "report": report,
-        "setup": load_camera_setup(nominal),
         "path": path,
         "runs": {},  # (law, task) → (nominal, calibrated) landings, shared by the tests
     }
@@ -80,7 +78,6 @@ def run_pair(models: dict[str, object], law: str, task: sc.ServoTask) -> tuple[s
                 nominal.pose(task.target),
                 world_robot=nominal,
                 truth="real",
-                setup=models["setup"],
                 duration_s=DURATION_S,
                 seed=task.seed,
                 model_label=label,
@@ -181,7 +178,7 @@ def test_a_task_outside_the_workspace_is_refused_before_anything_moves(models: d
     assert isinstance(nominal, ParallelRobot)
     far = nominal.pose([0.0, 0.0, 0.40, 0.0, 0.0, 0.0])  # legs far shorter than their stops
     with pytest.raises(ConfigError, match="start"):
-        sc.servo_landing(nominal, "leg-edge", far, nominal.home_T, world_robot=nominal, setup=models["setup"])
+        sc.servo_landing(nominal, "leg-edge", far, nominal.home_T, world_robot=nominal)
 
 
 def test_unknown_law_is_refused_before_calibrating(capsys: pytest.CaptureFixture[str]) -> None:

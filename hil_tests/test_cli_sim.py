@@ -127,6 +127,9 @@ def test_an_injected_fault_exits_1_with_a_clear_message(
         (["--camera", "rendered", "--noise-px", "1"], "geometric camera"),
         (["--effects", "/nonexistent.toml"], "no such file"),
         (["--adaptive", "1,2"], "adaptive"),
+        (["--model", "five_bar"], "--model"),
+        (["--model", "/nonexistent.toml"], "no such file"),
+        (["--truth", "par4"], "does not match"),
     ],
 )
 def test_bad_input_is_one_clear_line_exit_2_and_no_motion(
@@ -137,6 +140,30 @@ def test_bad_input_is_one_clear_line_exit_2_and_no_motion(
     assert rc == 2 and needle in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
     assert not (tmp_path / "s").exists()  # refused before anything was built: nothing moved, nothing logged
+
+
+def test_sim_model_file_puts_another_model_in_the_controller_only(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--model FILE``: the controller's kinematic model; the world (and the summary's robot) stays
+    ``--robot``; the session's config records both."""
+    from jointfree.config import configs_dir
+
+    text = (configs_dir() / "robots" / "gough_stewart.toml").read_text()
+    model = tmp_path / "hexapod_model.toml"
+    model.write_text(text.replace('name = "gough_stewart"', 'name = "hexapod_model"', 1))
+    rc = main(
+        ["sim", "--camera", "geometric", "--json", "--duration", "0.5", "--log", str(tmp_path / "s"),
+         "--model", str(model)]
+    )  # fmt: skip
+    s = _json(capsys)
+    assert rc == 0 and s["robot"] == "gough_stewart" and s["model"] == "hexapod_model"
+    config = (tmp_path / "s" / "config.toml").read_text()
+    assert "hexapod_model" in config and str(model) in config
+    proc = subprocess.run(
+        [sys.executable, "-m", "jointfree.cli", "sim", "--help"], capture_output=True, text=True, timeout=60
+    )
+    assert "--model" in proc.stdout and "calibrated" in proc.stdout and "--truth" in proc.stdout
 
 
 def test_report_of_a_missing_or_broken_session_is_a_clear_error(

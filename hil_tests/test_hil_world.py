@@ -196,9 +196,19 @@ def test_one_drive_losing_its_heartbeat_is_seen_by_the_master(make_rig: Callable
     _run(r, np.zeros((20, 6)))  # heartbeats at 100 and 200 ms
     r.world.set_heartbeat(2, False)
     _run(r, np.zeros((60, 6)))
-    _wait_for(lambda: (r.bank.health().axes[1].heartbeat_age_s or 0) > 0.45, "stale heartbeat of node 2")
-    others = [a.heartbeat_age_s for i, a in enumerate(r.bank.health().axes) if i != 1]
-    assert all(a is not None and a <= 0.11 for a in others)
+
+    def ages() -> list[float | None]:
+        return [a.heartbeat_age_s for a in r.bank.health().axes]
+
+    # The clock stands still now; the master's notifier thread may still be working through the last
+    # frames (it runs behind the world on a loaded machine): wait until it has seen them all.
+    _wait_for(
+        lambda: (
+            (ages()[1] or 0) > 0.45
+            and all(a is not None and a <= 0.11 for i, a in enumerate(ages()) if i != 1)
+        ),
+        "node 2's heartbeat stale (> 0.45 s) while the others stay fresh (≤ 0.11 s)",
+    )
 
 
 def test_frame_delay_acts_as_a_transport_delay(make_rig: Callable[..., Rig]) -> None:

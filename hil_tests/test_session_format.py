@@ -16,6 +16,8 @@ from jointfree.control.session import (
     SessionWriter,
     diagnosis_rows,
     dump_toml,
+    json_line,
+    jsonable,
     read_session,
     session_to_diagnosis_csv,
     summarize_cycles,
@@ -111,6 +113,30 @@ def test_a_session_folder_is_never_overwritten(tmp_path: Path) -> None:
     _write(tmp_path / "s")
     with pytest.raises(DataError, match="already holds a session"):
         SessionWriter(tmp_path / "s", {})
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {},
+        {"q_est": np.array([1.0, np.nan, np.inf]), "x": float("nan")},  # non-finite: JSON null
+        {"n": np.int64(3), "flag": np.bool_(True), "f": np.float32(0.5), "p": Path("/tmp/x")},
+    ],
+    ids=["plain", "non-finite", "numpy-scalars"],
+)
+def test_the_fast_cycle_line_is_exactly_the_jsonable_encoding(extra: dict) -> None:
+    rec = {
+        "cycle": 4,
+        "t": np.float64(0.1) * 3,
+        "pose": [0.1, -0.0, 1e300],
+        "qdot_cmd": np.linspace(-1e-3, 1e-3, 6),
+        "health": {"state": ["OPERATION_ENABLED"] * 2, "hb_age_s": [0.01, None], "emcy": [None, 0x2310]},
+        "nested": [(1, 2), {"a": np.array([[1.0, 2.0]])}],
+        "events": [],
+        **extra,
+    }
+    assert json_line(rec) == json.dumps(jsonable(rec), separators=(",", ":"), allow_nan=False)
+    assert json_line({1: 2.0, "a": [True]}) == '{"1":2.0,"a":[true]}'  # a non-string key: jsonable's way
 
 
 def test_toml_writer_round_trips_nested_config() -> None:

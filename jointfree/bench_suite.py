@@ -13,7 +13,9 @@ What is timed and what is not:
   converging path, then replayed forwards and backwards so that consecutive frames are always
   neighbours, as in a servo; the drives' side of the bus is pumped between cycles, untimed, with the
   simulator's background pump parked on its lock (its polling would otherwise be timed as ours);
-* the simulator: the wall time of whole ``run_sim`` runs, simulated seconds / wall seconds;
+* the simulator: simulated seconds / wall seconds of the fast closed loop without a bus
+  (``sim_realtime_factor_*``) and of whole hardware-in-the-loop ``run_sim`` runs
+  (``hil_realtime_factor_*``), see :func:`bench_sim_realtime`;
 * calibration: the solve of a recorded 64-configuration campaign (the recording is simulated first);
 * diagnosis: reading the CSV of a 60 s, 200 Hz session and ``diagnose`` (the session is generated
   once and cached in the temporary directory, keyed by its parameters and the generator's source).
@@ -600,24 +602,118 @@ def _tracker_lines(
 # -------------------------------------------------------------------------------------------------
 # The simulator
 # -------------------------------------------------------------------------------------------------
+SIM_WHAT = (
+    "the simulator's closed loop without a bus (control/laws/kinematic_sim.run_closed_loop): plant "
+    "(true joints integrated through the actuator effects - the default friction deadband - at 1 kHz, "
+    "hard stops, FK of the true geometry once per frame) + camera + vision + law, at the camera's rate; "
+    "geometric: GeometricFeatureCamera (the leg lines and pattern pose of the true pose, no image); "
+    "rendered: the simulator's SimCamera rendering a grey image with the renderer, then the servo "
+    "loop's own vision (pattern pose for pose servoing, the moving-edge tracker for leg-edge). Timed: "
+    "the run_closed_loop call (plant, camera, renderer and law are built before)"
+)
+HIL_WHAT = (
+    "the whole hardware-in-the-loop run (control/runner.run_sim): the same kind of plant at 1 kHz "
+    "inside HilWorld, one simulated CiA 402 drive per leg (canopen LocalNode, SDO/NMT/heartbeat/EMCY, "
+    "PDOs on SYNC) on a python-can virtual bus, the production CanopenBank with its notifier thread, "
+    "the SimCamera (geometric features or rendered image) + the loop's vision, the law, the "
+    "supervisor, the per-cycle record; steady: from the 2nd cycle to the last (no world building, EDS "
+    "parsing or drive enabling)"
+)
+
+
+#: quick → camera → (simulated seconds per run, runs) of the simulator's closed loop
+SIM_PLAN = {
+    True: {"geometric": (3.0, 5), "rendered": (1.0, 1)},
+    False: {"geometric": (3.0, 15), "rendered": (3.0, 3)},
+}
+#: quick → camera → simulated seconds of the one hardware-in-the-loop run per law
+HIL_PLAN = {True: {"geometric": 2.0, "rendered": 0.5}, False: {"geometric": 5.0, "rendered": 2.0}}
+
+
+def _fast_loop_parts(law_name: str, camera: str) -> tuple[Any, Any, Any, float]:
+    """(law, plant, camera, fps) of one simulator closed loop (see ``SIM_WHAT``), the hexapod from
+    ``jointfree sim``'s default start towards its default target, the runner's default effects."""
+    from jointfree.control.laws.kinematic_sim import (
+        GeometricFeatureCamera,
+        KinematicPlant,
+        SimulatedCameraFeatures,
+    )
+    from jointfree.control.runner import SimConfig, build_law, pose_estimator, prepare_sim, rendered_vision
+
+    cfg = SimConfig(robot=HEXAPOD, law=law_name, camera=camera)
+    prep = prepare_sim(cfg)
+    robot, setup = prep.robot, prep.setup
+    fps = 1.0 / prep.period
+    geometric = GeometricFeatureCamera(robot, setup)
+    # The leg laws' initial pose guess: the pattern pose of the first frame, as run_sim takes it.
+    initial_T = pose_estimator(robot, setup)(geometric.measure(prep.start_T, 0.0))
+    law = build_law(cfg, robot, setup, prep.target_T, initial_T)
+    plant = KinematicPlant(robot, prep.start_T, effects=prep.effects, dt_s=1e-3)
+    if camera == "geometric":
+        return law, plant, geometric, fps
+    vision = rendered_vision(law_name, robot, setup, [law], initial_T)
+    cam = SimulatedCameraFeatures(robot, setup, vision, mode="rendered", fps=fps, start_T=prep.start_T)
+    return law, plant, cam, fps
+
+
+def _sim_loop_factor(law_name: str, camera: str, duration_s: float, repeats: int) -> tuple[float, float, str]:
+    """Median (wall, CPU) real-time factor of ``repeats`` fast closed-loop runs, and a note on the last."""
+    from jointfree.control.laws.kinematic_sim import run_closed_loop
+
+    wall: list[float] = []
+    cpu: list[float] = []
+    note = ""
+    for _ in range(repeats):
+        law, plant, cam, fps = _fast_loop_parts(law_name, camera)
+        c0, t0 = time.process_time(), time.perf_counter()
+        trace = run_closed_loop(law, plant, cam, duration_s=duration_s, rate_hz=fps)
+        w, c = time.perf_counter() - t0, time.process_time() - c0
+        simulated = float(trace.t_s[-1]) + 1.0 / fps  # the last frame's command is held one period
+        wall.append(simulated / w)
+        cpu.append(simulated / c if c > 0 else math.nan)
+        note = f"{len(trace.t_s)} frames at {fps:g} fps, stop: {trace.stop_reason or 'duration'}"
+    return float(np.median(wall)), float(np.median(cpu)), note
+
+
 @benchmark("sim_realtime")
 def bench_sim_realtime(quick: bool) -> dict[str, Any]:
-    """Whole lock-step ``run_sim`` runs (plant at 1 kHz, simulated drives on the virtual CAN bus, the
-    production bank, camera, vision, law, supervisor) as a multiple of real time, per camera and law.
+    """The simulator's speed as a multiple of real time (issue 11), two things measured apart:
 
-    ``sim_realtime_factor_<camera>``: the loop's steady speed — simulated time over wall time from the
-    second cycle to the last (``run_sim``'s per-cycle callback), i.e. without building the world,
-    parsing the EDS files and enabling the drives; ``…_whole_run``: ``run_sim``'s own figure, start-up
-    included; ``…_cpu``: steady simulated time over process CPU time (all threads)."""
+    * ``sim_realtime_factor_<camera>`` — the simulator proper closing the loop (``SIM_WHAT``): plant
+      with its effects at 1 kHz + camera (+ vision) + law, no bus;
+    * ``hil_realtime_factor_<camera>`` — the whole hardware-in-the-loop run (``HIL_WHAT``): the same
+      plus the simulated CiA 402 drives on the virtual CAN bus and the production bank.
+
+    ``<camera>`` is ``geometric`` (features, no image) or ``rendered`` (grey images and vision). Each
+    factor is simulated time over wall time for pose servoing (the README's main job); ``…_cpu`` over
+    process CPU time (all threads); ``…_by_law`` / ``…_cpu_by_law`` for pose and leg-edge; the HIL's
+    ``…_whole_run`` includes building the world, parsing the EDS files and enabling the drives.
+    ``realtime_factor_measures`` says in words what each of the two includes; ``sim_runs_*`` /
+    ``hil_runs_*`` what ran (frames or cycles, stop reason).
+    """
     from jointfree.control.runner import SimConfig, run_sim
 
-    res: dict[str, Any] = {}
-    plan = {"geometric": 1.0 if quick else 5.0, "rendered": 0.5 if quick else 2.0}
-    for camera, duration in plan.items():
+    # What each factor includes, in the JSON beside the numbers (the table prints it under them).
+    res: dict[str, Any] = {
+        "realtime_factor_measures": {"sim_realtime_factor": SIM_WHAT, "hil_realtime_factor": HIL_WHAT}
+    }
+    for camera, (duration, repeats) in SIM_PLAN[quick].items():
+        wall: dict[str, float] = {}
+        cpu: dict[str, float] = {}
+        notes: dict[str, str] = {}
+        for law in ("pose", "leg-edge"):
+            wall[law], cpu[law], notes[law] = _sim_loop_factor(law, camera, duration, repeats)
+        res[f"sim_realtime_factor_{camera}"] = wall["pose"]
+        res[f"sim_realtime_factor_{camera}_cpu"] = cpu["pose"]
+        res[f"sim_realtime_factor_{camera}_by_law"] = wall
+        res[f"sim_realtime_factor_{camera}_cpu_by_law"] = cpu
+        res[f"sim_runs_{camera}"] = notes
+
+    for camera, duration in HIL_PLAN[quick].items():
         steady: dict[str, float] = {}
         steady_cpu: dict[str, float] = {}
         whole: dict[str, float] = {}
-        notes: dict[str, str] = {}
+        hil_notes: dict[str, str] = {}
         for law in ("pose", "leg-edge"):
             marks: list[tuple[float, float, float]] = []
 
@@ -636,14 +732,26 @@ def bench_sim_realtime(quick: bool) -> dict[str, Any]:
                 steady_cpu[law] = (t1 - t0) / (c1 - c0)
             else:
                 steady[law] = steady_cpu[law] = math.nan
-            notes[law] = f"{s['cycles']} cycles, {s['simulated_s']:.2f} s simulated, stop: {s['stop_reason']}"
-        res[f"sim_realtime_factor_{camera}"] = steady["pose"]  # the README's main job: pose servoing
-        res[f"sim_realtime_factor_{camera}_cpu"] = steady_cpu["pose"]
-        res[f"sim_realtime_factor_{camera}_whole_run"] = whole["pose"]
-        res[f"sim_realtime_factor_{camera}_by_law"] = steady
-        res[f"sim_realtime_factor_{camera}_cpu_by_law"] = steady_cpu
-        res[f"sim_runs_{camera}"] = notes
+            hil_notes[law] = (
+                f"{s['cycles']} cycles, {s['simulated_s']:.2f} s simulated, stop: {s['stop_reason']}"
+            )
+        res[f"hil_realtime_factor_{camera}"] = steady["pose"]
+        res[f"hil_realtime_factor_{camera}_cpu"] = steady_cpu["pose"]
+        res[f"hil_realtime_factor_{camera}_whole_run"] = whole["pose"]
+        res[f"hil_realtime_factor_{camera}_by_law"] = steady
+        res[f"hil_realtime_factor_{camera}_cpu_by_law"] = steady_cpu
+        res[f"hil_runs_{camera}"] = hil_notes
     return res
+
+
+@benchmark("render")
+def bench_render(quick: bool) -> dict[str, Any]:
+    """The simulated camera's renderer alone, per frame (``sim_backends/render_bench.py``: hexapod and
+    Par4 at 1024×768, default appearance; ``render_median_s_<robot>``, ``render_cpu_median_s_<robot>``,
+    …): the rendered simulator's first cost, beside its vision."""
+    from jointfree.sim_backends.render_bench import render_timing
+
+    return dict(render_timing(quick))
 
 
 # -------------------------------------------------------------------------------------------------

@@ -25,11 +25,12 @@ image: the vision pipeline is assumed to have undistorted its points.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
-from jointfree.vision.camera_setup import CameraSetup
+from jointfree.vision.camera_setup import CameraSetup, PatternSpec
 from jointfree.vision.features import Measurement
 from jointfree.vision.lines import align_sign, limb_normals
 
@@ -159,19 +160,23 @@ def _hidden_by_cylinders(
     """(k, m) bool: the segment from the camera centre to each point (k, m, 3) crosses one of the finite
     cylinders (axes (k, n, 3), unit dirs (k, n, 3), lengths (k, n)) before reaching the point. ``own``
     (m,) is the leg each point belongs to (never its own occluder)."""
-    r = points[:, :, None, :]  # (k, m, 1, 3): the ray to the point, parameter t in (0, 1)
-    U = axes_u[:, None]
-    P0 = axes_p0[:, None]
-    a = _cross(r, U)  # (k, m, n, 3)
-    hm = _cross(P0, U)
-    A = np.sum(a * a, -1)
-    B = np.sum(a * hm, -1)
-    C = np.sum(hm * hm, -1) - radius**2
+    # The ray t·r (t in (0, 1)) meets the cylinder |(t·r − P0) × U| = radius (U unit) where
+    # A t² − 2 B t + C = 0 with A = |r × U|², B = (r × U)·(P0 × U), C = |P0 × U|² − radius². With
+    # U·U = 1 these are dot products only (Lagrange's identity), (k, m, n) matrix products instead of
+    # cross products of (k, m, n, 3) arrays: the camera computes this every frame.
+    rU = points @ np.swapaxes(axes_u, 1, 2)  # r·U (k, m, n)
+    rP = points @ np.swapaxes(axes_p0, 1, 2)  # r·P0
+    rr = np.sum(points * points, -1)[..., None]  # |r|² (k, m, 1)
+    PU = np.sum(axes_p0 * axes_u, -1)[:, None, :]  # P0·U (k, 1, n)
+    PP = np.sum(axes_p0 * axes_p0, -1)[:, None, :]  # |P0|²
+    A = rr - rU * rU
+    B = rP - rU * PU
+    C = PP - PU * PU - radius**2
     disc = B * B - A * C
     ok = (disc > 0) & (A > 1e-18)
     with np.errstate(invalid="ignore", divide="ignore"):
         t = (B - np.sqrt(np.where(ok, disc, 0.0))) / np.where(ok, A, 1.0)
-        s = np.sum((t[..., None] * r - P0) * U, -1)
+    s = t * rU - PU  # (t·r − P0)·U: where along the axis the ray meets the surface
     hit = ok & (t > 1e-6) & (t < 1.0 - 1e-6) & (s >= 0) & (s <= lengths[:, None])
     hit[:, np.arange(points.shape[1]), own] = False
     return np.asarray(np.any(hit, axis=2))
@@ -254,14 +259,23 @@ def _inverse_poses(T: np.ndarray) -> np.ndarray:
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _object_points(pattern: PatternSpec) -> np.ndarray:
+    """The pattern's feature points (k, 3), pattern frame, m — computed once per (frozen) pattern: the
+    camera asks every frame. Read-only."""
+    pts = pattern.object_points()
+    pts.setflags(write=False)
+    return pts
+
+
 def pattern_visible_batch(setup: CameraSetup, cam_T_pattern: np.ndarray) -> np.ndarray:
     """(k,) bool for poses (k, 4, 4): every pattern feature point projects into the image (1 px margin)
     from in front, and the printed face (−z of the pattern frame) faces the camera."""
     k = cam_T_pattern.shape[0]
     if setup.pattern.kind == "none":
         return np.zeros(k, dtype=bool)
-    obj = setup.pattern.object_points()
-    P = np.einsum("kij,mj->kmi", cam_T_pattern[:, :3, :3], obj) + cam_T_pattern[:, None, :3, 3]
+    obj = _object_points(setup.pattern)
+    P = obj @ np.swapaxes(cam_T_pattern[:, :3, :3], 1, 2) + cam_T_pattern[:, None, :3, 3]  # (k, m, 3)
     front = np.all(P[..., 2] > 1e-3, axis=1)
     facing = np.sum(cam_T_pattern[:, :3, 2] * cam_T_pattern[:, :3, 3], -1) > 0
     inside = setup.model.in_image(setup.model.project(P.reshape(-1, 3)), 1.0).reshape(k, -1).all(axis=1)
@@ -288,19 +302,20 @@ def _hidden_by_plate(points: np.ndarray, cam_T_pattern: np.ndarray, outline: np.
     O = cam_T_pattern[:, :3, 3]
     N = R[:, :, 2]  # (k, 3)
     num = np.sum(N * O, -1)[:, None]  # N·O
-    den = np.einsum("kmi,ki->km", points, N)  # N·P
+    den = (points @ N[:, :, None])[..., 0]  # N·P (k, m)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = num / den  # the plane along the ray to P at t·P (t = 1 at the point)
     X = t[..., None] * points - O[:, None, :]
-    qx = np.einsum("kmi,ki->km", X, R[:, :, 0])
-    qy = np.einsum("kmi,ki->km", X, R[:, :, 1])
+    q = X @ R[:, :, :2]  # (k, m, 2): the pattern-plane coordinates x, y
+    qx, qy = q[..., 0], q[..., 1]
     a = outline
     b = np.roll(outline, -1, axis=0)
     area = float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
     side = np.sign(area) if area != 0 else 1.0
-    inside = np.ones(qx.shape, dtype=bool)
-    for (ax, ay), (bx, by) in zip(a, b):
-        inside &= side * ((bx - ax) * (qy - ay) - (by - ay) * (qx - ax)) >= 0
+    # Inside the convex outline: on the inner side of every edge (p edges at once, (k, m, p)).
+    ax, ay, bx, by = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+    cross = (bx - ax) * (qy[..., None] - ay) - (by - ay) * (qx[..., None] - ax)
+    inside = np.all(side * cross >= 0, axis=-1)
     return np.asarray(inside & (t > 1e-6) & (t < 1.0 - 1e-6))
 
 

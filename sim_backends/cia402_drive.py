@@ -239,6 +239,8 @@ class SimulatedCia402Drive:
         self._event_flag_for: object = None
         self._local_set_data = self.node.set_data
         self.node.set_data = self._set_data  # type: ignore[method-assign]
+        self.routing_version = 0
+        """Bumped whenever :meth:`frame_ids` may change (a SYNC COB-ID or PDO write, a reset)."""
         self.network: canopen.Network | None = None
 
         self.forbidden_reads: list[ForbiddenRead] = []
@@ -272,6 +274,7 @@ class SimulatedCia402Drive:
         self._reset_communication()
 
     def _reset_communication(self) -> None:
+        self.routing_version += 1
         for index in list(self.node.data_store):
             if 0x1000 <= index <= 0x1FFF:
                 del self.node.data_store[index]
@@ -360,6 +363,8 @@ class SimulatedCia402Drive:
                 self._consumers_cache = None
             if 0x1400 <= index <= 0x1BFF:
                 self._pdo_cache = None
+            if index == 0x1005 or 0x1400 <= index <= 0x1BFF:
+                self.routing_version += 1
 
     def _dynamic(self, index: int, subindex: int) -> int | None:
         if index == 0x6041:
@@ -444,6 +449,15 @@ class SimulatedCia402Drive:
         return 0.0
 
     # -- frames in ------------------------------------------------------------------------------------
+    def frame_ids(self) -> frozenset[int]:
+        """The standard CAN ids :meth:`on_frame` can act on, besides NMT (0x000) and heartbeats
+        (0x701–0x77F), which every drive must see: its SDO request, the SYNC, its valid RPDOs and (remote
+        requests) its valid TPDOs, under the current dictionary. A frame with any other id changes
+        nothing here. Valid until :attr:`routing_version` changes."""
+        rx, tx = self._pdos()
+        sync_id = (self.value(0x1005, 0, 0x80) or 0x80) & 0x7FF
+        return frozenset({0x600 + self.id, sync_id, *rx, *(cfg.cob_id for _n, cfg in tx)})
+
     def on_frame(self, can_id: int, data: bytes, is_remote: bool = False) -> None:
         """Handle one received CAN frame (standard ID) at the clock's current time."""
         if self.silent:

@@ -21,7 +21,12 @@ then advances drives and plant in fixed steps on the virtual clock; heartbeats, 
 produced inside those steps. A background pump thread answers frames while nobody steps (SDO during
 the controller's configuration, state changes during enable); pump and step share one lock and the
 virtual clock only moves inside step, so whichever of them handles a frame, it is handled at the same
-virtual time with the same result. Randomness (frame loss) comes from ``np.random.default_rng(seed)``.
+virtual time with the same result (a lock-step run stops the thread once the controller no longer waits
+for answers: :meth:`SimBus.stop_thread`). Randomness (frame loss) comes from ``np.random.default_rng(seed)``.
+
+Speed: each frame goes only to the drives it can concern (COB-ID dispatch, :meth:`SimBus._route`), and
+the in-process channel copies frames cheaply (:class:`VirtualChannelBus`); a lock-step control cycle
+of the hexapod carries about 16 frames (6 RPDOs, the SYNC, 6 statusword TPDOs, heartbeats).
 
 Truth (``true_pose``, ``true_joint_positions``) is for the simulated camera and for tests only; the
 controller never reads it.
@@ -30,7 +35,9 @@ controller never reads it.
 from __future__ import annotations
 
 import heapq
+import queue
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +46,7 @@ from typing import Any
 import can
 import canopen
 import numpy as np
+from can.interfaces.virtual import VirtualBus
 
 from jointfree.clock import Clock, VirtualClock, WallClock
 from jointfree.config import Section
@@ -149,6 +157,43 @@ def resolve_axes(
 # -- the simulator's side of the bus ---------------------------------------------------------------
 
 
+class VirtualChannelBus(VirtualBus):
+    """python-can's in-process virtual bus, delivering the same frames (every other bus on the channel
+    gets its own copy, stamped, with ``channel`` and ``is_rx`` set exactly as ``VirtualBus.send`` does)
+    but copying each frame with the ``Message`` constructor instead of ``copy.deepcopy``: 2.7 µs
+    instead of 9.8 µs per copy (measured), and a lock-step run sends about fifteen frames a cycle to
+    two or three other buses. Falls back to ``VirtualBus.send`` for anything but a plain classic frame.
+    """
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd or type(msg) is not can.Message:
+            super().send(msg, timeout)
+            return
+        self._check_if_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        all_sent = True
+        for bus_queue in self.channel:
+            if bus_queue is self.queue and not self.receive_own_messages:
+                continue
+            copy = can.Message(
+                timestamp=timestamp,
+                arbitration_id=msg.arbitration_id,
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                channel=self.channel_id,
+                dlc=msg.dlc,
+                data=bytearray(msg.data),
+                is_rx=bus_queue is not self.queue,
+            )
+            try:
+                bus_queue.put(copy, block=True, timeout=timeout)
+            except queue.Full:
+                all_sent = False
+        if not all_sent:
+            raise can.CanOperationError("Could not send message to one or more recipients")
+
+
 class _SimNetwork(canopen.Network):
     """A canopen Network that sends through the SimBus (fault injection) and never starts a notifier."""
 
@@ -194,7 +239,11 @@ class SimBus:
             if channel is None:
                 raise ConfigError("SimBus", "channel", "a channel name is required")
             try:
-                bus = can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+                bus = (
+                    VirtualChannelBus(channel=channel, receive_own_messages=False)
+                    if interface == "virtual"
+                    else can.Bus(interface=interface, channel=channel, receive_own_messages=False)
+                )
             except (can.CanError, OSError, ValueError) as exc:
                 raise BusError(f"cannot open simulator bus {interface}:{channel}: {exc}") from None
         self.bus = bus
@@ -202,6 +251,8 @@ class SimBus:
         self.lock = threading.RLock()
         self.network = _SimNetwork(self)
         self.drives: list[SimulatedCia402Drive] = []
+        self._routes: dict[int, list[SimulatedCia402Drive]] = {}
+        self._route_versions: tuple[int, ...] | None = None
         self.stats = BusStats()
         self.loss_in = 0.0
         self.loss_out = 0.0
@@ -268,8 +319,23 @@ class SimBus:
     def _dispatch(self, can_id: int, data: bytes, remote: bool) -> None:
         if self.trace is not None:
             self.trace.append((self.clock.now(), "rx", can_id, data))
-        for drive in self.drives:
+        for drive in self._route(can_id):
             drive.on_frame(can_id, data, remote)
+
+    def _route(self, can_id: int) -> Sequence[SimulatedCia402Drive]:
+        """The drives a frame can concern, in bus order (COB-ID dispatch): NMT and heartbeats go to
+        every drive, any other id to the drives whose :meth:`~SimulatedCia402Drive.frame_ids` hold it
+        (an RPDO to its one drive, the SYNC to all) — the others would ignore it."""
+        if can_id == 0x000 or 0x701 <= can_id <= 0x77F:
+            return self.drives
+        versions = tuple(d.routing_version for d in self.drives)
+        if versions != self._route_versions:
+            routes: dict[int, list[SimulatedCia402Drive]] = {}
+            for d in self.drives:
+                for i in d.frame_ids():
+                    routes.setdefault(i, []).append(d)
+            self._routes, self._route_versions = routes, versions
+        return self._routes.get(can_id, ())
 
     def pump(self) -> int:
         """Handle every frame already on the bus, and every delayed frame now due. Returns how many."""
@@ -314,14 +380,21 @@ class SimBus:
             idle = 0.0002 if n else min(idle * 2, 0.002)
             self._stop.wait(idle)
 
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
+    def stop_thread(self) -> None:
+        """Stop the background pump (idempotent; :meth:`start` restarts it). In lock-step, once the
+        controller no longer blocks on answers (after configuration and enable), every frame is handled
+        by the world's own synchronous pump at the start of each step; the thread would only keep
+        waking up (every 0.2–2 ms of wall time) to find the bus lock taken."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self.stop_thread()
         self.bus.shutdown()
 
 

@@ -420,12 +420,14 @@ class SimCamera:
             return T1.copy()
         return T0 @ se3_exp(a * se3_log(inverse_pose(T0) @ T1))
 
-    def _delivers(self, k: int) -> bool:
-        """Frame k is neither stalled nor dropped (the same draw as in :meth:`_capture`)."""
+    def _delivers(self, k: int, u_drop: float | None = None) -> bool:
+        """Frame k is neither stalled nor dropped. ``u_drop``: frame k's first random draw when the
+        caller already made it (:meth:`_capture`; the same draw, not a second generator)."""
         t_k = self._capture_time(k)
         if self._active("stall", t_k):
             return False
-        u_drop = np.random.default_rng([self.config.seed, k]).random()
+        if u_drop is None:
+            u_drop = float(np.random.default_rng([self.config.seed, k]).random())
         return bool(
             u_drop >= min(1.0, self.config.drop_rate + sum(f.value for f in self._active("drop", t_k)))
         )
@@ -433,30 +435,33 @@ class SimCamera:
     def _capture(self, k: int) -> None:
         t_k = self._capture_time(k)
         rng = np.random.default_rng([self.config.seed, k])
-        _, u_jit = rng.random(), rng.standard_normal()  # the first draw decides the drop (_delivers)
-        if not self._delivers(k):
+        u_drop, u_jit = rng.random(), rng.standard_normal()  # the first draw decides the drop
+        if not self._delivers(k, u_drop):
             self._bump("lost_in_camera", 1)  # dropped or stalled: never captured
             return
         self._bump("captured", 1)
         sigma_j = self.config.jitter_s + sum(f.value for f in self._active("jitter", t_k))
         stamp = t_k + sigma_j * float(np.clip(u_jit, -3.0, 3.0))
         freeze = bool(self._active("freeze", t_k))
+        T_k = self._pose_at(t_k)  # once: the frame's content and its recorded truth
         if freeze and self._last_content is not None:
             if self._frozen is None:
                 self._frozen = self._last_content
             image, meas = self._frozen
         else:
             self._frozen = None
-            image, meas = self._content(t_k, rng)
+            image, meas = self._content(t_k, T_k, rng)
             self._last_content = (image, meas)
         if meas is not None:
             meas = replace(meas, timestamp_s=stamp)
         frame = Frame(seq=k, timestamp_s=stamp, image=image, measurement=meas)
         self._pending.append(_Pending(t_k + self._latency_at(t_k), frame))
-        self._truth_of_seq.append((k, t_k, self._pose_at(t_k)))
+        self._truth_of_seq.append((k, t_k, T_k))
 
-    def _content(self, t_k: float, rng: np.random.Generator) -> tuple[np.ndarray | None, Measurement | None]:
-        T = self._pose_at(t_k)
+    def _content(
+        self, t_k: float, T: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray | None, Measurement | None]:
+        """Image and/or measurement of capture time ``t_k`` at the true pose ``T`` (4, 4) then."""
         seg = self.robot.leg_segments(T)
         occl: dict[int, float] = {}
         for f in self._active("occlude", t_k):

@@ -13,13 +13,9 @@ changed. Everything else is identical in the two runs: the plant (true geometry,
 friction deadband), the true start pose, the camera (the nominal robot's default eye-to-hand setup:
 the camera does not move because the leg model changed) and its noise (same seed, frame by frame).
 
-Why not :func:`jointfree.control.runner.run_sim` with the calibrated file as ``robot``: it uses one
-robot for the world and the controller, so the plant's stops, the true start joints (``robot.ikm`` of
-the start) and the default camera placement (computed from the robot's geometry and home pose — the
-calibrated home is 30 mm and 0.1 rad from the nominal one, and the camera swings to another azimuth)
-would all change with the model; and ``truth="real"`` refuses a robot whose joints are not the file's
-nominal ones. This module therefore wires the same parts as ``run_sim`` with the world built from the
-nominal robot and the law, supervisor and pose estimate from the model under test.
+Each run is one :func:`jointfree.control.runner.run_sim` with ``SimConfig.model`` set to the model
+under test: the world (plant stops, true start joints — the TRUE robot's IKM of the start — and the
+camera placement) stays that of the nominal robot file with ``truth="real"``, whatever the model.
 
 What the model decides:
 
@@ -42,7 +38,6 @@ per-frame noise moves the final cycle by a fraction of a millimetre).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
 import sys
 import tempfile
@@ -238,7 +233,6 @@ def servo_landing(
     *,
     world_robot: ParallelRobot,
     truth: str | ParallelRobot = "real",
-    setup: Any = None,
     duration_s: float = 6.0,
     tail_s: float = 0.5,
     seed: int = 0,
@@ -251,69 +245,26 @@ def servo_landing(
 ) -> Landing:
     """Servo from ``start_T`` to ``target_T`` (base_T_platform, 4×4) with ``model`` in the controller.
 
-    The world (plant, drives, bus) is built from ``world_robot`` (the nominal robot file: hard stops)
-    with ``truth`` as its true geometry; the true robot starts exactly at ``start_T``. The camera is
-    ``setup`` (default: ``world_robot``'s camera setup) in geometric mode with ``pose_noise`` (σ per
-    frame, m and rad, on the pattern pose) and ``noise_px`` (σ on each edge border point), seeded with
-    ``seed``. The law ``law_name`` (gain ``gain``, default :data:`DEFAULT_GAINS`), the supervisor and
-    the loop's pose estimate use ``model`` only. The loop runs the whole ``duration_s`` (no stop on
-    convergence: both runs are measured at the same time). Raises a JointfreeError naming the problem.
+    One :func:`jointfree.control.runner.run_sim`: the world (plant, drives, bus, camera placement) is
+    built from ``world_robot`` (the nominal robot file: hard stops) with ``truth`` as its true geometry,
+    and the true robot starts exactly at ``start_T``; ``SimConfig.model`` puts ``model`` in the
+    controller (law, supervisor, the loop's pose estimate). The camera is geometric with ``pose_noise``
+    (σ per frame, m and rad, on the pattern pose) and ``noise_px`` (σ on each edge border point),
+    seeded with ``seed``. The law ``law_name`` has gain ``gain`` (default :data:`DEFAULT_GAINS`). The
+    loop runs the whole ``duration_s`` (no stop on convergence: both runs are measured at the same
+    time). Raises a JointfreeError naming the problem.
     """
-    import uuid
-
-    from jointfree.clock import VirtualClock
-    from jointfree.config import Section
-    from jointfree.control.laws import make_law, parse_gain
-    from jointfree.control.loop import LoopOptions, PoseEstimator, ServoLoop, pose_errors
-    from jointfree.control.runner import (
-        ControllerClock,
-        FaultableVirtualBus,
-        LockstepWorld,
-        NotifierBarrier,
-        VirtualCanTap,
-        leg_redundancy,
-        rpdo_stop_frame,
-    )
-    from jointfree.control.supervisor import Supervisor, limits_from_section
-    from jointfree.drivers.canopen_bank import CanopenBank
-    from jointfree.sim_backends.camera_geometric import GeometricNoise
+    from jointfree.control.loop import pose_errors
+    from jointfree.control.runner import SimConfig, run_sim
     from jointfree.sim_backends.effects import EffectSpec
-    from jointfree.sim_backends.hil import HilWorld, resolve_axes
-    from jointfree.sim_backends.plant import truth_robot
-    from jointfree.sim_backends.sim_camera import make_sim_camera, sim_config_for
-    from jointfree.vision.camera_setup import load_camera_setup
 
     if not (math.isfinite(duration_s) and duration_s > tail_s > 0):
         raise ConfigError(
             "servo comparison", "duration_s", f"need duration_s > tail_s > 0, got {duration_s}, {tail_s}"
         )
-    if setup is None:
-        setup = load_camera_setup(world_robot)
-    true_robot, _ = truth_robot(world_robot, truth)
-    # The true robot starts AT the start pose (the same true start for every model); it must fit the
-    # plant's hard stops, which are the world robot's limits.
-    q0 = _check_inside(true_robot, start_T, "start", 0.0)
-    lo, hi = np.asarray(world_robot.joint_limits, dtype=float).reshape(-1, 2).T
-    if np.any(q0 < lo) or np.any(q0 > hi):
-        raise ConfigError(
-            "servo comparison", "start", f"the true joints {np.round(q0, 4).tolist()} are outside the stops"
-        )
-    effects = [EffectSpec("deadband", None, float(deadband_m_s))] if deadband_m_s > 0 else []
-    gain_value = DEFAULT_GAINS.get(law_name, 2.0) if gain is None else float(gain)
-    noise = GeometricNoise(pose_noise_m=pose_noise[0], pose_noise_rad=pose_noise[1], pixel_noise_px=noise_px)
-    period = 1.0 / float(sim_config_for(setup).fps)
-    estimator = PoseEstimator(model, setup.base_T_cam, setup.platform_T_pattern)
-
-    clock = VirtualClock()
-    channel = f"jointfree-servo-cmp-{uuid.uuid4().hex[:12]}"
-    tap = VirtualCanTap(channel)
-    world = None
-    bank = None
-    ctrl_bus = None
     tail: list[np.ndarray] = []
-    t_tail = duration_s - tail_s
-
     last: list[np.ndarray] = []
+    t_tail = duration_s - tail_s
 
     def on_cycle(rec: dict[str, Any]) -> None:
         if rec.get("true_pose") is None:
@@ -326,94 +277,24 @@ def servo_landing(
         if rec.get("t") is not None and rec["t"] >= t_tail - 1e-9:
             tail.append(T)
 
-    try:
-        world = HilWorld(
-            world_robot, channel=channel, clock=clock, effects=effects, seed=seed, truth=truth, q0=q0
-        )
-        camera = make_sim_camera(
-            world.plant.truth,
-            lambda: (world.t_s, world.true_pose()),
-            clock,
-            setup=setup,
-            mode="geometric",
-            seed=int(seed) & 0x7FFFFFFF,
-            noise=noise,
-        )
-        ctrl_bus = FaultableVirtualBus(channel)
-        ctrl_clock = ControllerClock(clock)
-        bank = CanopenBank(world.axes, ctrl_clock, bus=ctrl_bus)
-        barrier = NotifierBarrier(bank.network, tap.bus)
-        bank.configure()
-        bank.enable()
-        lockstep = LockstepWorld(
-            world, camera, barrier, lambda f: None, (), tap=tap, controller_clock=ctrl_clock
-        )
-        # The controller's initial pose guess (leg laws' estimator start): the pattern on the first frame.
-        first = camera.read(0.0)
-        initial_T = None
-        if (
-            first is not None
-            and first.measurement is not None
-            and first.measurement.cam_T_pattern is not None
-        ):
-            initial_T = estimator(first.measurement)
-        options: dict[str, Any] = {"gain": parse_gain(gain_value, None)}
-        if law_name != "pose" and initial_T is not None:
-            options["initial_guess_T"] = initial_T
-        law = make_law(law_name, model, setup, target_T, **options)
-        limits = limits_from_section(
-            Section({}, source="servo comparison", path="limits"),
-            n=model.n_legs,
-            joint_limits=np.asarray(model.joint_limits, dtype=float),
-            frame_period_s=period,
-            dof=model.dof,
-            needs_pattern=law_name == "pose",
-            default_max_lost_legs=model.n_legs if law_name == "pose" else leg_redundancy(law),
-        )
-        hb_ms = max(a.drive.producer_heartbeat_ms for a in resolve_axes(world_robot))
-        if hb_ms > 0:
-            limits.heartbeat_timeout_s = 3.5 * hb_ms / 1000.0  # as the runner: one lost heartbeat tolerated
-        lockstep.step(period)
-
-        def measure(frame: Any) -> Any:
-            return frame.measurement
-
-        loop = ServoLoop(
-            robot=model,
-            clock=ctrl_clock,
-            camera=camera,
-            measure=measure,
-            law=law,
-            bank=bank,
-            supervisor=Supervisor(limits),
-            pose_of=estimator,
-            target_T=target_T,
-            options=LoopOptions(
-                period_s=period,
-                duration_s=duration_s,
-                converge_hold_s=None,
-                tail_s=0.0,
-                disable_at_end=False,
-            ),
-            world=lockstep,
-            truth=world.true_pose,
-            can_tap=lockstep,
-            stop_frame=rpdo_stop_frame(world.nodes),
-            on_cycle=on_cycle,
-            keep_alive=bank.service,
-        )
-        result = loop.run()
-    finally:
-        for close in (
-            bank.close if bank is not None else None,
-            world.close if world is not None else None,
-            ctrl_bus.shutdown if ctrl_bus is not None else None,
-            tap.close,
-        ):
-            # cleanup after the run must not hide the run's own outcome or error
-            if close is not None:
-                with contextlib.suppress(Exception):
-                    close()
+    cfg = SimConfig(
+        robot=world_robot,
+        model=model,
+        truth=truth,
+        law=law_name,
+        start=world_robot.components(start_T),
+        target=world_robot.components(target_T),
+        gain=DEFAULT_GAINS.get(law_name, 2.0) if gain is None else float(gain),
+        duration_s=duration_s,
+        camera="geometric",
+        pose_noise=pose_noise,
+        pixel_noise_px=noise_px,
+        effects=[EffectSpec("deadband", None, float(deadband_m_s))] if deadband_m_s > 0 else "none",
+        seed=seed,
+        converge_hold_s=None,
+        tail_s=0.0,
+    )
+    result = run_sim(cfg, on_cycle=on_cycle).result
     stop = result.stop
     if result.final_true_position_error_m is None or result.final_true_orientation_error_rad is None:
         raise ConfigError("servo comparison", law_name, "the loop ran no cycle (no true pose recorded)")
@@ -478,10 +359,8 @@ def compare(
             nominal, path, seed=calibration_seed, frames=frames, pose_noise=pose_noise
         )
     from jointfree.sim_backends.plant import truth_robot
-    from jointfree.vision.camera_setup import load_camera_setup
 
     true_robot, _ = truth_robot(nominal, "real")
-    setup = load_camera_setup(nominal)  # one camera for every run (it does not move with the model)
     out = Comparison(
         calibration={
             "method": report["method"],
@@ -508,7 +387,6 @@ def compare(
                         target_T,
                         world_robot=nominal,
                         truth="real",
-                        setup=setup,
                         duration_s=duration_s,
                         tail_s=tail_s,
                         seed=task.seed,

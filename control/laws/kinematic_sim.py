@@ -1,9 +1,12 @@
-"""A minimal, fast closed loop for sweeps, tests and the papers' reproductions — no bus, no images.
+"""A minimal, fast closed loop for sweeps, tests, the papers' reproductions and the simulator's speed —
+no bus.
 
-camera (geometric features of the TRUE pose, with noise) → law → q̇ → actuator effects → TRUE joints
-→ TRUE pose by FK of the TRUE geometry. The law only ever sees the :class:`Measurement`; the truth
-stays here, for the trace. The full loop through the virtual CAN bus and rendered images is
-``jointfree.control.loop``; this one exists because a 3 s run takes milliseconds.
+camera (geometric features of the TRUE pose, with noise — or the simulator's rendered camera and the
+loop's vision, :class:`SimulatedCameraFeatures`) → law → q̇ → actuator effects at the plant's 1 kHz →
+TRUE joints → TRUE pose by FK of the TRUE geometry. The law only ever sees the :class:`Measurement`;
+the truth stays here, for the trace. The full loop through the virtual CAN bus, the simulated drives
+and the production bank is ``jointfree.control.loop`` (``runner.run_sim``); this one exists because a
+3 s run takes milliseconds.
 
 Noise models of the geometric camera:
 - pose noise (σ_t m, σ_r rad): Gaussian on the pattern translation and rotation vector (paper 000
@@ -162,7 +165,7 @@ class KinematicPlant:
             return
         if self.effects is None:
             self.q = np.clip(self.q + qdot_cmd * steps * self.dt_s, self.lo, self.hi)
-        else:
+        elif not self._advance_free(qdot_cmd, steps):
             origin = self.q - self.effects.joint_m  # joint displacement counted from here
             for _ in range(steps):
                 v = self.effects.step(qdot_cmd)
@@ -173,6 +176,97 @@ class KinematicPlant:
                     self.effects.hold_joint(stopped, q - origin)
                 self.q = q
         self.T = self.robot.fkm(self.q, self.T)
+
+    def _advance_free(self, qdot_cmd: np.ndarray, steps: int) -> bool:
+        """The ``steps`` effect steps in one vectorised call when no joint reaches a hard stop on the
+        way (:meth:`ActuatorEffects.step_many` is bit-identical to as many ``step`` calls, and the joint
+        sums run in the same order as the stepwise loop's). False, with nothing changed, otherwise: the
+        stepwise loop then handles the stop."""
+        assert self.effects is not None
+        saved = self.effects.snapshot()
+        v = self.effects.step_many(np.asarray(qdot_cmd, dtype=float), steps)
+        q = np.add.accumulate(np.vstack([self.q[None, :], v * self.dt_s]), axis=0)
+        if np.any((q[1:] < self.lo) | (q[1:] > self.hi)):
+            self.effects.restore(saved)
+            return False
+        self.q = q[-1].copy()
+        return True
+
+
+class SimulatedCameraFeatures:
+    """The simulator's own camera in the fast loop: :class:`jointfree.sim_backends.sim_camera.SimCamera`
+    (rendered grey images through the renderer, or its geometric features) looking at the plant's TRUE
+    pose, followed by a vision function frame → :class:`Measurement` — e.g. the servo loop's own
+    (:func:`jointfree.control.runner.rendered_vision`: the moving-edge tracker for the leg laws, the
+    pattern pose estimator for pose servoing). It has :class:`GeometricFeatureCamera`'s
+    ``measure(base_T_platform, t_s)``, so :func:`run_closed_loop` runs it unchanged.
+
+    The camera runs on its own virtual clock, moved to each ``t_s``: call ``measure`` at the camera's
+    frame times (``run_closed_loop`` with ``rate_hz=`` :attr:`fps`), each once, in increasing order.
+
+    Args:
+        robot_true: the TRUE geometry (what the camera sees).
+        setup: the camera setup (placement, intrinsics, pattern, ``[sim]`` table).
+        vision: frame → Measurement (default: the frame's own geometric measurement).
+        mode: ``"rendered"`` or ``"geometric"``; ``fps``, ``seed``, ``noise``: the camera's overrides
+            (None: the setup's ``[sim]`` values).
+        start_T: the pose seen before the first ``measure`` (default: the robot's home).
+    """
+
+    def __init__(
+        self,
+        robot_true: ParallelRobot,
+        setup: Any,
+        vision: Callable[[Any], Measurement] | None = None,
+        *,
+        mode: str = "rendered",
+        fps: float | None = None,
+        seed: int = 0,
+        noise: Any = None,
+        start_T: np.ndarray | None = None,
+    ) -> None:
+        from jointfree.clock import VirtualClock
+        from jointfree.sim_backends.sim_camera import make_sim_camera
+
+        self.clock = VirtualClock()
+        self._T = np.array(robot_true.home_T if start_T is None else start_T, dtype=float)
+        overrides: dict[str, Any] = {"mode": mode, "seed": int(seed) & 0x7FFFFFFF}
+        if fps is not None:
+            overrides["fps"] = float(fps)
+        if noise is not None:
+            overrides["noise"] = noise
+        self.camera = make_sim_camera(
+            robot_true, lambda: (self.clock.now(), self._T), self.clock, setup=setup, **overrides
+        )
+        self.vision = vision if vision is not None else _frame_measurement
+        self.fps = float(self.camera.config.fps)
+
+    def measure(self, base_T_platform: np.ndarray, timestamp_s: float) -> Measurement:
+        """Capture the frame due at ``timestamp_s`` (s) of the true pose ``base_T_platform`` (4, 4) and
+        measure it. Raises CameraError when no frame is due then (a time off the camera's frame grid)."""
+        from jointfree.errors import CameraError
+
+        if timestamp_s > self.clock.now():
+            self.clock.set(timestamp_s)
+        self._T = np.asarray(base_T_platform, dtype=float)
+        frame = self.camera.read(0.0)
+        if frame is None:
+            raise CameraError(
+                f"the simulated camera has no frame at t = {timestamp_s:.6f} s: measure at its frame times "
+                f"(rate {self.fps:g} frames/s), each once"
+            )
+        return self.vision(frame)
+
+
+def _frame_measurement(frame: Any) -> Measurement:
+    from jointfree.errors import CameraError
+
+    if frame.measurement is None:
+        raise CameraError(
+            "the simulated camera delivered a frame without features (rendered mode needs vision)"
+        )
+    measurement: Measurement = frame.measurement
+    return measurement
 
 
 @dataclass

@@ -4,7 +4,9 @@
 camera (rendered images by default, or geometric features) looks at a plant with actuator friction, the
 production CiA 402 bank talks to simulated drives on a python-can virtual channel, the supervisor watches.
 With no option it is the README's main job: the hexapod, pose servoing, rendered camera, friction, a live
-progress line, a summary and plots. ``--inject KIND@T[:ARG]`` injects faults (issue 10).
+progress line, a summary and plots. ``--inject KIND@T[:ARG]`` injects faults (issue 10). ``--model FILE``
+puts another kinematic model in the controller (e.g. a calibrated robot file) while the world keeps
+``--robot`` and its ``--truth``: ``jointfree sim --truth real --model calibrated.toml --law leg-edge``.
 
 ``jointfree sim serve …`` runs plant, drives and camera as a server process (loopback only) and
 ``jointfree sim render …`` writes one rendered frame; both belong to the simulator
@@ -76,7 +78,23 @@ def add_sim_arguments(p: argparse.ArgumentParser) -> None:
     from jointfree.control.runner import FAULT_KINDS, LAW_NAMES
 
     p.add_argument(
-        "--robot", default="gough_stewart", help="shipped robot name or TOML path (default: the hexapod)"
+        "--robot",
+        default="gough_stewart",
+        help="the simulated robot: shipped name or TOML path (default: the hexapod); its joint limits are "
+        "the plant's hard stops, its drives are simulated, the camera is placed for it",
+    )
+    p.add_argument(
+        "--model",
+        metavar="FILE",
+        help="the controller's kinematic model, a robot name or TOML file — e.g. the calibrated file of "
+        "`jointfree calibrate --out FILE` — while the world keeps --robot (and --truth); default: --robot",
+    )
+    p.add_argument(
+        "--truth",
+        metavar="TRUTH",
+        help="the plant's TRUE geometry: nominal (default), real (the hexapod of "
+        "shared/data/real/hexapod_geometry.json) or a robot TOML of the same kind; the true platform "
+        "starts at --start",
     )
     p.add_argument("--law", default="pose", choices=LAW_NAMES, help="visual-servo law (default: pose)")
     p.add_argument(
@@ -158,6 +176,8 @@ def sim_config_from_args(args: argparse.Namespace) -> Any:
         effects=args.effects,
         seed=int(args.seed),
         inject=parse_injections(args.inject),
+        model=args.model,
+        truth=args.truth,
     )
 
 
