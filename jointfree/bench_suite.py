@@ -171,9 +171,9 @@ def bench_leg_edge_pipeline(quick: bool) -> dict[str, Any]:
 
         def track(frame: Any) -> Any:
             # The loop's vision runs the full-frame LSD re-acquisition whenever an edge was lost.
-            last = vision.last_valid
-            reacquired.append(last is None or not bool(np.all(last)))
+            lsd_runs_before = vision.tracker.lsd_runs
             m = vision(frame)
+            reacquired.append(vision.tracker.lsd_runs > lsd_runs_before)
             valid.append(float(np.count_nonzero(m.edge_valid)))
             return m
 
@@ -521,7 +521,8 @@ def match_segments(
 def bench_tracker_vs_fullframe(quick: bool) -> dict[str, Any]:
     """The moving-edge tracker (``EdgeTracker.track``, 12 edges) vs OpenCV's LSD and HoughLinesP over
     the full frame then matched to the legs, same rendered frames, same predictions (the previous
-    frame's true edges), accuracy against the true edges of the frame."""
+    frame's true edges; for the tracker also the sites the model predicts visible there, as the loop
+    passes them), accuracy against the true edges of the frame."""
     import cv2
 
     from jointfree.control.runner import RenderedLegVision
@@ -536,11 +537,13 @@ def bench_tracker_vs_fullframe(quick: bool) -> dict[str, Any]:
     frames = _sim_frames(robot, setup, poses, mode="both")
     geometry = RenderedLegVision(robot, setup, [], poses[0])  # its model edges: truth at the true pose
     truth = []
+    masks = []  # the sites the model predicts visible (nearer legs, the plate), as the loop gives them
     for T, f in zip(poses, frames):
-        _, ext, _ = geometry._model_edges(T)
+        normals, ext, seg_cam = geometry._model_edges(T)
         truth.append(
             (f.measurement.edges.reshape(-1, 3), f.measurement.edge_valid.reshape(-1), ext.reshape(-1, 2, 2))
         )
+        masks.append(geometry._visible_sites(T, seg_cam, normals.reshape(-1, 3), ext.reshape(-1, 2, 2)))
     tracker = EdgeTracker(cam)
     search = float(tracker.params.search_px)
     lsd = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
@@ -555,9 +558,11 @@ def bench_tracker_vs_fullframe(quick: bool) -> dict[str, Any]:
         return np.zeros((0, 2, 2)) if lines is None else lines.reshape(-1, 2, 2).astype(float)
 
     methods: dict[str, Any] = {
-        "tracker": lambda img, pred, ext: _tracker_lines(tracker, img, pred, ext),
-        "lsd": lambda img, pred, ext: match_segments(cam, detect_lsd(img), pred, ext, window_px=search),
-        "hough": lambda img, pred, ext: match_segments(cam, detect_hough(img), pred, ext, window_px=search),
+        "tracker": lambda img, pred, ext, mask: _tracker_lines(tracker, img, pred, ext, mask),
+        "lsd": lambda img, pred, ext, mask: match_segments(cam, detect_lsd(img), pred, ext, window_px=search),
+        "hough": lambda img, pred, ext, mask: match_segments(
+            cam, detect_hough(img), pred, ext, window_px=search
+        ),
     }
     res: dict[str, Any] = {}
     reps = _n(quick, 1, 3)
@@ -573,7 +578,7 @@ def bench_tracker_vs_fullframe(quick: bool) -> dict[str, Any]:
                 _, ok_true, ext_true = truth[k]
                 use = pred_ok & ok_true
                 c0, t0 = time.process_time(), time.perf_counter()
-                normals, ok = fn(frames[k].image, pred, ext_prev)
+                normals, ok = fn(frames[k].image, pred, ext_prev, masks[k - 1])
                 wall.append(time.perf_counter() - t0)
                 cpu.append(time.process_time() - c0)
                 total += int(use.sum())
@@ -593,9 +598,9 @@ def bench_tracker_vs_fullframe(quick: bool) -> dict[str, Any]:
 
 
 def _tracker_lines(
-    tracker: Any, img: np.ndarray, pred: np.ndarray, ext: np.ndarray
+    tracker: Any, img: np.ndarray, pred: np.ndarray, ext: np.ndarray, site_mask: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    r = tracker.track(img, pred, ext)
+    r = tracker.track(img, pred, ext, site_mask=site_mask)
     return np.asarray(r.normals), np.asarray(r.valid)
 
 
