@@ -486,7 +486,9 @@ class SimCamera:
                 gain *= f.value
             n = self.config.blur_samples if self.config.exposure_time_s > 0 else 1
             if n == 1:
-                rad = self.renderer.render_radiance(T, seg, occl)
+                # render() exposes only the box drawn this frame over pre-exposed background frames:
+                # the same statistics as expose(render_radiance()), without two full-frame float passes.
+                image = self.renderer.render(T, seg, rng, gain=gain, occluded_legs=occl)
             else:
                 rad = np.zeros(self.renderer.shape, dtype=np.float32)
                 for j in range(n):
@@ -494,7 +496,7 @@ class SimCamera:
                     Tj = self._pose_at(tj)
                     rad += self.renderer.render_radiance(Tj, self.robot.leg_segments(Tj), occl)
                 rad /= n
-            image = self.renderer.expose(rad, rng, gain)
+                image = self.renderer.expose(rad, rng, gain)
         return image, meas
 
 
