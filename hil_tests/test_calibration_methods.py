@@ -140,6 +140,46 @@ def test_reported_standard_deviations_are_honest(hexapod: DistanceLegRobot, real
         assert abs(observed - expected) <= 3 * sd + 1e-9, (k, observed, expected)
 
 
+def test_rough_limits_std_cover_the_limit_error_and_the_bias_is_flagged(
+    hexapod: DistanceLegRobot, real_setup: RealSetup
+) -> None:
+    """The nominal limits are off by the real joint offsets q0 (up to 4.8 mm); the reported σ include the
+    stated prior σ_p (default 3 mm), so z ≈ |S·q0|/|S|·σ_p where the bias dominates. Over 6 noise seeds
+    the RMS z stays below 3σ of an honest mean z² (36 leg fits: √(1 + 3·√(2/36)) = 1.32) times
+    max(1, RMS(q0/σ_p)) (0.96 for the real offsets); it was 7.9 (largest 25) without the prior."""
+    truth, tc = real_setup
+    q0 = real_joint_offsets()
+    z, flagged, offsets = [], [], []
+    for seed in range(6):
+        rec = simulate_limit_recording(hexapod, truth, np.random.default_rng(seed), true_configurations=tc)
+        res = calibrate_rough_limits(rec, hexapod)
+        z.append((res.base_joints_m - truth.robot.base_joints_m) / res.base_std_m)
+        z.append((res.platform_joints_m - truth.robot.platform_joints_m) / res.platform_std_m)
+        bias = res.extra["model_bias"]
+        flagged.append(bias["flagged"])
+        offsets.append((np.array(bias["offset"]) - q0) / np.array(bias["offset_std"]))
+    rms = float(np.sqrt(np.mean(np.square(z))))
+    bound = float(np.sqrt(1 + 3 * np.sqrt(2 / 36))) * max(1.0, float(np.sqrt(np.mean((q0 / 3e-3) ** 2))))
+    assert rms <= bound, (rms, bound)
+    # The data contradict the nominal limits beyond the pose noise, and say by how much: the real q0.
+    assert all(flagged)
+    assert np.abs(offsets).max() <= 4
+
+
+def test_rough_limits_with_the_true_limits_is_not_flagged(
+    hexapod: DistanceLegRobot, real_setup: RealSetup
+) -> None:
+    truth, tc = real_setup
+    rec = simulate_limit_recording(hexapod, truth, np.random.default_rng(2), true_configurations=tc)
+    exact = hexapod.joint_limits + real_joint_offsets()[:, None]
+    res = calibrate_rough_limits(rec, hexapod, limits_m=exact, limit_std_m=0.0)
+    assert not res.extra["model_bias"]["flagged"], res.extra["model_bias"]
+    eA, eB = res.errors_vs(truth.robot.base_joints_m, truth.robot.platform_joints_m)
+    assert max(eA.max(), eB.max()) < 1e-3
+    with pytest.raises(CalibrationError, match="limit_std_m"):
+        calibrate_rough_limits(rec, hexapod, limit_std_m=-1.0)
+
+
 def test_std_shrinks_like_one_over_sqrt_frames(hexapod: DistanceLegRobot, real_setup: RealSetup) -> None:
     truth, tc = real_setup
     s = []

@@ -94,6 +94,119 @@ def test_identified_parameters_lie_within_3_reported_std_of_the_truth(
     assert res.condition.max() < 100
 
 
+HONESTY_SEEDS = range(8)
+
+
+def honesty_band(n_fits: int) -> tuple[float, float]:
+    """Accepted RMS of (estimate − truth)/σ over ``n_fits`` independent arm fits.
+
+    With honest σ, z² averages to 1 (Student-t with ≥ 30 residual dof: within a few %), and the mean of
+    z² over N independent values has a standard deviation of √(2/N). The coordinates of one arm's fit
+    are correlated, so N counts fits (arms × seeds), not coordinates — conservative. The band is 3 of
+    those standard deviations on z², as an RMS: 32 fits give [0.50, 1.32]; σ 2× too small gives 2.
+    """
+    sd = np.sqrt(2.0 / n_fits)
+    return float(np.sqrt(max(0.0, 1 - 3 * sd))), float(np.sqrt(1 + 3 * sd))
+
+
+@pytest.fixture(scope="module")
+def z_over_seeds(nominal: Par4Robot, truth: p4.Truth) -> dict[str, dict[str, np.ndarray | list[bool]]]:
+    """z = (estimate − truth)/σ of the centres (seeds, 4, 2, 3) and of L (seeds, 4), per method."""
+    tc = p4.true_par4_configurations(nominal, truth)  # cached: the seeds only redraw the pose noise
+    d_true, L_true = p4.truth_centres(truth)
+    out: dict[str, dict[str, np.ndarray | list[bool]]] = {}
+    for method in p4.PAR4_METHODS:
+        zc, zl, flags, offsets = [], [], [], []
+        for seed in HONESTY_SEEDS:
+            rec = simulate_limit_recording(
+                nominal, truth, np.random.default_rng(seed), true_configurations=tc
+            )
+            res = p4.PAR4_LIMIT_METHODS[method](rec, nominal)
+            d, std = _centres(res)
+            zc.append((d - d_true) / std)
+            L = np.array(res.extra["forearm_lengths_m"])
+            zl.append((L - L_true) / np.array(res.extra["forearm_lengths_std_m"]))
+            bias = res.extra.get("model_bias")
+            flags.append(bool(bias["flagged"]) if bias else False)
+            if bias:
+                offsets.append(np.array([bias["offset"], bias["offset_std"]]))
+        out[method] = {
+            "centres": np.stack(zc),
+            "L": np.stack(zl),
+            "flags": flags,
+            "offsets": np.array(offsets),
+        }
+    return out
+
+
+def _rms(z: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(z))))
+
+
+@pytest.mark.parametrize("method", ["pairs", "joint-values"])
+def test_reported_std_are_honest_over_noise_seeds(
+    z_over_seeds: dict[str, dict[str, np.ndarray | list[bool]]], method: str
+) -> None:
+    lo, hi = honesty_band(4 * len(HONESTY_SEEDS))
+    z = z_over_seeds[method]
+    assert lo <= _rms(np.asarray(z["centres"])) <= hi, (_rms(np.asarray(z["centres"])), lo, hi)
+    assert lo <= _rms(np.asarray(z["L"])) <= hi, (_rms(np.asarray(z["L"])), lo, hi)
+    assert not any(z["flags"])  # no assumed limit, no bias test
+
+
+def test_rough_limits_std_cover_the_stop_angle_error_and_the_bias_is_flagged(
+    z_over_seeds: dict[str, dict[str, np.ndarray | list[bool]]], truth: p4.Truth
+) -> None:
+    """The nominal stop angles are off by the truth's offsets δ_i; the reported σ include the stated prior
+    σ_p (default 3 mrad), so z ≈ δ_i/σ_p where the bias dominates: the RMS z is honest up to
+    max(1, RMS(δ/σ_p)) (1.4 for this truth; it was 4.6 on the centres and 5.7 on L without the prior)."""
+    _, hi = honesty_band(4 * len(HONESTY_SEEDS))
+    delta = truth.joint_offsets_m
+    bound = hi * max(1.0, _rms(delta / p4.DEFAULT_STOP_ANGLE_STD_RAD))
+    z = z_over_seeds["rough-limits"]
+    assert _rms(np.asarray(z["centres"])) <= bound, (_rms(np.asarray(z["centres"])), bound)
+    assert _rms(np.asarray(z["L"])) <= bound, (_rms(np.asarray(z["L"])), bound)
+    # The data contradict the nominal stops (several mrad, far beyond the pose noise): flagged every time,
+    # and the offset the data prefer is the true one within its own noise.
+    assert all(z["flags"])
+    offsets = np.asarray(z["offsets"])  # (seeds, 2, 4): estimate, std
+    assert np.abs((offsets[:, 0] - delta) / offsets[:, 1]).max() <= 4
+
+
+def test_rough_limits_without_a_stop_error_is_not_flagged(nominal: Par4Robot) -> None:
+    """Nominal truth: the stop angles are exact, the offset test sees only noise."""
+    truth = p4.make_par4_truth(nominal, "nominal")
+    tc = p4.true_par4_configurations(nominal, truth)
+    rec = simulate_limit_recording(nominal, truth, np.random.default_rng(4), true_configurations=tc)
+    res = p4.calibrate_par4_rough_limits(rec, nominal)
+    bias = res.extra["model_bias"]
+    assert not bias["flagged"], bias
+    assert bias["unit"] == "rad" and bias["prior_std"] == p4.DEFAULT_STOP_ANGLE_STD_RAD
+    # Without the prior the σ shrink to the pose noise's alone.
+    bare = p4.calibrate_par4_rough_limits(rec, nominal, stop_std_rad=0.0)
+    assert np.all(bare.base_std_m < res.base_std_m)
+
+
+def test_true_configurations_cache_key_and_copies(nominal: Par4Robot, truth: p4.Truth) -> None:
+    a = p4.true_par4_configurations(nominal, truth)
+    a.poses[:] = 0.0  # a caller changing its copy must not change the cache
+    b = p4.true_par4_configurations(nominal, truth)
+    assert np.all(b.poses[:, 3, 3] == 1.0) and b.poses is not a.poses
+    # Every input of the readings is in the key: the joint offsets and the workspace limits too.
+    base = p4._fingerprint(nominal, truth, p4.DEFAULT_LEVELS)
+    robot = truth.robot
+    assert isinstance(robot, Par4Robot)
+    changed = [
+        replace(truth, joint_offsets_m=truth.joint_offsets_m + 1e-3),
+        replace(truth, robot=replace(robot, nacelle_angle_limit_rad=robot.nacelle_angle_limit_rad - 0.1)),
+        replace(truth, robot=replace(robot, elbow=-robot.elbow)),
+        replace(truth, robot=replace(robot, forearm_width_m=robot.forearm_width_m + 0.01)),
+    ]
+    keys = {p4._fingerprint(nominal, t, p4.DEFAULT_LEVELS) for t in changed}
+    assert base not in keys and len(keys) == len(changed)
+    assert p4._fingerprint(nominal, truth, 3) != base
+
+
 def test_pairs_and_joint_values_agree(results: dict[str, CalibrationResult]) -> None:
     """Same recorded poses, one method without and one with joint values: paper 000's 0.3 mm."""
     dp, _ = _centres(results["pairs"])
@@ -246,6 +359,25 @@ def test_cli_json_and_the_written_file(capsys: pytest.CaptureFixture[str], tmp_p
     assert code == 0 and "max_error_vs_truth_m" not in data_report
     np.testing.assert_allclose(
         [leg["A"] for leg in data_report["legs"]], [leg["A"] for leg in report["legs"]], atol=1e-12
+    )
+
+
+def test_cli_json_reports_the_rough_limits_bias(capsys: pytest.CaptureFixture[str], truth: p4.Truth) -> None:
+    code = main(
+        ["calibrate", "--robot", "par4", "--sim", "--method", "rough-limits", "--frames", "100", "--json"]
+    )
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    report = json.loads(captured.out)
+    bias = report["model_bias"]
+    assert bias["flagged"] and bias["unit"] == "rad" and bias["prior_std"] == p4.DEFAULT_STOP_ANGLE_STD_RAD
+    # The largest true stop offset (arm 3, −6.7 mrad) is far beyond the noise: flagged, and found.
+    worst = int(np.argmax(np.abs(truth.joint_offsets_m)))
+    assert worst + 1 in bias["flagged_legs"]
+    leg = report["legs"][worst]
+    assert (
+        abs(leg["stop_offset_estimate_rad"] - truth.joint_offsets_m[worst])
+        <= 4 * leg["stop_offset_estimate_std_rad"]
     )
 
 

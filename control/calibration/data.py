@@ -182,7 +182,8 @@ class CalibrationResult:
     Attributes:
         method: ``joint-values``, ``rough-limits``, ``pairs`` or ``differential``.
         base_joints_m, platform_joints_m: (n, 3) A_i (fixed frame) and B_i (mobile frame).
-        base_std_m, platform_std_m: (n, 3) one-sigma standard deviations from the Jacobian.
+        base_std_m, platform_std_m: (n, 3) one-sigma standard deviations from the Jacobian (rough-limits:
+            with the assumed limits' stated uncertainty added, ``extra["model_bias"]``).
         n_configurations: configurations used.
         residual_rms: RMS residual in ``residual_unit`` (leg length in m for the limit methods).
         condition: (n,) condition number of each leg's column-scaled Jacobian.

@@ -122,6 +122,33 @@ def hold_and_measure(
     return average_poses(shots)
 
 
+def _drive_recording(
+    poses: list[np.ndarray],
+    at_max_rows: list[np.ndarray],
+    labels: list[str],
+    skipped: list[str],
+    frames: int,
+    at_limit_rows: list[np.ndarray] | None,
+    none_reached: str,
+) -> LimitRecording:
+    """The recording of a drive procedure: poses (4, 4) and at-max rows (n,) per reached configuration.
+
+    No joint values (nothing read them); ``at_limit_rows`` None means every leg sat at a limit. Raises
+    CalibrationError "<none_reached> was reached" when the list is empty.
+    """
+    if not poses:
+        raise CalibrationError(f"{none_reached} was reached")
+    return LimitRecording(
+        poses=np.stack(poses),
+        at_max=np.stack(at_max_rows),
+        labels=labels,
+        joint_values=None,
+        skipped=skipped,
+        frames=frames,
+        at_limit=None if at_limit_rows is None else np.stack(at_limit_rows),
+    )
+
+
 def record_through_drives(
     nominal: DistanceLegRobot,
     bank: ActuatorBank,
@@ -219,16 +246,7 @@ def record_through_drives(
     bank.set_velocities(np.zeros(n))
     if progress is not None:
         progress(total, total, "done")
-    if not poses:
-        raise CalibrationError("no limit configuration was reached")
-    return LimitRecording(
-        poses=np.stack(poses),
-        at_max=np.stack(at_max_rows),
-        labels=labels,
-        joint_values=None,
-        skipped=skipped,
-        frames=frames,
-    )
+    return _drive_recording(poses, at_max_rows, labels, skipped, frames, None, "no limit configuration")
 
 
 def record_par4_through_drives(
@@ -384,16 +402,8 @@ def record_par4_through_drives(
     bank.set_velocities(np.zeros(n))
     if progress is not None:
         progress(total, total, "done")
-    if not poses:
-        raise CalibrationError("no Par4 configuration was reached")
-    return LimitRecording(
-        poses=np.stack(poses),
-        at_max=np.stack(at_max_rows),
-        labels=labels,
-        joint_values=None,
-        skipped=skipped,
-        frames=frames,
-        at_limit=np.stack(at_limit_rows),
+    return _drive_recording(
+        poses, at_max_rows, labels, skipped, frames, at_limit_rows, "no Par4 configuration"
     )
 
 

@@ -6,7 +6,12 @@ Each method is a function over recorded data, solved leg by leg with ``scipy.opt
 - ``joint-values`` (eq 29): (q_ij + q0_i)² − |L_ij|² = 0; unknowns q0_i, A_i, B_i. Needs joint sensor
   readings q_ij: for comparison only (the simulator has them).
 - ``rough-limits`` (eq 20): q_ij − |L_ij| = 0 with q_ij the limits' rough known values; unknowns A_i, B_i.
-  Any error of the assumed limit lengths goes straight into A_i, B_i.
+  Any error of the assumed limit lengths goes straight into A_i, B_i: a bias the pose noise alone
+  does not show. So the rough limits carry a stated one-σ uncertainty ``limit_std_m`` (default
+  :data:`DEFAULT_ROUGH_LIMIT_STD_M`), modelled as one unknown offset δ_i per leg common to both of its
+  limits (the joint zero, paper 000 §5.1's joint offsets: the stroke between the stops is known better
+  than where it starts), and :func:`with_limit_offset_prior` (shared with the Par4's rough-limits) adds
+  its effect to the covariance and tests the data for it (``extra["model_bias"]``).
 - ``pairs`` (eqs 21/30): |L_ij|² = |L_ik|² for every pair j ≠ k with leg i at the same limit; unknowns
   A_i, B_i only. Solved in the equivalent form |L_ij|² − ℓ²_{i,s(j)} = 0 with the two (unknown) limit
   lengths ℓ_i,min, ℓ_i,max as nuisance parameters: for a group of n_g configurations
@@ -31,6 +36,7 @@ from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.stats import t as student_t
 
 from jointfree.control.calibration.data import CalibrationResult, DifferentialRecording, LimitRecording
 from jointfree.control.kinematics.distance_leg import DistanceLegRobot
@@ -39,6 +45,12 @@ from jointfree.errors import CalibrationError
 METHODS = ("pairs", "rough-limits", "joint-values", "differential")
 COND_MAX = 1e7  # of the column-scaled Jacobian: beyond it noise of 1e-7 relative swamps a parameter
 RANK_TOL = 1e-10
+# One σ of the rough limit lengths when the user states none (m): a few millimetres of joint zero, the
+# size of the real hexapod's joint offsets (RMS 2.9 mm, largest 4.8 mm, hexapod_geometry.json).
+DEFAULT_ROUGH_LIMIT_STD_M = 3e-3
+# Two-sided p value below which the data contradict the assumed limits (the model bias flag): 1e-3 keeps
+# false alarms rare over the 4-6 legs of a run while a bias of ~4 of its own σ is flagged.
+BIAS_P_VALUE = 1e-3
 
 
 @dataclass(frozen=True)
@@ -116,6 +128,74 @@ def solve_leg(
     meat = Jw.T @ (weights[:, None] ** 2 * Jw)
     cov = sigma2 * H_inv @ meat @ H_inv
     return LegSolution(res.x, cov, cond, r)
+
+
+def with_limit_offset_prior(
+    sol: LegSolution, J: np.ndarray, J_offset: np.ndarray, prior_std: float
+) -> tuple[LegSolution, np.ndarray, dict[str, float | bool]]:
+    """Account for an unknown offset δ (one scalar per leg, prior N(0, prior_std²)) of the assumed limits.
+
+    The true joint value at a limit is the assumed one plus δ. A rough-limits fit holds the assumed
+    values fixed, so their error biases the estimate by S·δ with S = dx̂/dδ = (JᵀJ)⁻¹Jᵀ·J_offset (the
+    "consider parameter" of the Gauss-Newton step: the residual at the true parameters is −J_offset·δ).
+    The returned solution's covariance is cov + prior_std²·S·Sᵀ, so the reported σ cover the bias the
+    prior allows; the joint covariance of (x̂ − x_true, δ) (p + 1, p + 1) is returned too, for quantities
+    that themselves depend on δ (the Par4's sphere centres sit at the true stops). The data themselves
+    are also asked (a t test of δ, linearised at the solution): the residual is regressed on the part of
+    J_offset outside the columns of J, giving the offset the data prefer, δ̂ ± σ(δ̂) (σ² from the
+    relaxed fit's m − p − 1 residual dof), ``flagged`` when its two-sided p value is below
+    :data:`BIAS_P_VALUE`: the assumed limits are then contradicted beyond the pose noise (state a larger
+    ``prior_std``, or use the pairs method, which needs no limit value).
+
+    Args:
+        sol: the rough-limits solution (unweighted residuals r (m,), cov (p, p) from the noise).
+        J: (m, p) dr/dx at the solution, unweighted.
+        J_offset: (m,) dr/dδ at the solution (δ in the unit of the assumed joint values, m or rad).
+        prior_std: one σ of δ; 0 keeps the covariance as it is.
+    Returns:
+        The solution with the widened covariance, the joint covariance of (x̂ − x_true, δ), and the
+        test: ``offset`` (δ̂), ``offset_std``, ``t``, ``p_value``, ``flagged``.
+    """
+    J = np.asarray(J, dtype=float)
+    c = np.asarray(J_offset, dtype=float)
+    m, p = J.shape
+    S = np.linalg.solve(J.T @ J, J.T @ c)
+    var = prior_std**2
+    cov = sol.cov + var * np.outer(S, S)
+    joint = np.block([[cov, var * S[:, None]], [var * S[None, :], np.array([[var]])]])
+    # The offset's column with the fitted parameters' directions removed (J's column space projected out).
+    c_perp = c - J @ S
+    n2 = float(c_perp @ c_perp)
+    r = sol.residuals
+    test: dict[str, float | bool] = {"offset": 0.0, "offset_std": float("inf"), "t": 0.0, "p_value": 1.0}
+    if n2 > 1e-12 * max(float(c @ c), 1e-300) and m > p + 1:
+        delta = -float(c_perp @ r) / n2  # r ≈ −c_perp·δ at the solution
+        rss_relaxed = max(float(r @ r) - delta**2 * n2, 0.0)
+        std = float(np.sqrt(rss_relaxed / (m - p - 1) / n2))
+        t = delta / std if std > 0 else float("inf")
+        test = {
+            "offset": delta,
+            "offset_std": std,
+            "t": t,
+            "p_value": float(2 * student_t.sf(abs(t), m - p - 1)),
+        }
+    test["flagged"] = bool(test["p_value"] < BIAS_P_VALUE)
+    return LegSolution(sol.x, cov, sol.condition, sol.residuals), joint, test
+
+
+def bias_summary(tests: list[dict[str, float | bool]], prior_std: float, unit: str) -> dict[str, Any]:
+    """The result's ``extra["model_bias"]``: per-leg offset tests of :func:`with_limit_offset_prior`."""
+    return {
+        "test": "t test of one offset of the assumed limits per leg (linearised at the solution)",
+        "prior_std": float(prior_std),
+        "unit": unit,
+        "offset": [float(t["offset"]) for t in tests],
+        "offset_std": [float(t["offset_std"]) for t in tests],
+        "p_value": [float(t["p_value"]) for t in tests],
+        "flagged_legs": [i + 1 for i, t in enumerate(tests) if t["flagged"]],
+        "flagged": any(bool(t["flagged"]) for t in tests),
+        "p_value_threshold": BIAS_P_VALUE,
+    }
 
 
 def _leg_vectors(poses: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -212,12 +292,20 @@ def calibrate_rough_limits(
     nominal: DistanceLegRobot,
     *,
     limits_m: np.ndarray | None = None,
+    limit_std_m: float = DEFAULT_ROUGH_LIMIT_STD_M,
     cond_max: float = COND_MAX,
 ) -> CalibrationResult:
-    """Eq 20: A_i, B_i with the rough limit values (default: the nominal config's) standing in for q."""
+    """Eq 20: A_i, B_i with the rough limit values (default: the nominal config's) standing in for q.
+
+    ``limit_std_m``: one σ of the rough limits' error (one offset per leg common to both limits, m); the
+    reported σ include it and ``extra["model_bias"]`` says whether the data contradict the limits
+    (:func:`with_limit_offset_prior`).
+    """
     _check(recording, nominal)
+    if limit_std_m < 0:
+        raise CalibrationError(f"rough-limits: limit_std_m must be >= 0, got {limit_std_m}")
     lim = nominal.joint_limits if limits_m is None else np.asarray(limits_m, dtype=float)
-    sols, res = [], []
+    sols, res, tests = [], [], []
     for i in range(nominal.n_legs):
         sel = recording.limit_mask[:, i]  # only where this leg sat at a limit
         poses = recording.poses[sel]
@@ -233,17 +321,21 @@ def calibrate_rough_limits(
 
         x0 = np.concatenate([nominal.base_joints_m[i], nominal.platform_joints_m[i]])
         sol = solve_leg(i, ["A", "B"], fun, jac, x0, np.ones(len(q)), cond_max)
+        # The true leg length at either limit is q + δ_i: dr/dδ_i = 1 on every row.
+        sol, _, test = with_limit_offset_prior(sol, jac(sol.x), np.ones(len(q)), limit_std_m)
         sols.append(sol)
         res.append(sol.residuals)
+        tests.append(test)
     return _result(
         "rough-limits",
         nominal,
         sols,
         recording.n_configurations,
-        float(np.sqrt(np.mean(np.square(res)))),
+        float(np.sqrt(np.mean(np.square(np.concatenate(res))))),
         "m",
         recording.skipped,
         limit_lengths_m=lim.copy(),
+        extra={"model_bias": bias_summary(tests, limit_std_m, "m")},
     )
 
 

@@ -29,8 +29,13 @@ squares, standard deviations from the Jacobian, identifiability check):
   their stops included; unknowns a_i = A_0i − c_i, the motor axis azimuth ψ_i, the arm length l_i, the
   joint offset q0_i and L_i. Its A, B are a_i + l_i·x(stop + q0_i; ψ_i), std by the delta method.
 - ``rough-limits`` (eq 20): the same model with the limits' rough known values standing in for q
-  (q0_i = 0, l nominal) over the configurations where arm i sat at a stop; unknowns a_i, ψ_i, L_i. Any
-  error of the assumed stop angles goes into a_i.
+  (q0_i = 0, l nominal) over the configurations where arm i sat at a stop; unknowns a_i, ψ_i, L_i. An
+  error δ_i of the assumed stop angles turns the arm's chord B − A about the motor axis, which no shift
+  of a_i can undo (one translation cannot absorb a rotation seen at two stops): it goes into A, B and L
+  together, a bias the pose noise does not show. So the stop angles carry a stated one-σ uncertainty
+  ``stop_std_rad`` (default :data:`DEFAULT_STOP_ANGLE_STD_RAD`), one offset per arm common to both
+  stops, whose effect is added to the covariance and tested against the data, as for the hexapod
+  (:func:`~jointfree.control.calibration.methods.with_limit_offset_prior`; ``extra["model_bias"]``).
 
 Completing the model for the IKM (:func:`calibrated_par4`): the Par4 model needs a full arm circle per
 arm. Assumptions, used only there: (1) each motor axis is horizontal (⊥ the base z axis) and the arm
@@ -56,6 +61,7 @@ forearm length).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -64,7 +70,13 @@ from typing import Any
 import numpy as np
 
 from jointfree.control.calibration.data import CalibrationResult, LimitRecording
-from jointfree.control.calibration.methods import COND_MAX, LegSolution, solve_leg
+from jointfree.control.calibration.methods import (
+    COND_MAX,
+    LegSolution,
+    bias_summary,
+    solve_leg,
+    with_limit_offset_prior,
+)
 from jointfree.control.calibration.procedure import (
     Progress,
     TrueConfigurations,
@@ -83,6 +95,9 @@ MEANING = {
 }
 PAR4_TRUTH_SEED = 8  # the seeded "real" Par4 (there is no measured one): issue 8
 DEFAULT_LEVELS = 4  # joint values per arm in the procedure's grid: stops, 1/3 and 2/3 of the stroke
+# One σ of the rough stop angles when the user states none (rad): the angular assembly tolerance of the
+# arm stops, the size perturbed_par4 gives its stop offsets.
+DEFAULT_STOP_ANGLE_STD_RAD = 3e-3
 CONTINUATION_STEP_RAD = 0.05
 CONTINUATION_COND_MAX = 1e4  # D_inv condition number counted as a singularity on the way
 Z = np.array([0.0, 0.0, 1.0])
@@ -272,11 +287,15 @@ def _fit_arm_circle(
     free: np.ndarray,
     stops: np.ndarray,
     cond_max: float,
-) -> tuple[LegSolution, np.ndarray, np.ndarray, np.ndarray]:
+    stop_std_rad: float | None = None,
+) -> tuple[LegSolution, np.ndarray, np.ndarray, np.ndarray, dict[str, float | bool] | None]:
     """Fit the ``free`` arm-circle parameters of arm i to |P − a − l·x(q + q0)| = L.
 
     Returns the solution (over the free parameters), the full parameter vector, the sphere centres at
-    the readings ``stops`` (2,) (2, 3) and their standard deviations (2, 3) by the delta method.
+    the readings ``stops`` (2,) (2, 3) and their standard deviations (2, 3) by the delta method, and,
+    when ``stop_std_rad`` is given (q0 held fixed: the readings q are assumed), the offset test of
+    :func:`~jointfree.control.calibration.methods.with_limit_offset_prior` — the solution's covariance
+    then includes the assumed angles' uncertainty (q0 is exactly their common offset).
     """
 
     def full(xf: np.ndarray) -> np.ndarray:
@@ -301,9 +320,19 @@ def _fit_arm_circle(
     G[:, :, 3] = xf[4] * np.cos(stops + xf[5])[:, None] * _tangent(xf[3])
     G[:, :, 4] = xd
     G[:, :, 5] = xf[4] * yd
-    Gf = G[:, :, free]
-    std = np.sqrt(np.clip(np.einsum("sip,pq,siq->si", Gf, sol.cov, Gf), 0, None))
-    return sol, xf, D, std
+    Gf, cov = G[:, :, free], sol.cov
+    test = None
+    if stop_std_rad is not None:
+        q0 = ARM_PARAMS.index("q0")
+        if free[q0]:
+            raise CalibrationError("a stop-angle prior applies only with the joint offset q0 held fixed")
+        J_all = _arm_jac_full(xf, q, P)
+        sol, cov, test = with_limit_offset_prior(sol, J_all[:, free], J_all[:, q0], stop_std_rad)
+        # The true centre sits at the true stop, δ further along the arm circle: d_true = D(stop) + l·y·δ,
+        # so the error D̂ − d_true has the sensitivity [G_free, −dD/dq0] to (x̂ − x_true, δ).
+        Gf = np.concatenate([Gf, -G[:, :, q0 : q0 + 1]], axis=2)
+    std = np.sqrt(np.clip(np.einsum("sip,pq,siq->si", Gf, cov, Gf), 0, None))
+    return sol, xf, D, std, test
 
 
 def _nominal_arm_params(robot: Par4Robot, i: int) -> np.ndarray:
@@ -318,9 +347,10 @@ def _arm_circle_method(
     free: np.ndarray,
     use_readings: bool,
     cond_max: float,
+    stop_std_rad: float | None = None,
 ) -> CalibrationResult:
     P = part_points(recording.poses, robot)
-    sols, residuals, centres, cstd, xs, xstd = [], [], [], [], [], []
+    sols, residuals, centres, cstd, xs, xstd, tests = [], [], [], [], [], [], []
     for i in range(4):
         if use_readings:
             assert recording.joint_values is not None
@@ -329,8 +359,15 @@ def _arm_circle_method(
         else:
             sel = recording.limit_mask[:, i]
             q = np.where(recording.at_max[sel, i], robot.joint_limits[i, 1], robot.joint_limits[i, 0])
-        sol, xf, D, std = _fit_arm_circle(
-            i, P[sel, i], q, _nominal_arm_params(robot, i), free, robot.joint_limits[i], cond_max
+        sol, xf, D, std, test = _fit_arm_circle(
+            i,
+            P[sel, i],
+            q,
+            _nominal_arm_params(robot, i),
+            free,
+            robot.joint_limits[i],
+            cond_max,
+            stop_std_rad,
         )
         sols.append(sol)
         residuals.append(sol.residuals)
@@ -340,8 +377,10 @@ def _arm_circle_method(
         full_std = np.zeros(7)
         full_std[free] = np.sqrt(np.clip(np.diag(sol.cov), 0, None))
         xstd.append(full_std)
+        if test is not None:
+            tests.append(test)
     x, sd = np.stack(xs), np.stack(xstd)
-    rows = [
+    rows: list[dict[str, Any]] = [
         {
             "motor_azimuth_rad": float(x[i, 3]),
             "arm_length_m": float(x[i, 4]),
@@ -350,9 +389,17 @@ def _arm_circle_method(
         }
         for i in range(4)
     ]
-    return _result(
+    result = _result(
         method, sols, np.stack(centres), np.stack(cstd), x[:, 6], sd[:, 6], recording, residuals, rows
     )
+    if tests:
+        assert stop_std_rad is not None
+        result.extra["model_bias"] = bias_summary(tests, stop_std_rad, "rad")
+        for row, test in zip(result.per_leg, tests):
+            # What the data say the assumed stop angles are off by (not applied: eq 20 assumes them).
+            row["stop_offset_estimate_rad"] = float(test["offset"])
+            row["stop_offset_estimate_std_rad"] = float(test["offset_std"])
+    return result
 
 
 def calibrate_par4_joint_values(
@@ -369,12 +416,19 @@ def calibrate_par4_rough_limits(
     recording: LimitRecording,
     nominal: ParallelRobot,
     *,
+    stop_std_rad: float = DEFAULT_STOP_ANGLE_STD_RAD,
     cond_max: float = COND_MAX,
 ) -> CalibrationResult:
-    """Eq 20: a_i, ψ_i, L_i with the nominal stop angles standing in for q (l nominal, q0 = 0)."""
+    """Eq 20: a_i, ψ_i, L_i with the nominal stop angles standing in for q (l nominal, q0 = 0).
+
+    ``stop_std_rad``: one σ of the nominal stop angles' error (one offset per arm, both stops, rad); the
+    reported σ include it and ``extra["model_bias"]`` says whether the data contradict the stop angles.
+    """
     robot = _check(recording, nominal)
+    if stop_std_rad < 0:
+        raise CalibrationError(f"rough-limits: stop_std_rad must be >= 0, got {stop_std_rad}")
     free = np.array([True, True, True, True, False, False, True])
-    return _arm_circle_method("rough-limits", recording, robot, free, False, cond_max)
+    return _arm_circle_method("rough-limits", recording, robot, free, False, cond_max, stop_std_rad)
 
 
 PAR4_LIMIT_METHODS: dict[str, Callable[..., CalibrationResult]] = {
@@ -580,14 +634,37 @@ def grid_joint_values(limits: np.ndarray, index: tuple[int, ...], levels: int) -
 _TRUE_CACHE: dict[bytes, TrueConfigurations] = {}
 
 
-def _fingerprint(nominal: Par4Robot, truth: ParallelRobot, levels: int) -> bytes:
-    parts = [nominal.joint_limits, nominal.home_T, np.array([levels], dtype=float)]
-    for name in ("motor_points_m", "motor_angles_rad", "attachments_m", "rod_m"):
-        parts.append(np.asarray(getattr(truth, name), dtype=float))
-    for name in ("arm_length_m", "forearm_length_m", "amplification"):
-        parts.append(np.array([float(getattr(truth, name))]))
-    parts.append(truth.joint_limits)
-    return b"".join(np.ascontiguousarray(p).tobytes() for p in parts)
+def _fingerprint(nominal: Par4Robot, truth: Truth, levels: int) -> bytes:
+    """Cache key of :func:`true_par4_configurations`: everything its result depends on.
+
+    Every field of the true robot (its IKM/FK/D_inv and workspace limits: geometry, nacelle angle limit,
+    elbow, forearm width, …), the truth's joint offsets (the readings), the nominal home (the start),
+    the grid and the continuation settings. Arrays by their bytes, the rest by ``repr``.
+    """
+    parts: list[bytes] = [repr((levels, CONTINUATION_STEP_RAD, CONTINUATION_COND_MAX)).encode()]
+    arrays = [nominal.home_T, truth.joint_offsets_m]
+    for f in dataclasses.fields(truth.robot):
+        value = getattr(truth.robot, f.name)
+        if isinstance(value, np.ndarray):
+            arrays.append(value)
+        else:
+            parts.append(f"{f.name}={value!r};".encode())
+    for a in arrays:
+        a = np.ascontiguousarray(a, dtype=float)
+        parts.append(repr(a.shape).encode() + a.tobytes())
+    return b"|".join(parts)
+
+
+def _copy_configurations(tc: TrueConfigurations) -> TrueConfigurations:
+    """An independent copy: the cached result is never handed out (callers may change their arrays)."""
+    return TrueConfigurations(
+        tc.poses.copy(),
+        tc.at_max.copy(),
+        list(tc.labels),
+        tc.joint_values.copy(),
+        list(tc.skipped),
+        None if tc.at_limit is None else tc.at_limit.copy(),
+    )
 
 
 def true_par4_configurations(
@@ -598,13 +675,13 @@ def true_par4_configurations(
     The grid spans the TRUE stops (the arms at a stop sit exactly there). A node whose path leaves the
     workspace (nacelle angle beyond its limit, an arm that cannot meet its forearm) or nears a
     singularity is skipped and named. Joint values recorded are what a sensor zeroed on the nominal
-    model would read: q_true − ``truth.joint_offsets_m``. Results are cached per (truth, levels): the FK
-    continuations cost seconds.
+    model would read: q_true − ``truth.joint_offsets_m``. Results are cached per (truth, levels) (the key:
+    :func:`_fingerprint`), since the FK continuations cost seconds; every call returns its own copy.
     """
     robot = _par4(nominal)
-    key = _fingerprint(robot, truth.robot, levels)
+    key = _fingerprint(robot, truth, levels)
     if key in _TRUE_CACHE and progress is None:
-        return _TRUE_CACHE[key]
+        return _copy_configurations(_TRUE_CACHE[key])
     lim = truth.robot.joint_limits
     T_start = robot.home_T  # the plant starts at home (the true IKM of the home pose)
     q_start = truth.robot.ikm(T_start)
@@ -635,7 +712,7 @@ def true_par4_configurations(
     tc = TrueConfigurations(
         np.stack(poses), np.stack(at_max), labels, np.stack(readings), skipped, np.stack(at_limit)
     )
-    _TRUE_CACHE[key] = tc
+    _TRUE_CACHE[key] = _copy_configurations(tc)
     return tc
 
 

@@ -270,6 +270,9 @@ def run_calibration(
         "condition_max": float(np.max(result.condition)),
         "max_std_m": float(max(result.base_std_m.max(), result.platform_std_m.max())),
     }
+    if "model_bias" in result.extra:
+        # rough-limits: do the data contradict the assumed limits (and by how much)?
+        report["model_bias"] = result.extra["model_bias"]
     if is_par4 and isinstance(recording, LimitRecording):
         if data_path is None:
             report["levels"] = levels
