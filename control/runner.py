@@ -856,7 +856,8 @@ class RenderedLegVision:
         mask = self._visible_sites(T, seg_cam, flat_pred, flat_ext)
         # An edge the model predicts hidden (behind the plate or a nearer leg) is out of sight, not
         # lost: no full-frame re-acquisition for it.
-        fresh &= measurable_edges(mask, self.tracker.params).reshape(n, 2)
+        in_image = self.tracker.sites_in_image(flat_pred, flat_ext)
+        fresh &= measurable_edges(mask, self.tracker.params, in_image).reshape(n, 2)
         if np.any(fresh):
             res = self.tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1), site_mask=mask)
         else:

@@ -32,6 +32,16 @@ def test_measurable_edges_needs_enough_visible_sites_spanning_the_edge() -> None
     mask[2, :10] = True  # enough sites, but a short piece of the edge (span 9/31 < 0.4)
     mask[3, ::3] = True  # sparse, but spread over the whole edge
     assert measurable_edges(mask, p).tolist() == [True, False, False, True]
+    # Judged like track's extent check, against the sites inside the image: an edge whose last 16
+    # sites are off the frame (and masked too) spans 11/15 of what track can see, not 11/31; sites
+    # the mask leaves visible off the frame do not count.
+    inside = np.zeros((2, K), bool)
+    inside[:, :16] = True
+    part = np.zeros((2, K), bool)
+    part[0, :12] = True
+    part[1, 11:] = True  # 5 sites in the image, 16 off it
+    assert measurable_edges(part, p).tolist() == [False, True]
+    assert measurable_edges(part, p, inside).tolist() == [True, False]
 
 
 def _card_polygon(P0: np.ndarray, P1: np.ndarray, radius_m: float, fraction: float) -> np.ndarray:

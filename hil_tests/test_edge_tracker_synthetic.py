@@ -14,7 +14,13 @@ import pytest
 
 from jointfree.errors import CameraError
 from jointfree.vision.camera_model import CameraModel
-from jointfree.vision.edge_tracker import EdgeTracker, EdgeTrackerParams, LegEdgeTracker, visible_site_mask
+from jointfree.vision.edge_tracker import (
+    EdgeTracker,
+    EdgeTrackerParams,
+    LegEdgeTracker,
+    measurable_edges,
+    visible_site_mask,
+)
 from jointfree.vision.lines import angle_between_normals, limb_normals, line_distance_px, plucker_from_points
 
 SS = 4  # supersampling per axis
@@ -361,7 +367,7 @@ def test_visible_site_mask_hides_sites_behind_a_nearer_leg_and_a_plate() -> None
     edges, ext = lt.predict_from_segments(legs)
     mask = visible_site_mask(cam, legs, edges, ext)
     lt.initialize(legs)
-    own = lt._occlusion_mask()
+    own, _ = lt._hidden_masks(None)
     assert own is not None
     np.testing.assert_array_equal(mask, own)
     assert mask[2:].all()  # the near leg is not hidden
@@ -373,3 +379,87 @@ def test_visible_site_mask_hides_sites_behind_a_nearer_leg_and_a_plate() -> None
     assert not visible_site_mask(cam, legs, edges, ext, occluders_cam=[plate]).any()
     behind = plate + np.array([0.0, 0.0, 1.5])  # a plate behind the legs hides nothing
     np.testing.assert_array_equal(visible_site_mask(cam, legs, edges, ext, occluders_cam=[behind]), mask)
+
+
+def test_edge_partly_off_the_frame_and_partly_masked_is_reacquired() -> None:
+    """A leg running off the bottom of the frame, its prediction beyond the moving-edge search, its
+    visible sites only the first 12 of the ~16 inside the image: track can still validate it (12/16
+    of what it sees), so it is measurable and LSD runs for it — judged over all 32 sites it would be
+    called out of sight and never searched."""
+    cam = CameraModel.default()
+    leg = np.array([[[0.0, -0.1, 1.0], [0.05, 0.9, 1.0]]])
+    img = render(cam, leg, RADIUS, np.random.default_rng(11))
+    far = leg + np.array([0.0155, 0.0, 0.0])  # ~14 px off
+    edges, ext = LegEdgeTracker(cam, RADIUS).predict_from_segments(far)
+    pred, ext = edges.reshape(-1, 3), ext.reshape(-1, 2, 2)
+    tracker = EdgeTracker(cam)
+    inside = tracker.sites_in_image(pred, ext)
+    assert inside.sum(axis=1).min() > 12 and inside.sum(axis=1).max() < 24  # about half off the frame
+    mask = inside & (np.cumsum(inside, axis=1) <= 12)  # the rest hidden too (e.g. by the plate)
+    assert not measurable_edges(mask, tracker.params).any()  # the old test: out of sight
+    assert measurable_edges(mask, tracker.params, inside).all()
+    res = tracker.reacquire(img, pred, ext, site_mask=mask)
+    assert tracker.lsd_runs == 1
+    assert res.valid.all(), res.reason
+    true_edges = _truth(leg)[0].reshape(-1, 3)
+    assert np.all(line_distance_px(cam, res.normals, true_edges) < 0.3)
+
+
+def test_reacquired_edge_is_tracked_with_the_mask_of_its_new_line() -> None:
+    """``site_mask_at``: the sites of an edge LSD found moved with its line, so their mask is made
+    again there (here: the mask of the stale prediction hides every site, the new line's none)."""
+    cam = CameraModel.default()
+    legs = _legs()[:1]
+    img = render(cam, legs, RADIUS, np.random.default_rng(5))
+    far = legs + np.array([0.0155, 0.0, 0.0])
+    edges, ext = LegEdgeTracker(cam, RADIUS).predict_from_segments(far)
+    pred, ext = edges.reshape(-1, 3), ext.reshape(-1, 2, 2)
+    K = EdgeTrackerParams().sites_per_edge
+    stale, clear = np.zeros((2, K), bool), np.ones((2, K), bool)
+    plain = EdgeTracker(cam).reacquire(img, pred, ext, site_mask=stale, sight_mask=clear)
+    assert not plain.valid.any()
+    seen: list[np.ndarray] = []
+
+    def mask_at(p: np.ndarray) -> np.ndarray:
+        seen.append(p)
+        return clear
+
+    res = EdgeTracker(cam).reacquire(img, pred, ext, site_mask=stale, sight_mask=clear, site_mask_at=mask_at)
+    assert len(seen) == 1 and np.all(line_distance_px(cam, seen[0], pred) > 5.0)  # the LSD lines
+    assert res.valid.all(), res.reason
+    for j in range(2):
+        assert line_distance_px(cam, res.normals[j], _truth(legs)[0].reshape(-1, 3)[j]) < 0.3
+
+
+def test_leg_hidden_at_start_is_found_again_from_the_current_model() -> None:
+    """Leg B starts wholly behind a nearer leg A (hidden: no sites, no LSD); then it moves out (30 px).
+    Given the model at the current pose (``model_segments_cam``), the lost B is predicted from it and
+    its sites are visible there: measured at once, no LSD. Without it the occlusion mask is built on the
+    start's depths: it still keeps B's search off A, but does not stop LSD for B, whose lines found on
+    A's silhouette stay masked — B is lost, never reported on A's limbs."""
+    R = 0.01
+    cam = CameraModel.default()
+    A = np.array([[0.0, -0.25, 0.9], [0.0, 0.25, 0.9]])
+    B = np.array([[0.0, -0.3, 1.2], [0.0, 0.3, 1.2]])  # thinner in the image, inside A's silhouette
+    start = np.stack([A, B])
+    moved = np.stack([A, B + np.array([0.04, 0.0, 0.0])])
+    img0 = render(cam, start, R, np.random.default_rng(1))
+    img1 = render(cam, moved, R, np.random.default_rng(2))
+    u, h = plucker_from_points(moved[:, 0], moved[:, 1])
+    true_edges = limb_normals(u, h, R)
+    for follow in (True, False):
+        tracker = LegEdgeTracker(cam, R, reacquire_every=3)
+        m = tracker.track(img0, 0.0, start)
+        assert m.edge_valid is not None and m.edge_valid.tolist() == [[True, True], [False, False]]
+        assert tracker.tracker.lsd_runs == 0  # B predicted hidden: out of sight, not lost
+        for k in range(1, 6):
+            m = tracker.track(img1, k / 30.0, model_segments_cam=moved if follow else None)
+            assert m.edge_valid is not None and m.edges is not None and m.edge_valid[0].all()
+            if follow:
+                assert m.edge_valid[1].all()
+            err = line_distance_px(cam, m.edges[m.edge_valid], true_edges[m.edge_valid])
+            assert np.all(err < 0.3)  # whatever is reported is right
+        if follow:
+            assert tracker.tracker.lsd_runs == 0
+        else:
+            assert not m.edge_valid[1].any() and tracker.tracker.lsd_runs == 2  # frames 1 and 4

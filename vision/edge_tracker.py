@@ -28,9 +28,10 @@ edge is never replaced by a guess. :meth:`EdgeTracker.reacquire` runs OpenCV's l
 edge again from segments near its prediction, and re-tracks it; an edge LSD failed to find is only
 tracked from its prediction for the next ``reacquire_every`` frames (LSD costs ~50 ms full-frame).
 :func:`visible_site_mask` gives the sites the model predicts visible, for ``track``'s ``site_mask``;
-an edge too little of which is predicted visible to pass the checks (:func:`measurable_edges`) is out
-of sight, not lost, and LSD is never run for it (the plate hiding a back leg would otherwise cost an
-LSD search every ``reacquire_every`` frames, for ever).
+an edge too little of which is predicted visible inside the image to pass the checks
+(:func:`measurable_edges`, judged like ``track``'s extent check) is out of sight, not lost, and LSD is
+never run for it (the plate hiding a back leg would otherwise cost an LSD search every
+``reacquire_every`` frames, for ever).
 
 :class:`LegEdgeTracker` tracks both limbs of every leg and builds the :class:`Measurement`; from the
 model it also knows which sites a nearer leg (or a given occluder such as the platform plate) hides
@@ -45,6 +46,7 @@ the control laws use oriented normals (paper 003 eqs 6–7).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -163,17 +165,35 @@ class EdgeTrackResult:
         }
 
 
-def measurable_edges(site_mask: Any, params: EdgeTrackerParams) -> np.ndarray:
-    """(m,) bool: the edges whose visible sites (``site_mask`` (m, K), e.g. :func:`visible_site_mask`)
-    could pass :meth:`EdgeTracker.track`'s checks at all — at least ``min_inliers`` of them, spanning
-    at least ``min_extent_ratio`` of the edge. The others are predicted hidden: not lost, out of sight."""
+def measurable_edges(site_mask: Any, params: EdgeTrackerParams, in_image: Any = None) -> np.ndarray:
+    """(m,) bool: the edges whose visible sites could pass :meth:`EdgeTracker.track`'s checks at all —
+    at least ``min_inliers`` visible sites inside the image, spanning at least ``min_extent_ratio`` of
+    the sites inside the image (track's extent check, same denominator). The others are predicted
+    hidden: not lost, out of sight.
+
+    Args:
+        site_mask: (m, K) bool, the sites predicted visible (e.g. :func:`visible_site_mask`, which
+            ignores the image bounds).
+        params: the tracker's tuning.
+        in_image: (m, K) bool, the sites inside the image (:meth:`EdgeTracker.sites_in_image`, for the
+            predictions the mask was made for); None: all (then the span is judged over all K sites).
+    """
     vis = np.asarray(site_mask, dtype=bool)
     vis = vis.reshape(vis.shape[0], -1)
-    K = vis.shape[1]
-    first = np.argmax(vis, axis=1)
-    last = K - 1 - np.argmax(vis[:, ::-1], axis=1)
-    span = (last - first) / max(K - 1, 1)
+    m, K = vis.shape
+    inside = np.ones((m, K), bool) if in_image is None else np.asarray(in_image, dtype=bool).reshape(m, K)
+    vis = vis & inside
+    # Sites are evenly spaced along the edge: their index is their position t along it.
+    t = np.broadcast_to(np.arange(K, dtype=float), (m, K))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        span = np.where(inside.any(axis=1), _span(vis, t) / _span(inside, t), 0.0)
     return (vis.sum(axis=1) >= params.min_inliers) & (span >= params.min_extent_ratio)
+
+
+def _span(mask: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(m,) extent max − min of ``t`` (m, N) over ``mask`` (m, N) per row; −inf for an empty row.
+    Shared by :meth:`EdgeTracker.track`'s extent check and :func:`measurable_edges`."""
+    return np.asarray(np.where(mask, t, -np.inf).max(axis=1) - np.where(mask, t, np.inf).min(axis=1))
 
 
 def _unit2(v: np.ndarray) -> np.ndarray:
@@ -201,7 +221,9 @@ _WIN = 4  # half-window of the step model, samples
 # σ of the edge blur in a profile, px: the pixel box ⊗ bilinear sampling alone give ≈ 0.55; a real lens
 # (or the simulator's optics) adds 0.5–1 px. Each edge picks the σ that fits its sites best.
 _BLURS_PX = (0.55, 0.9, 1.4)
-_BLUR_REFRESH = 30  # frames between two choices of each edge's blur
+# Calls of :meth:`EdgeTracker.track` (not frames: LegEdgeTracker's first frame from the model and a
+# re-acquisition each add one) between two choices of each edge's blur.
+_BLUR_REFRESH = 30
 
 
 def _step_grid(step_px: float) -> np.ndarray:
@@ -256,7 +278,7 @@ class EdgeTracker:
         self.params = params or EdgeTrackerParams()
         self._rng = np.random.default_rng(self.params.seed)
         self._polarity: np.ndarray | None = None  # (m, K) in {-1, 0, +1}
-        self._blur_edge: np.ndarray | None = None  # (m,) index into _BLURS_PX chosen per edge
+        self._blur_edge: np.ndarray | None = None  # (m,) index into _BLURS_PX per edge, −1: none yet
         self._blur_age = 0
         s = self.params.search_px
         self._set_steps(s)
@@ -333,7 +355,18 @@ class EdgeTracker:
             n2 = np.repeat(normals[:, :2], K, axis=0)
             flip = np.sum(nrm * (cam.denormalize(flat + eps * _unit2(n2)) - px), axis=1) < 0
             nrm[flip] *= -1.0
-        # Sites whose whole search window lies inside the image.
+        return (
+            xy,
+            px.reshape(m, K, 2),
+            nrm.reshape(m, K, 2),
+            tan.reshape(m, K, 2),
+            self._in_image(px).reshape(m, K),
+        )
+
+    def _in_image(self, px: np.ndarray) -> np.ndarray:
+        """(M,) bool: the sites ``px`` (M, 2) whose whole search window lies inside the image (with
+        ``margin_px``) — the sites :meth:`track` can use."""
+        cam, p = self.camera, self.params
         reach = self._steps[-1] + 1.5
         lo = p.margin_px - 0.5 + reach
         ok = (
@@ -342,14 +375,23 @@ class EdgeTracker:
             & (px[:, 0] <= cam.width - 0.5 - lo)
             & (px[:, 1] <= cam.height - 0.5 - lo)
         )
-        ok &= np.all(np.isfinite(px), axis=1)
-        return (
-            xy,
-            px.reshape(m, K, 2),
-            nrm.reshape(m, K, 2),
-            tan.reshape(m, K, 2),
-            ok.reshape(m, K),
-        )
+        return np.asarray(ok & np.all(np.isfinite(px), axis=1))
+
+    def sites_in_image(self, predicted: Any, extents_xy: Any = None) -> np.ndarray:
+        """(m, K) bool: which of :meth:`track`'s sites for ``predicted`` (m, 3) and ``extents_xy``
+        (m, 2, 2) (as passed to it) lie inside the image — False for rows without a prediction. For
+        :func:`measurable_edges`."""
+        pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
+        m, K = pred.shape[0], self.params.sites_per_edge
+        ext = None if extents_xy is None else np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
+        have = np.isfinite(pred).all(axis=1)
+        if ext is not None:
+            have &= np.isfinite(ext).all(axis=(1, 2))
+        out = np.zeros((m, K), bool)
+        if have.any():
+            e = None if ext is None else ext[have]
+            out[have] = self._sites(pred[have], e)[4]
+        return out
 
     def _search(
         self,
@@ -477,19 +519,27 @@ class EdgeTracker:
         K = self.params.sites_per_edge
         m = M_ // K
         energy = (win * win).sum(axis=0)
-        chosen = self._blur_edge
-        if chosen is None or chosen.shape != (m,) or self._blur_age >= _BLUR_REFRESH:
+        chosen = self._blur_edge  # (m,), −1: not chosen yet (no usable candidate so far)
+        has_ok = ok.reshape(C_, m, K).any(axis=(0, 2))  # (m,) edges with a candidate that counts
+        if chosen is not None and chosen.shape != (m,):
+            chosen = None
+        if chosen is None or self._blur_age >= _BLUR_REFRESH or bool(np.any((chosen < 0) & has_ok)):
             P = (self._step_UT @ win).reshape(4, Bn * G, N)
             res = (energy - (P * P).sum(axis=0)).reshape(Bn, G, N)
             best = res.min(axis=1) * ok.reshape(N)  # (B, N)
             b_edge = np.argmin(best.reshape(Bn, C_, m, K).sum(axis=(1, 3)), axis=0)  # (m,)
-            b_site = np.tile(np.repeat(b_edge, K), C_)
+            # An edge without a usable candidate has no say on its blur: it keeps its last choice, or
+            # stays unchosen (−1) until it has candidates; meanwhile blur 0 serves its candidates,
+            # which do not count anyway.
+            b_edge = np.where(has_ok, b_edge, -1 if chosen is None else chosen)
+            b_site = np.tile(np.repeat(np.maximum(b_edge, 0), K), C_)
             curve = np.take_along_axis(res, b_site[None, None, :], axis=0)[0]  # (G, N)
             self._blur_edge, self._blur_age = b_edge, 0
         else:
             # The optics blur does not change from frame to frame: only each edge's own, chosen afresh
-            # every _BLUR_REFRESH frames (and after a reset or a re-acquisition).
+            # every _BLUR_REFRESH calls of track (and after a reset or a re-acquisition).
             self._blur_age += 1
+            chosen = np.maximum(chosen, 0)
             used = np.unique(chosen)
             if len(used) == 1:
                 P = (self._step_UT_blur[int(used[0])] @ win).reshape(4, G, N)
@@ -680,8 +730,7 @@ class EdgeTracker:
         r = np.where(inlier, d - a[:, None] - b[:, None] * t, 0.0)
         resid = np.sqrt((r * r).sum(axis=1) / np.maximum(n_in, 1))
         # Extent of the inliers along the line vs the extent of the sites in the image.
-        span_in = np.where(inlier, t, -np.inf).max(axis=1) - np.where(inlier, t, np.inf).min(axis=1)
-        span_s = np.where(ok, t_sites, -np.inf).max(axis=1) - np.where(ok, t_sites, np.inf).min(axis=1)
+        span_in, span_s = _span(inlier, t), _span(ok, t_sites)
         with np.errstate(invalid="ignore", divide="ignore"):
             extent_ratio = np.where((n_in >= 2) & (span_s > 0), span_in / span_s, 0.0)
         # Jump: distance of the fitted line to the prediction at the two ends of the sites' extent.
@@ -792,12 +841,20 @@ class EdgeTracker:
         min_length_px: float = 15.0,
         limit_px: Any = None,
         site_mask: Any = None,
+        sight_mask: Any = None,
+        site_mask_at: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> EdgeTrackResult:
         """Find lost edges again: LSD segments within ``window_px`` and ``max_angle_rad`` of each lost
         edge's prediction vote for a corrected line (length-weighted, the segment nearest the prediction
         wins), which is then tracked with the normal moving-edge search and judged as usual — so a
         re-acquired edge passes the same checks as a tracked one. Edges not in ``lost`` (default: all)
         are tracked from their prediction. ``limit_px`` and ``site_mask`` as for :meth:`track`.
+        ``sight_mask`` (m, K) bool: the sites the model predicts visible *now*, which decide the lost
+        edges that are out of sight (:func:`measurable_edges`: no LSD for them); default ``site_mask``.
+        Give it apart when ``site_mask`` is only a guess that may be stale (e.g. built on old depths).
+        ``site_mask_at``: the site mask for other predictions (m, 3) → (m, K); when given, the edges
+        LSD found are tracked with the mask of their new lines (their sites moved with them), so that
+        an edge found on the silhouette of a nearer leg is still masked there.
         """
         img = _check_image(image, self.camera)
         pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
@@ -811,10 +868,12 @@ class EdgeTracker:
             self._lsd_failed = np.full(m, -(10**9))
         due = lost_mask & np.all(np.isfinite(pred), axis=1)
         due &= (self._frame - self._lsd_failed) >= int(self.reacquire_every)
-        if site_mask is not None:
-            # An edge the model predicts (mostly) hidden — behind the plate or a nearer leg — is out of
-            # sight, not lost: LSD could not make it pass the checks either, and is not run for it.
-            due &= measurable_edges(site_mask, self.params)
+        sight = site_mask if sight_mask is None else sight_mask
+        if sight is not None and due.any():
+            # An edge the model predicts (mostly) hidden — behind the plate or a nearer leg, or off the
+            # frame — is out of sight, not lost: LSD could not make it pass the checks either, and is
+            # not run for it.
+            due &= measurable_edges(sight, self.params, self.sites_in_image(pred, ext_all))
         segs = np.zeros((0, 2, 2))
         if due.any():
             self.lsd_runs += 1
@@ -857,12 +916,15 @@ class EdgeTracker:
         # The jump check now applies against the LSD line, itself within window_px of the prediction.
         # Edges searched by LSD in vain are reported lost; edges not due for LSD are tracked from
         # their prediction (and judged as usual).
+        mask = site_mask
+        if site_mask_at is not None and found.any():
+            mask = site_mask_at(new_pred)
         res = self.track(
             img,
             np.where((due & ~found)[:, None], np.nan, new_pred),
             extents_xy,
             limit_px=limit_px,
-            site_mask=site_mask,
+            site_mask=mask,
         )
         for i in np.flatnonzero(due & ~found):
             res.reason[i] = "not re-acquired: no LSD segment near the prediction"
@@ -870,73 +932,77 @@ class EdgeTracker:
         return res
 
 
-def _site_depth_params(K: int, trim: float) -> np.ndarray:
-    """(2K,) where along its own leg axis (0 … 1, trim included) each site of the leg's two edges sits."""
-    t_site = (np.arange(K) + 0.5) / K
-    return np.tile(trim + (1.0 - 2.0 * trim) * t_site, 2)
+@dataclass(frozen=True)
+class _SiteGeometry:
+    """What the occlusion tests need of n legs' 2·K sites per leg (limb 1's K sites, then limb 2's).
+
+    Attributes:
+        edges: (n, 2, 3) limb normals (camera frame) the sites lie on.
+        segments: (n, 2, 3) leg axis segments, camera frame, m.
+        xy: (n, 2K, 2) the sites, normalized coordinates (:func:`site_points`).
+        z_m: (n, 2K) depth of each site's own leg there, m (interpolated along the axis, trim included).
+        margin: how far outside an occluder's outline a site still counts as hidden, normalized
+            units (the step window and a bit: the search reads that far across the edge).
+    """
+
+    edges: np.ndarray
+    segments: np.ndarray
+    xy: np.ndarray
+    z_m: np.ndarray
+    margin: float
 
 
-def _legs_hide(
+def _site_geometry(
     camera: CameraModel,
     edges: np.ndarray,
     extents: np.ndarray,
     segments: np.ndarray,
     trim: float,
     K: int,
-    xy: np.ndarray | None = None,
-) -> np.ndarray:
+) -> _SiteGeometry:
+    """The sites of ``edges`` (n, 2, 3) over ``extents`` (n, 2, 2, 2), with their legs' depths from
+    ``segments`` (n, 2, 3)."""
+    n = edges.shape[0]
+    xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+    # Where along its own leg axis (0 … 1, trim included) each site of the leg's two edges sits.
+    t_site = np.tile(trim + (1.0 - 2.0 * trim) * ((np.arange(K) + 0.5) / K), 2)
+    z0, dz = segments[:, 0, 2:3], segments[:, 1, 2:3] - segments[:, 0, 2:3]
+    return _SiteGeometry(edges, segments, xy, z0 + t_site[None, :] * dz, (_WIN + 2) / camera.pixel_scale)
+
+
+def _legs_hide(g: _SiteGeometry) -> np.ndarray:
     """(n·2, K) sites not hidden behind a nearer leg (paper 001 §8: a leg in front hides the one
     behind). A site is hidden when it lies inside another leg's predicted silhouette grown by the
-    search range and the step window, within that leg's length, and that leg is nearer there.
-    ``xy`` (n, 2K, 2): the sites (:func:`site_points`) when the caller has them already."""
-    n = edges.shape[0]
-    margin = (_WIN + 2) / camera.pixel_scale  # normalized units: the step window and a bit
-    if xy is None:
-        xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
-    seg = segments
+    margin, within that leg's length, and that leg is nearer there."""
+    n = g.edges.shape[0]
+    seg = g.segments
     with np.errstate(invalid="ignore", divide="ignore"):
-        L = edges / np.linalg.norm(edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
+        L = g.edges / np.linalg.norm(g.edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
         a = seg[:, 0, :2] / seg[:, 0, 2:3]  # axis ends, normalized (n, 2)
         b = seg[:, 1, :2] / seg[:, 1, 2:3]
     ab = b - a
     ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-    # Depth of leg i at its sites: interpolated between its axis ends (trim included).
     z0, dz = seg[:, 0, 2], seg[:, 1, 2] - seg[:, 0, 2]
-    z_self = z0[:, None] + _site_depth_params(K, trim)[None, :] * dz[:, None]  # (n, 2K)
     # All pairs at once, one product: site s of leg i against leg j's two limbs and its axis,
     # laid out (i·s, [limb 1 | limb 2 | axis] × j).
     W = np.concatenate([L[:, 0, :2], L[:, 1, :2], ab / ab2[:, None]], axis=0).T  # (2, 3n)
     off = np.concatenate([L[:, 0, 2], L[:, 1, 2], -np.sum(a * ab, axis=1) / ab2])  # (3n,)
-    q = (xy.reshape(-1, 2) @ W + off).reshape(n, 2 * K, 3, n)
+    q = (g.xy.reshape(-1, 2) @ W + off).reshape(n, -1, 3, n)
     s1, s2, t = q[:, :, 0], q[:, :, 1], q[:, :, 2]  # (i, s, j)
-    inside = (s1 < margin) & (s2 < margin) & (t > -0.05) & (t < 1.05)
+    inside = (s1 < g.margin) & (s2 < g.margin) & (t > -0.05) & (t < 1.05)
     z_j = z0 + np.clip(t, 0.0, 1.0) * dz
-    nearer = inside & (z_j < z_self[:, :, None])
+    nearer = inside & (z_j < g.z_m[:, :, None])
     nearer[np.arange(n), :, np.arange(n)] = False  # a leg does not hide itself
-    return ~nearer.any(axis=2).reshape(n * 2, K)
+    return ~nearer.any(axis=2).reshape(n * 2, -1)
 
 
-def _polygons_hide(
-    camera: CameraModel,
-    edges: np.ndarray,
-    extents: np.ndarray,
-    segments: np.ndarray,
-    trim: float,
-    K: int,
-    polygons: Any,
-    xy: np.ndarray | None = None,
-) -> np.ndarray:
+def _polygons_hide(g: _SiteGeometry, polygons: Any) -> np.ndarray:
     """(n·2, K) sites that fall inside one of the planar convex ``polygons`` (camera frame; grown by
-    the search range and the step window) where the polygon is nearer than the leg. ``xy`` as for
-    :func:`_legs_hide`."""
-    n = edges.shape[0]
-    margin = (_WIN + 2) / camera.pixel_scale
-    if xy is None:
-        xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
-    seg = segments
-    z_leg = seg[:, 0, 2:3] + _site_depth_params(K, trim)[None, :] * (seg[:, 1, 2:3] - seg[:, 0, 2:3])
-    flat = xy.reshape(-1, 2)
-    hidden = np.zeros(n * 2 * K, bool)
+    the margin) where the polygon is nearer than the leg."""
+    n = g.edges.shape[0]
+    flat = g.xy.reshape(-1, 2)
+    z_leg = g.z_m.reshape(-1)
+    hidden = np.zeros(len(flat), bool)
     for poly in polygons:
         V = np.asarray(poly, dtype=float).reshape(-1, 3)
         if len(V) < 3 or not (V[:, 2] > 1e-6).all():
@@ -951,7 +1017,7 @@ def _polygons_hide(
         area2 = float(np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1]))
         nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * (1.0 if area2 > 0 else -1.0)  # outward normals
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-        inside = ((flat @ nrm.T - np.sum(nrm * hull, axis=1)) < margin).all(axis=1)
+        inside = ((flat @ nrm.T - np.sum(nrm * hull, axis=1)) < g.margin).all(axis=1)
         # Depth of the polygon's plane along each site's ray (x, y, 1).
         e1, e2 = V[1] - V[0], V[2] - V[0]
         pn = np.array(
@@ -959,8 +1025,8 @@ def _polygons_hide(
         )
         with np.errstate(invalid="ignore", divide="ignore"):
             z_poly = (pn @ V[0]) / (flat @ pn[:2] + pn[2])
-        hidden |= inside & (z_poly > 0) & (z_poly < z_leg.reshape(-1))
-    return hidden.reshape(n * 2, K)
+        hidden |= inside & (z_poly > 0) & (z_poly < z_leg)
+    return hidden.reshape(n * 2, -1)
 
 
 def visible_site_mask(
@@ -992,11 +1058,11 @@ def visible_site_mask(
     x = np.asarray(extents_xy, dtype=float).reshape(n, 2, 2, 2)
     K = int(sites_per_edge)
     mask = np.ones((2 * n, K), bool)
-    xy = site_points(e.reshape(-1, 3), x.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+    g = _site_geometry(camera, e, x, seg, trim, K)
     if n >= 2:
-        mask &= _legs_hide(camera, e, x, seg, trim, K, xy)
+        mask &= _legs_hide(g)
     if occluders_cam is not None:
-        mask &= ~_polygons_hide(camera, e, x, seg, trim, K, occluders_cam, xy)
+        mask &= ~_polygons_hide(g, occluders_cam)
     return mask
 
 
@@ -1005,9 +1071,12 @@ class LegEdgeTracker:
 
     Predictions come from the robot model (leg axis segments in the camera frame, e.g.
     ``cam_T_base`` applied to ``robot.leg_segments(T)``) at start-up or re-initialization, and from the
-    last measurement otherwise. A lost edge is first searched again with the full-frame detector
-    (:meth:`EdgeTracker.reacquire`) from its last prediction; if that fails it stays lost: flagged in
-    ``edge_valid`` with zeros in the Measurement (as the simulator's geometric camera does).
+    last measurement otherwise — or, given the model at the current pose each frame
+    (:meth:`follow_model`), from it for the edges lost last frame. A lost edge is first searched again
+    with the full-frame detector (:meth:`EdgeTracker.reacquire`) from its last prediction; if that
+    fails it stays lost: flagged in ``edge_valid`` with zeros in the Measurement (as the simulator's
+    geometric camera does). Which sites a nearer leg hides is predicted from the last model given:
+    only a model of this frame calls an edge out of sight (see :meth:`track`).
 
     Args:
         camera: intrinsics.
@@ -1041,6 +1110,9 @@ class LegEdgeTracker:
         self._edges: np.ndarray | None = None  # (n, 2, 3) last good (or model) edges
         self._extents: np.ndarray | None = None  # (n, 2, 2, 2) normalized extents of each edge
         self._segments: np.ndarray | None = None  # (n, 2, 3) model axis segments, camera frame
+        # The segments were given for this frame (initialize/follow_model since the last track): only
+        # then are their depths current enough to call an edge hidden by a nearer leg out of sight.
+        self._segments_fresh = False
         self._confirmed: np.ndarray | None = None  # (n, 2) the last frame measured this edge
         self.lonely_jump_px = 1.5
         # The full-frame LSD costs ~50 ms at 1024×768: for an edge that stays hidden it runs at most
@@ -1049,33 +1121,29 @@ class LegEdgeTracker:
         self._frames_since_lsd = reacquire_every
         self.last_result: EdgeTrackResult | None = None
 
-    def _occlusion_mask(self) -> np.ndarray | None:
-        """(n·2, K) sites not hidden behind a nearer leg (see :func:`visible_site_mask`)."""
+    def _hidden_masks(
+        self, occluders_cam: Any, edges: np.ndarray | None = None
+    ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """(n·2, K) sites not hidden behind a nearer leg (None with fewer than two legs) and (n·2, K)
+        sites behind one of the planar convex ``occluders_cam`` (None without); see
+        :func:`visible_site_mask`. Sites on ``edges`` (n, 2, 3) (default: the current prediction),
+        depths from ``self._segments``."""
         if self._segments is None or self._edges is None or self._extents is None:
-            return None
-        if self._edges.shape[0] < 2:
-            return None
-        return _legs_hide(
-            self.camera,
-            self._edges,
-            self._extents,
-            self._segments,
-            self.trim,
-            self.tracker.params.sites_per_edge,
-        )
+            return None, None
+        K = self.tracker.params.sites_per_edge
+        e = self._edges if edges is None else edges
+        g = _site_geometry(self.camera, e, self._extents, self._segments, self.trim, K)
+        legs = _legs_hide(g) if e.shape[0] >= 2 else None
+        behind = None if occluders_cam is None else _polygons_hide(g, occluders_cam)
+        return legs, behind
 
-    def _behind_polygons(self, polygons: Any) -> np.ndarray:
-        """(n·2, K) sites behind one of the planar convex ``polygons`` (see :func:`visible_site_mask`)."""
-        assert self._edges is not None and self._extents is not None and self._segments is not None
-        return _polygons_hide(
-            self.camera,
-            self._edges,
-            self._extents,
-            self._segments,
-            self.trim,
-            self.tracker.params.sites_per_edge,
-            polygons,
-        )
+    def _mask_at(self, predicted: np.ndarray, fallback: np.ndarray, occluders_cam: Any) -> np.ndarray:
+        """(n·2, K) the sites not hidden (nearer legs, occluders) with the edges at ``predicted``
+        (n·2, 3; rows with a NaN: at ``fallback``'s)."""
+        p = np.where(np.isfinite(predicted).all(axis=1, keepdims=True), predicted, fallback)
+        legs, behind = self._hidden_masks(occluders_cam, p.reshape(-1, 2, 3))
+        ones = np.ones((p.shape[0], self.tracker.params.sites_per_edge), bool)
+        return (ones if legs is None else legs) & (ones if behind is None else ~behind)
 
     def _widths_px(self, edges: np.ndarray, ext: np.ndarray) -> np.ndarray:
         """(n,) apparent width of each leg, px: distance from the middle of limb 1's extent to limb 2
@@ -1196,19 +1264,51 @@ class LegEdgeTracker:
         """(Re)start from the model: axis segments (n, 2, 3) in the camera frame."""
         self._edges, self._extents = self.predict_from_segments(segments_cam)
         self._segments = np.asarray(segments_cam, dtype=float).reshape(-1, 2, 3).copy()
+        self._segments_fresh = True
         self._confirmed = None
         self._frames_since_lsd = self.reacquire_every
         self.tracker.reset()
 
+    def follow_model(self, segments_cam: Any) -> None:
+        """Take the model at the current pose estimate, axis segments (n, 2, 3) in the camera frame,
+        without restarting: it gives the extents, the prediction of every edge not measured in the
+        last frame (as the loop's own vision predicts lost edges), and the depths that decide which
+        sites a nearer leg hides. The edges measured in the last frame stay their own prediction."""
+        seg = np.asarray(segments_cam, dtype=float).reshape(-1, 2, 3)
+        if self._edges is None or self._edges.shape[0] != seg.shape[0]:
+            self.initialize(seg)
+            return
+        edges, self._extents = self.predict_from_segments(seg)
+        self._segments = seg.copy()
+        self._segments_fresh = True
+        kept = np.zeros(edges.shape[:2], bool) if self._confirmed is None else self._confirmed
+        self._edges = np.where(kept[..., None], self._edges, edges)
+
     def track(
-        self, image: Any, timestamp_s: float, segments_cam: Any = None, *, occluders_cam: Any = None
+        self,
+        image: Any,
+        timestamp_s: float,
+        segments_cam: Any = None,
+        *,
+        occluders_cam: Any = None,
+        model_segments_cam: Any = None,
     ) -> Measurement:
         """Measure the legs in ``image``. ``segments_cam`` (n, 2, 3): a model prediction to start from
         (required on the first call); otherwise the last measurement is the prediction.
         ``occluders_cam``: planar convex polygons ((k, 3) vertices each, camera frame, m) that may hide
-        legs — e.g. the platform plate at its predicted pose; sites behind them are not used."""
+        legs — e.g. the platform plate at its predicted pose; sites behind them are not used.
+        ``model_segments_cam`` (n, 2, 3): the model at the current pose estimate, without restarting
+        (:meth:`follow_model`).
+
+        Which sites a nearer leg hides is judged on the depths of the last model given. Without a
+        model for this frame they are those of the last initialization, which drift as the robot
+        moves: that guess still keeps the search off the sites it predicts hidden, but it no longer
+        decides that an edge is out of sight — a lost edge it calls hidden still gets LSD. Edges
+        behind ``occluders_cam`` (given for every frame) are out of sight either way."""
         if segments_cam is not None:
             self.initialize(segments_cam)
+        elif model_segments_cam is not None:
+            self.follow_model(model_segments_cam)
         if self._edges is None or self._extents is None:
             raise CameraError("leg edge tracker: no prediction yet — initialize from the model first")
         n = self._edges.shape[0]
@@ -1218,10 +1318,12 @@ class LegEdgeTracker:
         # predicted width, so that an edge cannot lock onto the leg's other limb.
         width = self._widths_px(self._edges, self._extents)
         limit = np.repeat(np.clip(0.45 * width, 1.5, self.tracker.params.search_px), 2)
-        mask = self._occlusion_mask()
-        if occluders_cam is not None:
-            behind = self._behind_polygons(occluders_cam)
-            mask = ~behind if mask is None else mask & ~behind
+        legs_mask, behind = self._hidden_masks(occluders_cam)
+        fresh = self._segments_fresh
+        self._segments_fresh = False
+        # ``mask``: the sites searched; ``sight``: the sites known visible, deciding what is out of sight.
+        mask = legs_mask if behind is None else (~behind if legs_mask is None else legs_mask & ~behind)
+        sight = mask if fresh or legs_mask is None else (None if behind is None else ~behind)
         res = self.tracker.track(image, pred, ext, limit_px=limit, site_mask=mask)
         if segments_cam is not None and res.valid.any():
             # From the model the prediction can be px off and tilted; the sub-pixel peak estimate
@@ -1236,13 +1338,22 @@ class LegEdgeTracker:
         if self.use_reacquire and not res.valid.all() and self._frames_since_lsd >= self.reacquire_every:
             lost = ~res.valid & np.all(np.isfinite(pred), axis=1)
             if mask is not None:
-                # An edge the model predicts hidden (behind a nearer leg, the plate) is out of sight:
-                # neither LSD nor a second search could make it pass the checks.
-                lost &= measurable_edges(mask, self.tracker.params)
+                # An edge the model predicts hidden (behind a nearer leg, the plate) or off the frame
+                # is out of sight: neither LSD nor a second search could make it pass the checks.
+                if sight is None:
+                    sight = np.ones_like(mask)
+                lost &= measurable_edges(sight, self.tracker.params, self.tracker.sites_in_image(pred, ext))
             if lost.any():
                 self._frames_since_lsd = 0
                 again = self.tracker.reacquire(
-                    image, np.where(lost[:, None], pred, np.nan), ext, lost, limit_px=limit, site_mask=mask
+                    image,
+                    np.where(lost[:, None], pred, np.nan),
+                    ext,
+                    lost,
+                    limit_px=limit,
+                    site_mask=mask,
+                    sight_mask=sight,
+                    site_mask_at=lambda p: self._mask_at(p, pred, occluders_cam),
                 )
                 for i in np.flatnonzero(lost & again.valid):
                     _copy_row(res, again, int(i))
