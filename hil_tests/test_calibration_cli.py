@@ -101,6 +101,10 @@ def test_record_then_calibrate_from_the_recording(capsys: pytest.CaptureFixture[
             ["calibrate", "--sim", "--method", "pairs", "--robot", "cable_planar", "--truth", "nominal"],
             "redundant",
         ),
+        (
+            ["calibrate", "--sim", "--method", "rough-limits", "--rough-limit-std=-0.001"],
+            "--rough-limit-std: expected a number >= 0",
+        ),
         (["calibrate", "--method", "pairs", "--data", "/nonexistent/rec.json"], "no such file"),
         (["calibrate", "--sim", "--method", "pairs", "--robot", "nope"], "not a shipped robots config"),
     ],
@@ -120,3 +124,27 @@ def test_unknown_method_is_an_argparse_error(capsys: pytest.CaptureFixture[str])
         main(["calibrate", "--sim", "--method", "magic"])
     assert info.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+@needs_real
+def test_rough_limit_prior_enters_the_reported_std_and_the_bias_is_named(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The rough limits' prior σ is the user's to state: a tighter prior gives smaller reported stds, and
+    the data's contradiction of the assumed limits is said in the table output."""
+    stds = {}
+    for prior in ("0.0005", "0.005"):
+        code, out, err = run(
+            capsys, "calibrate", "--sim", "--method", "rough-limits", "--truth", "real", "--frames", "50",
+            "--rough-limit-std", prior, "--json",
+        )  # fmt: skip
+        assert code == 0, err
+        report = json.loads(out)
+        assert report["model_bias"]["prior_std"] == pytest.approx(float(prior))
+        stds[prior] = report["max_std_m"]
+    assert stds["0.0005"] < stds["0.005"]
+    code, out, err = run(
+        capsys, "calibrate", "--sim", "--method", "rough-limits", "--truth", "real", "--frames", "50"
+    )
+    assert code == 0, err
+    assert "contradict the assumed limits" in out

@@ -61,9 +61,20 @@ class CalibrationRun:
 
 
 def solve(
-    recording: LimitRecording | DifferentialRecording, nominal: ParallelRobot, method: str
+    recording: LimitRecording | DifferentialRecording,
+    nominal: ParallelRobot,
+    method: str,
+    *,
+    rough_limit_std: float | None = None,
 ) -> CalibrationResult:
-    """Dispatch to the method's function (see :mod:`methods`, and :mod:`par4` for the Par4)."""
+    """Dispatch to the method's function (see :mod:`methods`, and :mod:`par4` for the Par4).
+
+    ``rough_limit_std``: for ``rough-limits`` only, the prior σ of the assumed limits (m for distance
+    legs, rad for the Par4's stop angles); None = the method's default."""
+    prior: dict[str, float] = {}
+    if rough_limit_std is not None and method == "rough-limits":
+        key = "stop_std_rad" if isinstance(nominal, Par4Robot) else "limit_std_m"
+        prior[key] = float(rough_limit_std)
     if isinstance(nominal, Par4Robot):
         if method not in PAR4_METHODS:
             raise CalibrationError(
@@ -71,7 +82,7 @@ def solve(
             )
         if not isinstance(recording, LimitRecording):
             raise CalibrationError(f"{method}: needs a limit recording")
-        return PAR4_LIMIT_METHODS[method](recording, nominal)
+        return PAR4_LIMIT_METHODS[method](recording, nominal, **prior)
     if not isinstance(nominal, DistanceLegRobot):
         raise CalibrationError(_unsupported(nominal))
     if method == "differential":
@@ -82,6 +93,8 @@ def solve(
         raise CalibrationError(f"unknown method {method!r} (expected one of {', '.join(METHODS)})")
     if not isinstance(recording, LimitRecording):
         raise CalibrationError(f"{method}: needs a limit recording")
+    if prior:
+        return calibrate_rough_limits(recording, nominal, **prior)
     return LIMIT_METHODS[method](recording, nominal)
 
 
@@ -199,6 +212,7 @@ def run_calibration(
     out_path: Path | None = None,
     progress: Progress | None = None,
     levels: int = DEFAULT_LEVELS,
+    rough_limit_std: float | None = None,
 ) -> CalibrationRun:
     """Record (simulated, or read from ``data_path``), solve with ``method``, and report.
 
@@ -206,9 +220,12 @@ def run_calibration(
     and, in simulation, ``max_error_vs_truth_m``) and more (skipped configurations, conditioning, the
     error of the nominal model for comparison, where the calibrated file went; for the Par4 what A and B
     mean, ``A_meaning`` / ``B_meaning``). ``truth`` defaults to :func:`default_truth`; ``levels`` is the
-    Par4 procedure's joint values per arm (see :func:`~jointfree.control.calibration.par4.true_par4_configurations`).
+    Par4 procedure's joint values per arm (see :func:`~jointfree.control.calibration.par4.true_par4_configurations`);
+    ``rough_limit_std`` the rough limits' prior σ (see :func:`solve`).
     """
     _check_arguments(nominal, method, frames, pose_noise, levels)
+    if rough_limit_std is not None and not (rough_limit_std >= 0 and np.isfinite(rough_limit_std)):
+        raise CalibrationError(f"--rough-limit-std must be a finite number >= 0, got {rough_limit_std}")
     truth = default_truth(nominal) if truth is None else truth
     is_par4 = isinstance(nominal, Par4Robot)
     truth_model: Truth | None = None
@@ -256,7 +273,7 @@ def run_calibration(
         )
     if record_path is not None and isinstance(recording, LimitRecording):
         recording.save(record_path)
-    result = solve(recording, nominal, method)
+    result = solve(recording, nominal, method, rough_limit_std=rough_limit_std)
     report: dict[str, Any] = {
         "method": method,
         "robot": nominal.name,

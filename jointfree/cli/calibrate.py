@@ -19,6 +19,7 @@ Par4 (no measured Par4 geometry exists).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -79,6 +80,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=DEFAULT_FRAMES,
         help=f"camera frames averaged per pose (default {DEFAULT_FRAMES})",
     )
+    p.add_argument(
+        "--rough-limit-std",
+        type=float,
+        default=None,
+        help="rough-limits: how far the assumed limits may be off (prior std; m for the hexapod's leg "
+        "lengths, rad for the Par4's stop angles; default 0.003), counted in the reported stds",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
     p.add_argument("--data", type=Path, help="calibrate from a recorded limit recording (JSON) instead")
     p.add_argument("--record", type=Path, help="save the (simulated) limit recording to this JSON file")
@@ -97,6 +105,12 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError("command line", "--frames", f"expected an integer >= 1, got {args.frames}")
     if args.levels < 2:
         raise ConfigError("command line", "--levels", f"expected an integer >= 2, got {args.levels}")
+    if args.rough_limit_std is not None and not (
+        args.rough_limit_std >= 0 and math.isfinite(args.rough_limit_std)
+    ):
+        raise ConfigError(
+            "command line", "--rough-limit-std", f"expected a number >= 0, got {args.rough_limit_std}"
+        )
     robot = load_robot(args.robot)
     console = Console(stderr=True)
     with Progress(
@@ -128,6 +142,7 @@ def _run(args: argparse.Namespace) -> int:
             out_path=args.out,
             progress=progress,
             levels=args.levels,
+            rough_limit_std=args.rough_limit_std,
         )
     report = run.report
     if args.json:
@@ -169,6 +184,12 @@ def _run(args: argparse.Namespace) -> int:
         out.print(
             f"largest error vs truth {1e3 * report['max_error_vs_truth_m']:.3f} mm "
             f"(nominal model: {1e3 * report['nominal_max_error_vs_truth_m']:.3f} mm)"
+        )
+    bias = report.get("model_bias")
+    if bias and bias.get("flagged"):
+        out.print(
+            f"the data contradict the assumed limits of legs {', '.join(map(str, bias['flagged_legs']))} "
+            f"(p < {bias['p_value_threshold']:g}): rough-limits is biased there; use pairs"
         )
     if "out" in report:
         out.print(f"calibrated robot written to {report['out']}")
