@@ -13,6 +13,7 @@ twist, q̇, error and condition numbers to ~1e-9 relative, and stop for the same
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -43,6 +44,7 @@ from jointfree.errors import JointfreeError
 from jointfree.robots import load_robot
 from jointfree.vision.camera_setup import default_camera_setup
 from jointfree.vision.features import Measurement
+from jointfree.vision.lines import lines_from_edges
 
 ROBOTS = ("gough_stewart", "par4", "five_bar", "prrrp", "cable_planar")
 
@@ -114,18 +116,27 @@ class StraightforwardLaw:
                     J.append(L)
         return s, J
 
+    def leg_line(self, m: Measurement, i: int, both: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Leg i's measured (u, h): given, or from its two edges (zeros, unused, when one is lost)."""
+        if m.directions is not None and (m.moments is not None or m.edges is None):
+            return np.asarray(m.directions[i]), np.asarray(m.moments[i]) if m.moments is not None else None
+        assert m.edges is not None
+        if not both:
+            return np.zeros(3), np.zeros(3)
+        u, h = lines_from_edges(np.asarray(m.edges[i : i + 1], dtype=float), self.robot.leg_radius_m)
+        return u[0], h[0]
+
     def measured(self, m: Measurement, kind: str) -> tuple[list[np.ndarray], list[bool]]:
         s: list[np.ndarray] = []
         ok: list[bool] = []
         for i in self.legs:
             both = bool(m.edge_valid is None or np.all(m.edge_valid[i]))
             if kind == "directions":
-                assert m.directions is not None
-                s.append(np.asarray(m.directions[i]))
+                s.append(self.leg_line(m, i, both)[0])
                 ok.append(both)
             elif kind == "lines":
-                assert m.directions is not None and m.moments is not None
-                s += [np.asarray(m.directions[i]), np.asarray(m.moments[i])]
+                u, h = self.leg_line(m, i, both)
+                s += [u, h]
                 ok += [both, both]
             else:
                 assert m.edges is not None
@@ -166,6 +177,9 @@ class StraightforwardLaw:
         return T, J
 
     def compute(self, m: Measurement) -> dict[str, Any]:
+        arrays = (m.cam_T_pattern, m.edges, m.directions, m.moments)
+        if not all(np.all(np.isfinite(a)) for a in arrays if a is not None):
+            return {"stop": "bad_measurement"}
         try:
             return self._compute(m)
         except RuntimeError as exc:
@@ -187,6 +201,8 @@ class StraightforwardLaw:
         else:
             kind = self.kind()
             s_meas, ok = self.measured(m, kind)
+            if 3 * sum(ok) < robot.dof or not any(ok):
+                return {"stop": "tracking_lost"}
             if self.name == "leg-direction" and (m.moments is not None or m.edges is not None):
                 T, J_lines = self.estimate(m, "lines")  # LegDirectionLaw(pose_from="auto")
                 J = J_lines[0::2]
@@ -279,6 +295,67 @@ def test_each_law_matches_the_straightforward_way(
         np.testing.assert_allclose(
             np.array(got[key]), w, rtol=0, atol=1e-9 * float(np.max(np.abs(w))), err_msg=key
         )
+
+
+def _lose(m: Measurement, lost: tuple[int, ...], fill: float, edges_only: bool) -> Measurement:
+    """``m`` with edges lost (``lost``: a leg, or a leg and an edge) as the edge tracker hands them
+    over: flagged in ``edge_valid``, their data (and the lines of every leg with a lost edge) ``fill``."""
+    assert m.edges is not None and m.directions is not None and m.moments is not None
+    valid = np.ones(m.edges.shape[:2], dtype=bool) if m.edge_valid is None else m.edge_valid.copy()
+    valid[lost] = False
+    both = valid.all(axis=1)[:, None]
+    return dataclasses.replace(
+        m,
+        edges=np.where(valid[..., None], m.edges, fill),
+        edge_valid=valid,
+        directions=None if edges_only else np.where(both, m.directions, fill),
+        moments=None if edges_only else np.where(both, m.moments, fill),
+    )
+
+
+@pytest.mark.parametrize(
+    "variant", ["zeroed", "zeroed-edges-only", "nan"], ids=["zeroed", "edges-only", "nan"]
+)
+@pytest.mark.parametrize(("robot_name", "law_name", "options"), [c for c in _cases() if c[1] != "pose"])
+def test_each_leg_law_matches_the_straightforward_way_with_lost_edges_and_legs(
+    robot_name: str, law_name: str, options: dict[str, Any], variant: str
+) -> None:
+    """The masked paths (valid rows, ``_edges_valid``, the stand-ins of lost legs' edges): frames lose
+    edge 2 of the first leg, or the whole last leg (of the robot, observed or not), or nothing, in
+    turn; the rest as in the test above. NaN-filled losses stop every law as a bad measurement."""
+    robot = load_robot(robot_name)
+    setup = default_camera_setup(robot)
+    opts = dict(options)
+    if opts.get("image_K") == "camera":
+        opts["image_K"] = setup.model.K
+    opts["initial_guess_T"] = robot.home_T @ pose_from_rotvec(np.full(3, 1e-3), np.zeros(3))
+    try:
+        law = make_law(law_name, robot, setup, robot.home_T, gain=2.0, **opts)
+    except JointfreeError:
+        pytest.skip(f"{law_name} cannot control {robot_name} (refused at construction, tested elsewhere)")
+    ref = StraightforwardLaw(law)
+    fill = math.nan if variant == "nan" else 0.0
+    losses: list[tuple[int, ...] | None] = [None, (0, 1), (robot.n_legs - 1,)]
+    frames = []
+    for k, m in enumerate(_frames(robot, setup, noisy=False, n=9)):
+        lost = losses[k % 3]
+        frames.append(m if lost is None else _lose(m, lost, fill, variant == "zeroed-edges-only"))
+    got: list[np.ndarray] = []
+    want: list[np.ndarray] = []
+    stops: set[str | None] = set()
+    for m in frames + frames[::-1]:
+        ours, theirs = law.compute(m), ref.compute(m)
+        assert ours.stop_reason == theirs["stop"], (ours.stop_message, theirs["stop"])
+        stops.add(theirs["stop"])
+        if theirs["stop"] is None:
+            got.append(ours.qdot)
+            want.append(theirs["qdot"])
+            assert ours.cond_interaction == pytest.approx(theirs["cond_n"], rel=1e-7)
+    if variant == "nan":
+        assert "bad_measurement" in stops
+    w = np.array(want)
+    assert w.size, "no frame commanded motion"
+    np.testing.assert_allclose(np.array(got), w, rtol=0, atol=1e-9 * float(np.max(np.abs(w))))
 
 
 # -- the kernels one by one ------------------------------------------------------------------------

@@ -169,6 +169,13 @@ def test_par4_float_ikm_equals_the_numpy_formula_and_raises_like_it() -> None:
         np.testing.assert_allclose(robot.ikm(T), _par4_ikm_numpy(robot, T), atol=1e-13)
         st = robot.chains(T)
         assert st.theta == pytest.approx(robot.nacelle_angle(T), abs=1e-15)
+        # the named arm fields are what they say: x_p0i, y_p0i of q (eq 41), N_i − A_0i
+        q = np.array([arm.q for arm in st.arms])
+        x_p0, y_p0 = robot.arm_directions(q)  # type: ignore[attr-defined]
+        np.testing.assert_allclose([arm.x_p0 for arm in st.arms], x_p0, atol=1e-15)
+        np.testing.assert_allclose([arm.y_p0 for arm in st.arms], y_p0, atol=1e-15)
+        p = robot.nacelle_points(T) - robot.motor_points_m  # type: ignore[attr-defined]
+        np.testing.assert_allclose([arm.p for arm in st.arms], p, atol=1e-15)
     far = robot.home_T.copy()
     far[2, 3] -= 10.0  # 10 m below: no arm reaches
     with pytest.raises(KinematicsError, match="out of reach of chain"):

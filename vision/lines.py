@@ -22,11 +22,13 @@ The edge interaction matrices of the control laws (paper 001 eqs 27–32) live w
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from jointfree.vision.camera_model import CameraModel
+if TYPE_CHECKING:  # annotations only: control imports this module and needs no OpenCV
+    from jointfree.vision.camera_model import CameraModel
 
 
 class BinormalizedLine(NamedTuple):
@@ -45,12 +47,19 @@ def _vec3(a: Any, name: str) -> np.ndarray:
     return arr
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (..., 3) arrays — ``np.cross`` without its axis handling, which costs
-    more than the product itself on the few legs of a robot (these run every camera frame)."""
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product a × b of (..., 3) arrays (broadcasting) — ``np.cross`` without its axis
+    handling, which costs more than the product itself on the few legs of a robot (these run every
+    camera frame). The one array cross product of vision and control (control.laws imports it)."""
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def cross3(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    """a × b of two single 3-vectors as Python floats: :func:`cross_rows` for the per-frame kernels
+    that work on Python floats (control.laws.fastpath), where even one numpy call costs more."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -63,7 +72,7 @@ def plucker_from_points(P_start: Any, P_end: Any) -> tuple[np.ndarray, np.ndarra
     a = _vec3(P_start, "P_start")
     b = _vec3(P_end, "P_end")
     u = _unit(b - a)
-    return u, _cross(a, u)
+    return u, cross_rows(a, u)
 
 
 def binormalized(u: Any, h: Any) -> BinormalizedLine:
@@ -87,7 +96,7 @@ def transform_lines(a_T_b: Any, u_b: Any, h_b: Any) -> tuple[np.ndarray, np.ndar
     T = np.asarray(a_T_b, dtype=float)
     R, t = T[:3, :3], T[:3, 3]
     u_a = _vec3(u_b, "u_b") @ R.T
-    h_a = _vec3(h_b, "h_b") @ R.T + _cross(t, u_a)
+    h_a = _vec3(h_b, "h_b") @ R.T + cross_rows(t, u_a)
     return u_a, h_a
 
 
@@ -106,7 +115,7 @@ def limb_normals(u: Any, h: Any, radius_m: Any) -> np.ndarray:
         hn = h_ / d[..., None]
         sin_t = R / d
         cos_t = np.sqrt(1.0 - sin_t**2)  # = sqrt(h² − R²)/h
-    w = _cross(u_, hn)
+    w = cross_rows(u_, hn)
     n1 = -cos_t[..., None] * hn - sin_t[..., None] * w
     n2 = +cos_t[..., None] * hn - sin_t[..., None] * w
     out = np.stack([n1, n2], axis=-2)
@@ -118,7 +127,7 @@ def limb_normals(u: Any, h: Any, radius_m: Any) -> np.ndarray:
 def limb_normals_from_axis(point_m: Any, direction: Any, radius_m: Any) -> np.ndarray:
     """Same as :func:`limb_normals` from an axis point (n, 3) and direction (n, 3), same frame."""
     u = _unit(_vec3(direction, "direction"))
-    return limb_normals(u, _cross(_vec3(point_m, "point_m"), u), radius_m)
+    return limb_normals(u, cross_rows(_vec3(point_m, "point_m"), u), radius_m)
 
 
 def limb_segments(P_start: Any, P_end: Any, radius_m: Any) -> np.ndarray:
@@ -139,7 +148,7 @@ def limb_segments(P_start: Any, P_end: Any, radius_m: Any) -> np.ndarray:
 def direction_from_edges(edges: Any) -> np.ndarray:
     """Leg directions from two edges (paper 003 eq 8): (n, 2, 3) → (n, 3) u = n¹ × n² / ‖·‖."""
     e = _vec3(edges, "edges")
-    return _unit(_cross(e[..., 0, :], e[..., 1, :]))
+    return _unit(cross_rows(e[..., 0, :], e[..., 1, :]))
 
 
 def closest_point_from_edges(edges: Any, radius_m: Any) -> np.ndarray:
@@ -160,13 +169,13 @@ def closest_point_from_edges(edges: Any, radius_m: Any) -> np.ndarray:
 
 def moment_from_edges(edges: Any, radius_m: Any) -> np.ndarray:
     """Plücker moments h = D × u of the leg axes from their edges (paper 003 eq 12): (n, 2, 3) → (n, 3), m."""
-    return _cross(closest_point_from_edges(edges, radius_m), direction_from_edges(edges))
+    return cross_rows(closest_point_from_edges(edges, radius_m), direction_from_edges(edges))
 
 
 def lines_from_edges(edges: Any, radius_m: Any) -> tuple[np.ndarray, np.ndarray]:
     """(u, h) of each leg axis from its two edges: (n, 2, 3) → ((n, 3), (n, 3))."""
     u = direction_from_edges(edges)
-    return u, _cross(closest_point_from_edges(edges, radius_m), u)
+    return u, cross_rows(closest_point_from_edges(edges, radius_m), u)
 
 
 def edge_constraints(edges: Any, u: Any, axis_point_m: Any, radius_m: Any) -> np.ndarray:
@@ -207,7 +216,7 @@ def angle_between_normals(n_a: Any, n_b: Any) -> np.ndarray:
     """Angle (rad) between unit normals, (..., 3) each → (...,), sign-sensitive (0 for equal, π for opposite)."""
     a = _unit(np.asarray(n_a, dtype=float))
     b = _unit(np.asarray(n_b, dtype=float))
-    return np.arctan2(np.linalg.norm(_cross(a, b), axis=-1), np.sum(a * b, axis=-1))
+    return np.arctan2(np.linalg.norm(cross_rows(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
 def line_distance_px(camera: CameraModel, n_a: Any, n_b: Any) -> np.ndarray:

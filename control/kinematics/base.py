@@ -15,6 +15,7 @@ Conventions (one place for all of them):
 
 from __future__ import annotations
 
+import math
 import struct
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -49,6 +50,19 @@ def pack(values: Sequence[float], shape: tuple[int, ...] | None = None) -> np.nd
     out = np.empty(n if shape is None else shape)
     packer.pack_into(out, 0, *values)  # type: ignore[arg-type]  # ndarray is a writable buffer; stubs lack __buffer__
     return out
+
+
+def require_finite(robot_name: str, what: str, values: Sequence[float]) -> None:
+    """Raise KinematicsError naming a non-finite ``what`` (a pose, a point) when one of ``values``
+    (Python floats) is NaN or ±inf — before a model turns it into a misleading "out of reach".
+
+    One sum: NaN and inf propagate through it (inf − inf is NaN); a sum that overflows from finite
+    values is re-checked one by one."""
+    if math.isfinite(sum(values)) or all(map(math.isfinite, values)):
+        return
+    bad = sum(not math.isfinite(v) for v in values)
+    shown = ", ".join(f"{v:.4g}" for v in values) if len(values) <= 4 else f"{bad} of {len(values)} entries"
+    raise KinematicsError(f"{robot_name}: non-finite {what} ({shown} NaN or inf): no kinematics there")
 
 
 def skew(v: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from jointfree.config import Section
-from jointfree.control.kinematics.base import ParallelRobot, pack
+from jointfree.control.kinematics.base import ParallelRobot, pack, require_finite
 from jointfree.errors import KinematicsError
 
 SPATIAL_AXES = (0, 1, 2, 3, 4, 5)
@@ -45,7 +45,10 @@ class DistanceLegRobot(ParallelRobot):
         return (self.platform_joints_m @ T[:3, :3].T) + T[:3, 3] - self.base_joints_m
 
     def ikm(self, T: np.ndarray) -> np.ndarray:
-        return np.linalg.norm(self.leg_vectors(T), axis=1)
+        q = np.linalg.norm(self.leg_vectors(T), axis=1)
+        if not math.isfinite(float(np.sum(q))):  # every pose entry reaches every leg's length
+            require_finite(self.name, "pose", T[:3].ravel().tolist())
+        return q
 
     def dinv(self, T: np.ndarray) -> np.ndarray:
         """Rows [u_mᵀ, (B_i × u_m)ᵀ] over ``twist_axes``, u_m = Rᵀ(R·B_i + t − A_i)/q_i (mobile frame).
@@ -54,15 +57,16 @@ class DistanceLegRobot(ParallelRobot):
         numpy calls on (n, 3) arrays cost more than the few dozen multiplications per leg."""
         (r00, r01, r02, t0), (r10, r11, r12, t1), (r20, r21, r22, t2) = T[:3].tolist()
         axes = self.twist_axes
-        spatial = axes == SPATIAL_AXES
+        spatial = tuple(axes) == SPATIAL_AXES
         rows: list[float] = []
         for (b0, b1, b2), (a0, a1, a2) in zip(self.platform_joints_m.tolist(), self.base_joints_m.tolist()):
             d0 = r00 * b0 + r01 * b1 + r02 * b2 + t0 - a0
             d1 = r10 * b0 + r11 * b1 + r12 * b2 + t1 - a1
             d2 = r20 * b0 + r21 * b1 + r22 * b2 + t2 - a2
             q = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if q < 1e-9:
-                raise KinematicsError(f"{self.name}: a leg has zero length, D_inv undefined")
+            if not 1e-9 <= q < math.inf:  # NaN too: every pose entry reaches every leg's length
+                require_finite(self.name, "pose", T[:3].ravel().tolist())
+                raise KinematicsError(f"{self.name}: a leg has zero (or overflowing) length, D_inv undefined")
             m0 = (r00 * d0 + r10 * d1 + r20 * d2) / q  # Rᵀ u: the leg direction in the mobile frame
             m1 = (r01 * d0 + r11 * d1 + r21 * d2) / q
             m2 = (r02 * d0 + r12 * d1 + r22 * d2) / q

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jointfree.config import Section
+from jointfree.control.kinematics.base import require_finite
 from jointfree.control.kinematics.config_helpers import (
     check_home,
     read_joint_limits,
@@ -77,6 +78,7 @@ class FiveBarRobot(PlanarTwoLegRobot):
 
     def ikm_xy(self, x: float, y: float) -> tuple[float, float]:
         """Eq 17 per leg on Python floats (the working mode picks the root), wrapped to (−π, π]."""
+        require_finite(self.name, "end-effector point C", (x, y))
         q: list[float] = []
         discs: list[float] = []
         for delta, l1, l2, sign in zip(

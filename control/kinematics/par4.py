@@ -36,12 +36,47 @@ from typing import NamedTuple
 import numpy as np
 
 from jointfree.config import Section
-from jointfree.control.kinematics.base import ParallelRobot, pack
+from jointfree.control.kinematics.base import ParallelRobot, pack, require_finite
 from jointfree.control.kinematics.config_helpers import check_home, read_joint_limits
 from jointfree.errors import KinematicsError
 
 PAR4_AXES = (0, 1, 2, 5)
 ROD_CHAINS = (0, 1)  # chains 1 and 2 hang on the rod's far end D_21 (0-based indices)
+
+
+class Par4Arm(NamedTuple):
+    """One chain's arm at a pose (IKM, eq 40), on Python floats; fixed frame.
+
+    The arm direction is x_p0i = cos q·r̂_i − sin q·ẑ and its derivative y_p0i = −sin q·r̂_i − cos q·ẑ,
+    with r̂_i = (cos ψ_i, sin ψ_i, 0): :attr:`x_p0` and :attr:`y_p0`.
+
+    Attributes:
+        q: arm angle, rad (0 horizontal, positive down). cos_q, sin_q: its cosine and sine.
+        cos_psi, sin_psi: of the motor azimuth ψ_i.
+        p: N_i − A_0i (m), from the motor to the forearm's nacelle end.
+    """
+
+    q: float
+    cos_q: float
+    sin_q: float
+    cos_psi: float
+    sin_psi: float
+    p: tuple[float, float, float]
+
+    @property
+    def x_p0(self) -> tuple[float, float, float]:
+        """x_p0i, the unit arm direction."""
+        return (self.cos_q * self.cos_psi, self.cos_q * self.sin_psi, -self.sin_q)
+
+    @property
+    def y_p0(self) -> tuple[float, float, float]:
+        """y_p0i = d x_p0i / dq."""
+        return (-self.sin_q * self.cos_psi, -self.sin_q * self.sin_psi, -self.cos_q)
+
+
+# Par4Arm(...) goes through the NamedTuple's Python-level __new__ (≈ 0.37 µs; chains builds four per
+# call, several calls per control cycle); tuple.__new__ on the same six fields in order costs 0.16 µs.
+_new_arm = tuple.__new__
 
 
 class Par4Chains(NamedTuple):
@@ -50,13 +85,13 @@ class Par4Chains(NamedTuple):
     Attributes:
         theta: nacelle rod angle θ, rad. rod: E D_21 = R_z(θ)·e (fixed frame, m), for chains 1 and 2.
         rotation: the pose's rotation matrix rows.
-        arms: per chain (q, x_p0i (3), y_p0i (3), N_i (3), N_i − A_0i (3), cos ψ_i, sin ψ_i).
+        arms: the four chains' arms.
     """
 
     theta: float
     rod: tuple[float, float, float]
     rotation: tuple[tuple[float, float, float], ...]
-    arms: list[tuple[float, ...]]
+    arms: list[Par4Arm]
 
 
 @dataclass(kw_only=True)
@@ -149,7 +184,10 @@ class Par4Robot(ParallelRobot):
 
         The models (IKM, D_inv, the laws' leg lines) run every control cycle on four chains: numpy
         calls on (4, 3) arrays would cost more than the arithmetic."""
-        (r00, r01, r02, ex), (r10, r11, r12, ey), (r20, r21, r22, ez) = T[:3].tolist()
+        top = T[:3].tolist()
+        (r00, r01, r02, ex), (r10, r11, r12, ey), (r20, r21, r22, ez) = top
+        # NaN would pass every range test below unnoticed (or fail as a misleading "out of reach")
+        require_finite(self.name, "pose", top[0] + top[1] + top[2])
         theta = self._theta(r00, r10, max(abs(r02), abs(r12), abs(r20), abs(r21)))
         c, s = math.cos(theta), math.sin(theta)
         e0, e1, e2 = self.rod_m.tolist()
@@ -157,7 +195,7 @@ class Par4Robot(ParallelRobot):
         l, L = self.arm_length_m, self.forearm_length_m
         l2_L2 = l * l - L * L
         elbow = self.elbow
-        arms: list[tuple[float, ...]] = []
+        arms: list[Par4Arm] = []
         ratios: list[float] = []
         for i, ((a0, a1, a2), (c0, c1, c2), psi) in enumerate(
             zip(self.motor_points_m.tolist(), self.attachments_m.tolist(), self.motor_angles_rad.tolist())
@@ -175,9 +213,7 @@ class Par4Robot(ParallelRobot):
                 continue
             # p_r cos q − p_z sin q = ρ cos(q + γ) = K
             q = -math.atan2(p2, p_r) + elbow * math.acos(ratio)
-            cq, sq = math.cos(q), math.sin(q)
-            # x_p0i = cos q r̂ − sin q ẑ, y_p0i = −sin q r̂ − cos q ẑ
-            arms.append((q, cq * cr, cq * sr, -sq, -sq * cr, -sq * sr, -cq, n0, n1, n2, p0, p1, p2, cr, sr))
+            arms.append(_new_arm(Par4Arm, (q, math.cos(q), math.sin(q), cr, sr, (p0, p1, p2))))
         if len(arms) < 4:
             leg = int(np.argmax(np.abs(ratios))) + 1
             raise KinematicsError(
@@ -189,7 +225,7 @@ class Par4Robot(ParallelRobot):
 
     # -- models -----------------------------------------------------------------------------------
     def ikm(self, T: np.ndarray) -> np.ndarray:
-        return np.array([arm[0] for arm in self.chains(T).arms])
+        return np.array([arm.q for arm in self.chains(T).arms])
 
     def observed_bars(self, T: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
         """(4, 2, 3): [A¹_1i, A¹_2i], the observed forearm bars, fixed frame."""
@@ -206,7 +242,12 @@ class Par4Robot(ParallelRobot):
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = st.rotation
         l, inv_L, kappa = self.arm_length_m, 1.0 / self.forearm_length_m, self.amplification
         rows: list[float] = []
-        for i, (_, x0, x1, x2, y0, y1, y2, _, _, _, p0, p1, p2, _, _) in enumerate(st.arms):
+        for i, arm in enumerate(st.arms):
+            # x_p0i, y_p0i inline (not the properties: a Python call each, this runs every cycle)
+            cq, sq, cr, sr = arm.cos_q, arm.sin_q, arm.cos_psi, arm.sin_psi
+            p0, p1, p2 = arm.p
+            x0, x1, x2 = cq * cr, cq * sr, -sq
+            y0, y1, y2 = -sq * cr, -sq * sr, -cq
             u0, u1, u2 = (p0 - l * x0) * inv_L, (p1 - l * x1) * inv_L, (p2 - l * x2) * inv_L
             denom = -l * (u0 * y0 + u1 * y1 + u2 * y2)  # u_iᵀ G_1i, G_1i = −l y_p0i
             if abs(denom) < 1e-12:

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from jointfree.control.kinematics.base import FkResult, ParallelRobot, pack
+from jointfree.control.kinematics.base import FkResult, ParallelRobot, pack, require_finite
 from jointfree.errors import KinematicsError
 
 PLANAR_XY_AXES = (0, 1)
@@ -101,7 +101,9 @@ class PlanarTwoLegRobot(ParallelRobot):
     ) -> tuple[tuple[float, float], tuple[tuple[float, float, float, float], ...], float, float]:
         """((q_1, q_2), per leg (B_x, B_y, B'_x, B'_y), C_x, C_y) at a pose, on Python floats, after the
         assembly-mode check of :meth:`ikm` (what D_inv and the laws' leg lines need every cycle)."""
-        cx, cy = T[0, 3].item(), T[1, 3].item()
+        (m00, m01, _, cx), (m10, m11, _, cy) = T[:2].tolist()
+        # the rotation's plane block feeds D_inv and the laws' leg lines; ikm_xy checks C itself
+        require_finite(self.name, "pose rotation", (m00, m01, m10, m11))
         q = self.ikm_xy(cx, cy)
         legs = self.proximal_xy(*q)
         (b1x, b1y, _, _), (b2x, b2y, _, _) = legs

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from jointfree.config import Section
+from jointfree.control.kinematics.base import require_finite
 from jointfree.control.kinematics.config_helpers import (
     check_home,
     read_joint_limits,
@@ -70,6 +71,7 @@ class PrrrpRobot(PlanarTwoLegRobot):
 
     def ikm_xy(self, x: float, y: float) -> tuple[float, float]:
         """q_i = eᵀd_i + s_i √((eᵀd_i)² − |d_i|² + l_i²), d_i = C − O_i, on Python floats."""
+        require_finite(self.name, "end-effector point C", (x, y))
         ex, ey = self.rail_direction.tolist()
         q: list[float] = []
         discs: list[float] = []

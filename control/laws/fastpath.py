@@ -31,13 +31,14 @@ from typing import Literal
 import numpy as np
 from scipy.linalg import lapack
 
-from jointfree.control.kinematics.base import ParallelRobot, pack
+from jointfree.control.kinematics.base import ParallelRobot, pack, require_finite
 from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.control.kinematics.par4 import ROD_CHAINS, Par4Robot
 from jointfree.control.kinematics.planar_two_leg import PlanarTwoLegRobot
 from jointfree.errors import KinematicsError
+from jointfree.vision.lines import cross3, cross_rows
 
-# Levi-Civita ε_ijk: (a × b)_i = ε_ijk a_j b_k, and [a]× = ε_ijk a_j (one einsum or one matmul).
+# Levi-Civita ε_ijk: [a]×_ik = ε_ijk a_j (one matmul).
 EPS3 = np.zeros((3, 3, 3))
 EPS3[0, 1, 2] = EPS3[1, 2, 0] = EPS3[2, 0, 1] = 1.0
 EPS3[0, 2, 1] = EPS3[2, 1, 0] = EPS3[1, 0, 2] = -1.0
@@ -47,11 +48,6 @@ _I3 = np.eye(3)
 # Cholesky is used for a Gauss–Newton step only when cond(NᵀN) ≤ this bound, proven below; the
 # pseudo-inverse drops directions under 1e-12 of the largest eigenvalue, far beyond it.
 _CHOLESKY_COND_MAX = 1e10
-
-
-def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a × b for row-stacked 3-vectors (..., 3) (one einsum; ``np.cross`` costs ~10 calls)."""
-    return np.einsum("ijk,...j,...k->...i", EPS3, a, b)
 
 
 def skew(a: np.ndarray) -> np.ndarray:
@@ -84,16 +80,27 @@ def _eig_solve(N: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, float]:
     return np.dot(V, np.where(keep, g / np.where(keep, w, 1.0), 0.0)), cond
 
 
-def _solve2(N: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """Two columns: NᵀN = [[p, r], [r, s]] in closed form — λmax = (p+s)/2 + √(((p−s)/2)² + r²),
-    λmin = det/λmax (no cancellation) — or None when not well conditioned (see above)."""
+def _gram2(N: np.ndarray, eig_ratio: float) -> tuple[float, float, float, float, float] | None:
+    """Two columns: (cond(N), p, r, s, det) of NᵀN = [[p, r], [r, s]] in closed form — λmax =
+    (p+s)/2 + √(((p−s)/2)² + r²), λmin = det/λmax (no cancellation), cond(N) = √(λmax/λmin) =
+    λmax/√det — or None unless λmin > ``eig_ratio``·λmax (then the caller takes its exact path)."""
     (p, r), (_, s) = np.dot(N.T, N).tolist()
-    b0, b1 = np.dot(e, N).tolist()
     lmax = 0.5 * (p + s) + math.hypot(0.5 * (p - s), r)
     det = p * s - r * r
-    if not (lmax > 0 and det > _DIRECT_SOLVE_EIG_RATIO * lmax * lmax):
+    if not (lmax > 0 and det > eig_ratio * lmax * lmax):
         return None
-    return pack(((s * b0 - r * b1) / det, (p * b1 - r * b0) / det)), lmax / math.sqrt(det)
+    return lmax / math.sqrt(det), p, r, s, det
+
+
+def _solve2(N: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Two columns: (N⁺e, cond(N)) by Cramer's rule on NᵀN (:func:`_gram2`), or None when not well
+    conditioned (see above)."""
+    g = _gram2(N, _DIRECT_SOLVE_EIG_RATIO)
+    if g is None:
+        return None
+    cond, p, r, s, det = g
+    b0, b1 = np.dot(e, N).tolist()
+    return pack(((s * b0 - r * b1) / det, (p * b1 - r * b0) / det)), cond
 
 
 def lsq_twist(N: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, float]:
@@ -163,12 +170,8 @@ def gram_cond(D: np.ndarray) -> float:
     """cond(D) of a (n, m) matrix, n ≥ m, as :func:`matrix_cond` to ≲ 1e-11 relative, cheaper: from
     the eigenvalues of the small DᵀD (two columns: closed form), the singular values when ill-conditioned."""
     if D.shape[1] == 2:
-        (p, r), (_, s) = np.dot(D.T, D).tolist()
-        lmax = 0.5 * (p + s) + math.hypot(0.5 * (p - s), r)
-        det = p * s - r * r
-        if lmax > 0 and det > _GRAM_COND_EIG_RATIO * lmax * lmax:
-            return lmax / math.sqrt(det)
-        return matrix_cond(D)
+        g = _gram2(D, _GRAM_COND_EIG_RATIO)
+        return g[0] if g is not None else matrix_cond(D)
     w = lapack.dsyevd(np.dot(D.T, D), compute_v=0, lower=1)[0]
     wmax, wmin = float(w[-1]), float(w[0])
     if wmax > 0 and wmin > _GRAM_COND_EIG_RATIO * wmax:
@@ -352,7 +355,7 @@ class CameraLegModel:
         R, t = self.R_cb, self.t_cb
         u_c = u @ R.T
         Mu_c = np.matmul(R, Mu)
-        h_c = h @ R.T + cross(t, u_c)
+        h_c = h @ R.T + cross_rows(t, u_c)
         Mh_c = np.matmul(R, Mh) + np.matmul(skew(t), Mu_c)
         return np.concatenate([u_c, h_c], axis=1).ravel().tolist(), np.concatenate([Mu_c, Mh_c], axis=1)
 
@@ -370,8 +373,9 @@ class CameraLegModel:
             d1 = r10 * b0 + r11 * b1 + r12 * b2 + t1 - a1
             d2 = r20 * b0 + r21 * b1 + r22 * b2 + t2 - a2
             q2 = d0 * d0 + d1 * d1 + d2 * d2
-            if q2 < 1e-18:
-                raise KinematicsError(f"{self.robot.name}: a leg has zero length")
+            if not 1e-18 <= q2 < math.inf:  # NaN too: every pose entry reaches every leg's length
+                require_finite(self.robot.name, "pose", T[:3].ravel().tolist())
+                raise KinematicsError(f"{self.robot.name}: a leg has zero (or overflowing) length")
             iq = 1.0 / math.sqrt(q2)
             u0, u1, u2 = d0 * iq, d1 * iq, d2 * iq
             # X = (R_c − u (uᵀR_c)) / q
@@ -439,8 +443,9 @@ class CameraLegModel:
         W: list[float] = []
         G: list[float] = []
         for i, on_rod, bc0, bc1, bc2, lr0, lr1, lr2 in self._par4_const:
-            _, _, _, sx, _, _, cy, _, _, _, p0, p1, p2, _, _ = st.arms[i]
-            cq, sq = -cy, -sx  # x_p0i = (cos q r̂, −sin q), y_p0i = (−sin q r̂, −cos q)
+            arm = st.arms[i]
+            cq, sq = arm.cos_q, arm.sin_q
+            p0, p1, p2 = arm.p
             lx0, lx1, lx2 = cq * lr0 - sq * z0, cq * lr1 - sq * z1, cq * lr2 - sq * z2  # l R_cb x
             ly0, ly1, ly2 = -sq * lr0 - cq * z0, -sq * lr1 - cq * z1, -sq * lr2 - cq * z2  # l R_cb y
             a0, a1, a2 = bc0 + lx0, bc1 + lx1, bc2 + lx2  # A¹_1i, camera frame
@@ -504,10 +509,10 @@ class CameraLegModel:
             dB_c = (p00 * dbx + p01 * dby, p10 * dbx + p11 * dby, p20 * dbx + p21 * dby)
             Mu0 = (p00 * mu00 + p01 * mu10, p10 * mu00 + p11 * mu10, p20 * mu00 + p21 * mu10)
             Mu1 = (p00 * mu01 + p01 * mu11, p10 * mu01 + p11 * mu11, p20 * mu01 + p21 * mu11)
-            ud = _cross3(u_c, dB_c)  # u × B', times D for u × Ḃ
-            bm0 = _cross3(B_c, Mu0)
-            bm1 = _cross3(B_c, Mu1)
-            uh += (*u_c, *_cross3(B_c, u_c))
+            ud = cross3(u_c, dB_c)  # u × B', times D for u × Ḃ
+            bm0 = cross3(B_c, Mu0)
+            bm1 = cross3(B_c, Mu1)
+            uh += (*u_c, *cross3(B_c, u_c))
             J += (
                 Mu0[0], Mu1[0], Mu0[1], Mu1[1], Mu0[2], Mu1[2],
                 bm0[0] - ud[0] * D0, bm1[0] - ud[0] * D1,
@@ -515,10 +520,6 @@ class CameraLegModel:
                 bm0[2] - ud[2] * D0, bm1[2] - ud[2] * D1,
             )  # fmt: skip
         return uh, pack(J, (self.n, 6, 2))
-
-
-def _cross3(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 def _edge_rows(uh: list[float], radius: float) -> tuple[list[float], list[float]]:
@@ -575,7 +576,11 @@ def edge_model(
     u: np.ndarray, h: np.ndarray, radius: float, Mu: np.ndarray, Mh: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(edges (k, 2, 3), L (k, 2, 3, dof)): limb-edge normals (paper 003 eqs 6–7) and ṅ = L τ,
-    camera frame — :func:`.interaction.edge_jacobians`, through :func:`_edge_rows`."""
+    camera frame — :func:`.interaction.edge_jacobians`, through :func:`_edge_rows`.
+
+    No law calls this (they get the edges fused in :meth:`CameraLegModel.features`): it is kept for
+    the equivalence tests (test_laws_fast_path_equivalence.py, test_laws_speed_paths_kernels.py),
+    which check :func:`_edge_rows` on its own against ``edge_jacobians``."""
     k, dof = u.shape[0], Mu.shape[-1]
     normals, K = _edge_rows(np.concatenate([u, h], axis=1).ravel().tolist(), radius)
     a = pack(normals + K)

@@ -28,20 +28,14 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from jointfree.control.kinematics.base import ParallelRobot, se3_exp
+from jointfree.control.kinematics.base import ParallelRobot, require_finite, se3_exp
 from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.control.kinematics.par4 import Par4Robot
 from jointfree.control.kinematics.planar_two_leg import PlanarTwoLegRobot
 from jointfree.errors import KinematicsError
+from jointfree.vision.lines import cross_rows
 
 _FD_STEP = 1e-6
-
-
-def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a × b row-wise for (..., 3) arrays (np.cross without its axis-juggling overhead)."""
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def rotvec_fast(R: np.ndarray) -> np.ndarray:
@@ -114,13 +108,18 @@ class LineModel:
             )
             self._G_m = np.ascontiguousarray(G[:, :, self._axes])
 
+    def _check_lengths(self, q: np.ndarray, T: np.ndarray) -> None:
+        """Raise on a zero leg length q_i (n,), or on a non-finite pose (NaN or inf reaches every q_i)."""
+        if not (q.min() >= 1e-9 and q.max() < math.inf):
+            require_finite(self.robot.name, "pose", T[:3].ravel().tolist())
+            raise KinematicsError(f"{self.robot.name}: a leg has zero length")
+
     def lines(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u (n, 3), h (n, 3)) of the leg axes at pose T, base frame."""
         if self.analytic:
             d = self._b @ T[:3, :3].T + T[:3, 3] - self._a
             q = np.sqrt(np.einsum("ij,ij->i", d, d))
-            if np.any(q < 1e-9):
-                raise KinematicsError(f"{self.robot.name}: a leg has zero length")
+            self._check_lengths(q, T)
             u = d / q[:, None]
             return u, cross_rows(self._a, u)
         return self.robot.leg_lines(T)
@@ -131,8 +130,7 @@ class LineModel:
             R = T[:3, :3]
             d = self._b @ R.T + T[:3, 3] - self._a
             q = np.sqrt(np.einsum("ij,ij->i", d, d))
-            if np.any(q < 1e-9):
-                raise KinematicsError(f"{self.robot.name}: a leg has zero length")
+            self._check_lengths(q, T)
             u = d / q[:, None]
             G = np.einsum("ab,nbk->nak", R, self._G_m)  # Ḃ_i = R (v + ω × b_i), base frame
             proj = np.eye(3) - u[:, :, None] * u[:, None, :]

@@ -86,6 +86,8 @@ class LegLaw(Law):
         self._initial_guess = np.array(
             robot.home_T if initial_guess_T is None else initial_guess_T, dtype=float
         )
+        if self._initial_guess.shape != (4, 4) or not np.all(np.isfinite(self._initial_guess)):
+            raise ConfigError(f"law {self.name}", "initial_guess_T", "expected a finite 4×4 pose")
         self._T_est: np.ndarray | None = None
         super().__init__(robot, camera, base_T_target, gain=gain, limits=limits, monitor=monitor)
         if self.camera.mount != "eye_to_hand":
@@ -109,12 +111,6 @@ class LegLaw(Law):
         s, J = self.model_flat(T)
         n, v = len(self.legs), self.vectors_per_leg
         return s.reshape(n, v, 3), J.reshape(n, v, 3, J.shape[-1])
-
-    def measured_features(self, m: Measurement) -> tuple[np.ndarray, np.ndarray]:
-        """(s (legs, vectors_per_leg, 3), valid (legs, vectors_per_leg) bool) from a measurement."""
-        s, valid = self.measured_flat(m)
-        n, v = len(self.legs), self.vectors_per_leg
-        return s.reshape(n, v, 3), np.ones((n, v), dtype=bool) if valid is None else valid
 
     def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
         """(s (k,), valid (legs, vectors_per_leg) bool or None when every feature is valid)."""
@@ -186,9 +182,12 @@ class LegLaw(Law):
         rms = math.sqrt(float(np.dot(r, r)) / r.size) if r.size else math.inf
         if not rms <= self.max_estimate_rms:
             self._T_est = None
+            # the measurement is finite (Law.compute checks): a NaN residual is the model's features
             raise StepFailure(
                 STOP_POSE_ESTIMATE,
-                f"the robot model does not fit the measured {what} (RMS residual {rms:.3g})",
+                f"the robot model gave non-finite {what} (a NaN pose or model)"
+                if math.isnan(rms)
+                else f"the robot model does not fit the measured {what} (RMS residual {rms:.3g})",
             )
         self._T_est = T
         return T, s, J
@@ -216,11 +215,10 @@ class LegLaw(Law):
                 J = self._interaction_from_estimator(J_est, T_hat)
         except KinematicsError as exc:
             # the features put the robot at (or beyond) its workspace boundary — a Type 1
-            # singularity, a leg out of reach: a workspace stop, not a tracking problem
+            # singularity, a leg out of reach — or the model met a non-finite pose (the message of
+            # kinematics.base.require_finite says which): a kinematics stop, not a tracking problem
             self._T_est = None
-            raise StepFailure(
-                STOP_KINEMATICS, f"the pose estimate reached the workspace boundary: {exc}"
-            ) from None
+            raise StepFailure(STOP_KINEMATICS, f"the pose estimate left the robot's model: {exc}") from None
         M = self._neg_skew_d
         if M is not None:  # geodesic: e = s × s_d = −[s_d]× s, N = −[s_d]× J
             e = np.dot(M, s_meas)
@@ -324,7 +322,8 @@ class LegDirectionLaw(LegLaw):
             u = self._legs_array("directions", m.directions, (3,))
         else:
             edges = self._legs_array("directions (or edges)", m.edges, (2, 3))
-            u, _ = lines_from_edges(edges, self.robot.leg_radius_m)
+            ok = None if valid is None else valid[:, 0]
+            u, _ = lines_from_edges(_stand_in_lost_legs(edges, ok), self.robot.leg_radius_m)
         return u.reshape(-1), valid
 
 
@@ -412,7 +411,16 @@ def _measured_lines(law: LegLaw, m: Measurement) -> tuple[np.ndarray, np.ndarray
         h = law._legs_array("moments", m.moments, (3,))
     else:
         edges = law._legs_array("lines (directions and moments, or edges)", m.edges, (2, 3))
-        if ok is not None:  # lost legs: any finite stand-in, masked by the validity
-            edges = np.where(ok[:, None, None], edges, np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))
-        u, h = lines_from_edges(edges, law.robot.leg_radius_m)
+        u, h = lines_from_edges(_stand_in_lost_legs(edges, ok), law.robot.leg_radius_m)
     return np.concatenate([u, h], axis=1).reshape(-1), None if ok is None else np.stack([ok, ok], axis=1)
+
+
+# Two unit normals 90° apart: finite lines (u = ẑ), whatever the leg radius.
+_STAND_IN_EDGES = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def _stand_in_lost_legs(edges: np.ndarray, ok: np.ndarray | None) -> np.ndarray:
+    """``edges`` (legs, 2, 3) with the lost legs' (``ok`` (legs,) False; None: none lost) replaced by a
+    finite stand-in, masked later by the validity: the tracker zeroes lost edges, and lines from
+    zero normals are NaN — which the law's block-diagonal products would spread to every row."""
+    return edges if ok is None else np.where(ok[:, None, None], edges, _STAND_IN_EDGES)
