@@ -93,8 +93,8 @@ def solve(
         raise CalibrationError(f"unknown method {method!r} (expected one of {', '.join(METHODS)})")
     if not isinstance(recording, LimitRecording):
         raise CalibrationError(f"{method}: needs a limit recording")
-    if prior:
-        return calibrate_rough_limits(recording, nominal, **prior)
+    if "limit_std_m" in prior:
+        return calibrate_rough_limits(recording, nominal, limit_std_m=prior["limit_std_m"])
     return LIMIT_METHODS[method](recording, nominal)
 
 
