@@ -23,7 +23,6 @@ shows the robot at rest.
 from __future__ import annotations
 
 import contextlib
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -33,7 +32,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from jointfree.clock import Clock
-from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, rotvec_from_pose
+from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, rotation_angle, rotvec_from_pose
 from jointfree.control.session import SessionWriter
 from jointfree.control.supervisor import CommandCheck, StopDecision, Supervisor
 from jointfree.errors import (
@@ -182,32 +181,6 @@ class PoseEstimator:
         )
 
 
-def _sin_cos_axis(R: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """(v, sin θ, cos θ) of a rotation matrix (3, 3): v = sin θ · axis from its skew part (exact to
-    rounding at small angles, where the trace alone would lose them), cos θ from its trace."""
-    v = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return v, math.sqrt(float(v @ v)), 0.5 * (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0)
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    """The angle (rad, 0…π) of a rotation matrix (3, 3): atan2(sin, cos), accurate over the whole range.
-
-    The loop computes it several times a cycle (convergence test, log); the same value as the norm of
-    :func:`rotvec_from_pose` to rounding, without scipy's per-call overhead (~0.1 ms)."""
-    _v, s, c = _sin_cos_axis(R)
-    return math.atan2(s, c)
-
-
-def pose_rotvec(T: np.ndarray) -> np.ndarray:
-    """Rotation vector (3,) rad of a pose (4, 4) — :func:`rotvec_from_pose` to rounding, in closed form
-    (θ/sin θ · v); near θ = π, where v vanishes and gives no axis, scipy's."""
-    v, s, c = _sin_cos_axis(T[:3, :3])
-    if c < -0.99:
-        return np.asarray(rotvec_from_pose(T), dtype=float)
-    theta = math.atan2(s, c)
-    return v * (theta / s if s > 1e-300 else 1.0)
-
-
 def pose_errors(T: np.ndarray, target_T: np.ndarray) -> tuple[float, float]:
     """Position (m) and orientation (rad) distances between two poses."""
     pos = float(np.linalg.norm(T[:3, 3] - target_T[:3, 3]))
@@ -217,7 +190,7 @@ def pose_errors(T: np.ndarray, target_T: np.ndarray) -> tuple[float, float]:
 
 def six_components(T: np.ndarray) -> list[float]:
     """[x, y, z, rx, ry, rz] of a pose (the diagnosis CSV's columns)."""
-    return [*T[:3, 3].tolist(), *pose_rotvec(T).tolist()]
+    return [*T[:3, 3].tolist(), *rotvec_from_pose(T).tolist()]
 
 
 # --------------------------------------------------------------------------------------------------

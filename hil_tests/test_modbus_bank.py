@@ -121,7 +121,9 @@ def test_silent_drive_is_a_timeout_and_health_says_no_answer() -> None:
             clock,
             register_map=m,
             port=drive.port,
-            timeout_s=0.1,
+            # Wall time per request: long enough that the loopback server, on a loaded shared machine,
+            # always answers the enable sequence; the silent request then costs this once.
+            timeout_s=1.0,
             retries=0,
         )
         try:

@@ -25,6 +25,7 @@ from can.interfaces.virtual import VirtualBus
 from scipy.spatial.transform import Rotation
 
 from jointfree import load_robot
+from jointfree.control.kinematics.base import rotation_angle, rotation_from_rotvec, rotvec_from_pose
 from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.control.laws.kinematic_sim import (
     GeometricFeatureCamera,
@@ -32,7 +33,7 @@ from jointfree.control.laws.kinematic_sim import (
     SimulatedCameraFeatures,
     run_closed_loop,
 )
-from jointfree.control.loop import pose_errors, pose_rotvec, rotation_angle
+from jointfree.control.loop import pose_errors
 from jointfree.control.runner import SimConfig, build_law, prepare_sim, rendered_vision, run_sim
 from jointfree.errors import ConfigError
 from jointfree.sim_backends import camera_geometric as cg
@@ -85,6 +86,7 @@ def test_batched_plant_steps_equal_the_stepwise_loop_bit_for_bit(effects: list[E
 
 # -- closed-form rotations ---------------------------------------------------------------------------
 def test_closed_form_rotation_vector_and_angle_match_scipy_over_the_whole_range() -> None:
+    """kinematics.base's closed forms (Rodrigues both ways, the angle) against scipy, from 0 to π."""
     rng = np.random.default_rng(0)
     for angle in (0.0, 1e-12, 1e-7, 1e-3, 0.3, 1.5, 2.9, 3.1, np.pi - 1e-6):
         for _ in range(50):
@@ -93,7 +95,8 @@ def test_closed_form_rotation_vector_and_angle_match_scipy_over_the_whole_range(
             T = np.eye(4)
             T[:3, :3] = Rotation.from_rotvec(w).as_matrix()
             ref = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-            assert np.allclose(pose_rotvec(T), ref, rtol=1e-12, atol=1e-15), angle
+            assert np.allclose(rotvec_from_pose(T), ref, rtol=1e-12, atol=1e-15), angle
+            assert np.abs(rotation_from_rotvec(w) - T[:3, :3]).max() < 1e-15, angle
             assert abs(rotation_angle(T[:3, :3]) - np.linalg.norm(ref)) < 1e-12
     A, B = np.eye(4), np.eye(4)
     B[:3, :3] = Rotation.from_rotvec([0.0, 0.0, 0.25]).as_matrix()
@@ -266,7 +269,7 @@ def test_the_true_platform_starts_at_the_start_pose_and_the_summary_names_the_mo
     start = prepare_sim(cfg).start_T
     true0 = np.asarray(first[0]["true_pose"])
     assert np.allclose(true0[:3], start[:3, 3], atol=1e-9)
-    assert np.allclose(true0[3:], pose_rotvec(start), atol=1e-9)
+    assert np.allclose(true0[3:], rotvec_from_pose(start), atol=1e-9)
     assert out.summary["model"] == other.name and out.summary["robot"] == nominal.name
 
 

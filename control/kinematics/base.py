@@ -70,17 +70,72 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def rotation_from_rotvec(rotvec_rad: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (3,) in rad: Rodrigues' formula on plain floats.
+
+    Equal to scipy's ``Rotation.from_rotvec(...).as_matrix()`` to 1e-15. It is written out because
+    scipy's per-call overhead (~25 µs) was a tenth of the simulator's cycle, and this runs several
+    times per frame (FK iterations, pose noise, twists)."""
+    x, y, z = (float(c) for c in rotvec_rad)
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-16:  # θ < 1e-8: the series to second order is exact in double precision
+        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        t = math.sqrt(t2)
+        a, b = math.sin(t) / t, (1.0 - math.cos(t)) / t2
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
+
+
+def _sin_cos_axis(R: np.ndarray) -> tuple[float, float, float, float, float]:
+    """(vx, vy, vz, sin θ, cos θ) of a rotation matrix (3, 3): v = sin θ · axis from its skew part
+    (exact to rounding at small angles, where the trace alone would lose them), cos θ from its trace."""
+    vx = 0.5 * float(R[2, 1] - R[1, 2])
+    vy = 0.5 * float(R[0, 2] - R[2, 0])
+    vz = 0.5 * float(R[1, 0] - R[0, 1])
+    return (
+        vx,
+        vy,
+        vz,
+        math.sqrt(vx * vx + vy * vy + vz * vz),
+        0.5 * (float(R[0, 0] + R[1, 1] + R[2, 2]) - 1.0),
+    )
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (rad, 0…π) of a rotation matrix (3, 3): atan2(sin, cos), accurate over the whole range
+    (the norm of :func:`rotvec_from_rotation`, without building the vector)."""
+    _x, _y, _z, s, c = _sin_cos_axis(R)
+    return math.atan2(s, c)
+
+
+def rotvec_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) in rad of a rotation matrix (3, 3): θ/sin θ · v in closed form; near θ = π,
+    where v vanishes and gives no axis, scipy's ``Rotation.from_matrix(R).as_rotvec()``. Equal to scipy
+    to 1e-15 on rotation matrices; written out for the per-call overhead (see rotation_from_rotvec)."""
+    vx, vy, vz, s, c = _sin_cos_axis(R)
+    if c < -0.99:
+        return np.asarray(Rotation.from_matrix(R).as_rotvec(), dtype=float)
+    k = math.atan2(s, c) / s if s > 1e-300 else 1.0
+    return np.array([k * vx, k * vy, k * vz])
+
+
 def pose_from_rotvec(t_m: np.ndarray, rotvec_rad: np.ndarray) -> np.ndarray:
     """4×4 pose from a translation (3,) in m and a rotation vector (3,) in rad."""
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(np.asarray(rotvec_rad, dtype=float)).as_matrix()
+    T[:3, :3] = rotation_from_rotvec(rotvec_rad)
     T[:3, 3] = t_m
     return T
 
 
 def rotvec_from_pose(T: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) in rad of a 4×4 pose."""
-    return np.asarray(Rotation.from_matrix(T[:3, :3]).as_rotvec())
+    return rotvec_from_rotation(T[:3, :3])
 
 
 def se3_exp(twist: np.ndarray) -> np.ndarray:
@@ -90,7 +145,7 @@ def se3_exp(twist: np.ndarray) -> np.ndarray:
     theta = float(np.linalg.norm(w))
     W = skew(w)
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(w).as_matrix()
+    T[:3, :3] = rotation_from_rotvec(w)
     if theta < 1e-12:
         V = np.eye(3) + 0.5 * W
     else:
