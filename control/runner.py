@@ -19,14 +19,16 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 import numpy as np
 
 from jointfree.control.kinematics.base import ParallelRobot
-from jointfree.errors import ConfigError
-from jointfree.sim_backends.hil import VirtualChannelBus
+from jointfree.errors import ConfigError, JointfreeError
+
+if TYPE_CHECKING:
+    from jointfree.sim_backends.virtual_bus import FaultableVirtualBus
 
 # --------------------------------------------------------------------------------------------------
 # Fault specifications
@@ -156,6 +158,8 @@ class VirtualCanTap:
     session's ``can.log`` and the first stop command on the bus (the stop latency) come from it."""
 
     def __init__(self, channel: str) -> None:
+        from jointfree.sim_backends.virtual_bus import VirtualChannelBus  # simulator only: loaded lazily
+
         self.bus = VirtualChannelBus(channel=channel, receive_own_messages=False)
 
     def drain(self) -> list[can.Message]:
@@ -548,18 +552,14 @@ def _limits_for(
     )
 
 
-class FaultableVirtualBus(VirtualChannelBus):
-    """The controller's python-can virtual bus, whose interface can be made to fail (``bus-off``):
-    every send then raises ``can.CanOperationError``, as a real interface in bus-off does."""
+def __getattr__(name: str) -> Any:
+    """``FaultableVirtualBus`` moved to :mod:`jointfree.sim_backends.virtual_bus`; importing it from here
+    still works, and loads the simulator's bus module only then (a hardware run never does)."""
+    if name == "FaultableVirtualBus":
+        from jointfree.sim_backends import virtual_bus
 
-    def __init__(self, channel: str, **kwargs: Any) -> None:
-        super().__init__(channel=channel, receive_own_messages=False, **kwargs)
-        self.failed: str | None = None
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if self.failed:
-            raise can.CanOperationError(self.failed)
-        super().send(msg, timeout)
+        return virtual_bus.FaultableVirtualBus
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 BARRIER_ID = 0x7FE  # unused by CANopen (LSS is 0x7E4/0x7E5): the loop's in-process sync marker
@@ -720,22 +720,47 @@ def _components(text_or_values: Any, option: str, robot: ParallelRobot) -> np.nd
     return v
 
 
-def _pose_inside(robot: ParallelRobot, comps: np.ndarray, option: str) -> np.ndarray:
+def joints_inside(
+    robot: ParallelRobot,
+    T: np.ndarray,
+    *,
+    section: str,
+    option: str,
+    whose: str,
+    margin: float = 0.0,
+    limits: np.ndarray | None = None,
+    limits_name: str = "its limits",
+) -> np.ndarray:
+    """Joint values (n,), m or rad, of ``robot`` with its platform at ``T`` (4x4 base_T_platform);
+    :class:`ConfigError` ``(section, option, ...)`` when the IKM has no solution or a joint is outside
+    ``limits`` ((n, 2), default ``robot.joint_limits``) shrunk by ``margin``. ``whose`` names the robot
+    in the message ("the robot (gough_stewart)", "the controller's model (FILE)", "the true robot"): with
+    a controller model and a world robot both checked, the user must be told which one refuses."""
     from jointfree.errors import KinematicsError
 
-    T = robot.pose(comps)
     try:
-        q = robot.ikm(T)
+        q = np.asarray(robot.ikm(T), dtype=float)
     except KinematicsError as exc:
-        raise ConfigError("command line", option, f"outside the workspace of {robot.name}: {exc}") from None
-    inside = robot.within_limits(q)
-    if not np.all(inside):
-        bad = int(np.flatnonzero(~inside)[0])
-        lo, hi = robot.joint_limits[bad]
+        raise ConfigError(section, option, f"outside the workspace of {whose}: {exc}") from None
+    lim = np.asarray(robot.joint_limits if limits is None else limits, dtype=float).reshape(-1, 2)
+    lo, hi = lim[:, 0] + margin, lim[:, 1] - margin
+    outside = (q < lo) | (q > hi)
+    if np.any(outside):
+        i = int(np.flatnonzero(outside)[0])
+        spare = f" with {margin * 1e3:g} mm to spare" if margin else ""
         raise ConfigError(
-            "command line", option, f"puts leg {bad + 1} at {q[bad]:.4f}, outside its limits [{lo:g}, {hi:g}]"
+            section,
+            option,
+            f"puts leg {i + 1} of {whose} at {q[i]:.4f}, outside {limits_name} "
+            f"[{lim[i, 0]:g}, {lim[i, 1]:g}]{spare}",
         )
-    return T
+    return q
+
+
+def _robot_label(robot: ParallelRobot, role: str) -> str:
+    """``"the robot (NAME)"`` / ``"the controller's model (SOURCE)"`` for refusals naming which one."""
+    where = robot.source if getattr(robot, "source", None) else robot.name
+    return f"{role} ({where})"
 
 
 def _default_gain(law: str) -> float:
@@ -970,10 +995,15 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
     d_start, d_target = default_start_target(robot)
     start_c = _components(cfg.start, "--start", robot) if cfg.start is not None else d_start
     target_c = _components(cfg.target, "--target", robot) if cfg.target is not None else d_target
-    start_T = _pose_inside(robot, start_c, "--start")
-    target_T = _pose_inside(robot, target_c, "--target")
+    start_T, target_T = robot.pose(start_c), robot.pose(target_c)
+    # Both the world's robot and the controller's model must hold the start and the target: the
+    # supervisor checks the model's limits every cycle and would halt in cycle 1 otherwise.
+    checked = [(robot, _robot_label(robot, "the robot"))]
     if model is not robot:
-        _pose_inside(model, target_c, "--target")  # the controller must be able to reach it too
+        checked.append((model, _robot_label(model, "the controller's model")))
+    for option, T in (("--start", start_T), ("--target", target_T)):
+        for r, whose in checked:
+            joints_inside(r, T, section="command line", option=option, whose=whose)
     q0 = _true_start_joints(robot, cfg.truth, start_T)
     for f in cfg.inject:
         f.check_argument(n_axes=robot.n_legs, n_legs=robot.n_legs)
@@ -1032,11 +1062,7 @@ def prepare_sim(cfg: SimConfig) -> PreparedSim:
         limits.heartbeat_timeout_s = 3.5 * hb_ms / 1000.0
     resolved = _sim_resolved(cfg, robot, start_c, target_c, effects, law, limits)
     resolved["camera"]["fps"] = fps_used
-    resolved["model"] = {
-        "name": model.name,
-        "source": model.source,
-        "same_as_robot": model is robot,
-    }
+    resolved["model"] = _model_record(cfg.model, model, robot)
 
     return PreparedSim(
         robot,
@@ -1078,30 +1104,103 @@ def _controller_model(cfg: SimConfig, robot: ParallelRobot) -> ParallelRobot:
     return model
 
 
+def robot_geometry(robot: ParallelRobot) -> dict[str, Any]:
+    """Everything of ``robot``'s kinematics as plain lists and numbers (SI units): its dataclass fields
+    but the name, the source file and the other parts' raw sections. Two robots with equal geometry
+    compute the same IKM, D_inv and leg edges."""
+    import dataclasses
+
+    from jointfree.control.session import jsonable
+
+    skip = {"name", "source", "sections"}
+    return {f.name: jsonable(getattr(robot, f.name)) for f in dataclasses.fields(robot) if f.name not in skip}
+
+
+def geometry_sha256(robot: ParallelRobot) -> str:
+    """SHA-256 (hex) of :func:`robot_geometry` (canonical JSON, floats written exactly): the same hash
+    means the same kinematics, whatever the robot is called and wherever it came from."""
+    import hashlib
+    import json
+
+    text = json.dumps(robot_geometry(robot), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _model_record(given: Any, model: ParallelRobot, robot: ParallelRobot) -> dict[str, Any]:
+    """config.toml's ``[model]``: the controller's model, its source and geometry hash. A model passed
+    as an object (``SimConfig.model = r.with_joints(...)``) still carries the ``source`` of the robot it
+    was derived from; unless its geometry is exactly that file's, it is recorded as derived — source
+    ``"in-memory, derived from FILE"`` and its whole geometry under ``[model.geometry]`` — so the
+    session is never mistaken for one run with the file's model."""
+    record: dict[str, Any] = {
+        "name": model.name,
+        "source": model.source,
+        "same_as_robot": model is robot,
+        "geometry_sha256": geometry_sha256(model),
+    }
+    if model is robot or not isinstance(given, ParallelRobot) or _is_its_file(model):
+        return record
+    record["source"] = f"in-memory, derived from {model.source or model.name}"
+    record["derived"] = True
+    record["geometry"] = robot_geometry(model)
+    return record
+
+
+def _is_its_file(robot: ParallelRobot) -> bool:
+    """True when ``robot.source`` is a robot file whose geometry is exactly ``robot``'s."""
+    from pathlib import Path
+
+    from jointfree.robots import load_robot
+
+    if not robot.source or not Path(robot.source).is_file():
+        return False
+    try:
+        return geometry_sha256(load_robot(robot.source)) == geometry_sha256(robot)
+    except JointfreeError:  # the file changed since or is no robot file now: not this model's source
+        return False
+
+
+BLOCKING_BANK_CALLS = ("configure", "enable", "disable", "sdo_read")
+"""The :class:`~jointfree.drivers.canopen_bank.CanopenBank` calls that wait for the drives' answers."""
+
+
+def _refuse_blocking_calls(bank: Any) -> None:
+    """Make the calls of ``bank`` that wait for answers (:data:`BLOCKING_BANK_CALLS`) raise
+    :class:`~jointfree.errors.BusError` at once: in lock-step, after the pump thread is stopped, the
+    simulated drives answer only while the world steps, and nothing steps the world during such a
+    call — it would wait out its wall-time timeout and fail with a misleading "drive did not answer"."""
+    from jointfree.errors import BusError
+
+    def refuse(name: str) -> Callable[..., Any]:
+        def refused(*_args: Any, **_kwargs: Any) -> Any:
+            raise BusError(
+                f"CanopenBank.{name}() waits for the drives' answers, which the lock-step simulator gives "
+                "only while the world steps; after enable the run only sends (commands, halt, quick stop)"
+            )
+
+        return refused
+
+    for name in BLOCKING_BANK_CALLS:
+        setattr(bank, name, refuse(name))
+
+
 def _true_start_joints(robot: ParallelRobot, truth: Any, start_T: np.ndarray) -> np.ndarray:
     """True joint positions (n,) that put the TRUE platform at ``start_T``; ConfigError when they are
     outside the plant's hard stops (the world robot's joint limits)."""
-    from jointfree.errors import KinematicsError
     from jointfree.sim_backends.plant import truth_robot
 
     true_robot, _ = truth_robot(robot, truth)
     if true_robot is robot:
         return np.asarray(robot.ikm(start_T), dtype=float)
-    try:
-        q0 = np.asarray(true_robot.ikm(start_T), dtype=float)
-    except KinematicsError as exc:
-        raise ConfigError(
-            "command line", "--start", f"outside the workspace of the true robot: {exc}"
-        ) from None
-    lo, hi = np.asarray(robot.joint_limits, dtype=float).reshape(-1, 2).T
-    if np.any(q0 < lo) or np.any(q0 > hi):
-        raise ConfigError(
-            "command line",
-            "--start",
-            f"puts the true joints at {np.round(q0, 4).tolist()}, outside the hard stops "
-            f"{np.asarray(robot.joint_limits).tolist()}",
-        )
-    return q0
+    return joints_inside(
+        true_robot,
+        start_T,
+        section="command line",
+        option="--start",
+        whose="the true robot",
+        limits=robot.joint_limits,
+        limits_name="the hard stops",
+    )
 
 
 def run_sim(
@@ -1127,6 +1226,7 @@ def run_sim(
     from jointfree.drivers.canopen_bank import CanopenBank
     from jointfree.sim_backends.hil import HilWorld
     from jointfree.sim_backends.sim_camera import make_sim_camera
+    from jointfree.sim_backends.virtual_bus import FaultableVirtualBus
 
     wall0 = time.perf_counter()
     prep = prepare_sim(cfg)  # everything validated before anything is built
@@ -1173,9 +1273,19 @@ def run_sim(
         bank.configure()
         bank.enable()
         # From here on the bank never waits for a drive's answer (commands, halt and quick stop only
-        # send; the run ends without a blocking disable): the world's synchronous pump at each step
-        # handles every frame, and the background pump thread would only burn CPU polling.
+        # send; the run ends without a blocking disable, LoopOptions.disable_at_end=False below): the
+        # world's synchronous pump at each step handles every frame, and the background pump thread
+        # would only burn CPU polling — and, run beside the steps, make can.log depend on thread
+        # scheduling. A bank call that waits for answers would now wait for a world that does not
+        # move (the virtual clock stands still until the loop steps it): such calls are refused.
         world.simbus.stop_thread()
+        if world.simbus.thread_alive:
+            from jointfree.errors import BusError
+
+            raise BusError(
+                "the simulator's pump thread did not stop: the lock-step run would not be reproducible"
+            )
+        _refuse_blocking_calls(bank)
         if session_dir is not None:
             session = SessionWriter(Path(session_dir), resolved, can_channel="can0")
         vision_faults = FaultyVision(_geometric_measure)
@@ -1260,7 +1370,11 @@ def run_sim(
         )
         result = loop.run()
         summary = _summary(robot, cfg.law, result, cfg.inject, lockstep, world, wall0)
-        summary["model"] = model.name
+        record = resolved["model"]
+        summary["model"] = (
+            f"{record['name']} ({record['source']})" if record.get("derived") else record["name"]
+        )
+        summary["model_geometry_sha256"] = record["geometry_sha256"]
         return _finish_run(session, summary, result, session_dir)
     finally:
         if session is not None:
@@ -1347,6 +1461,7 @@ def _sim_resolved(
             "dof": robot.dof,
             "pose_components": list(robot.pose_names),
             "truth": cfg.truth or "nominal",
+            "geometry_sha256": geometry_sha256(robot),
         },
         "law": {"name": cfg.law, "gain": law.gain.describe(), "start": start_c, "target": target_c},
         "camera": {

@@ -83,15 +83,49 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serializable")
 
 
+# Leaves that hold no dict key: a list of only these needs no look inside (a C-speed type check).
+_LEAF_TYPES = frozenset(
+    {str, int, float, bool, type(None), np.float64, np.float32, np.int64, np.int32, np.bool_}
+)
+
+
+def _only_str_keys(obj: Any) -> bool:
+    """True when every dict key inside ``obj`` (at any depth, through dicts, lists and tuples) is a
+    plain ``str`` and no object-dtype array could hide one: then ``json.dumps`` writes the keys as
+    :func:`jsonable` does (``str(k)``). The C encoder writes a ``True``/``None``/NaN key as
+    ``true``/``null``/``NaN`` where ``str`` gives ``True``/``None``/``nan``, and refuses an
+    ``np.int64`` or tuple key, so those must take the general path."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if type(k) is not str:
+                return False
+            t = type(v)
+            if t in _LEAF_TYPES or (t is np.ndarray and not v.dtype.hasobject):
+                continue
+            if not _only_str_keys(v):
+                return False
+        return True
+    if isinstance(obj, (list, tuple)):
+        return _LEAF_TYPES.issuperset(map(type, obj)) or all(_only_str_keys(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return not obj.dtype.hasobject
+    return True
+
+
 def json_line(record: dict[str, Any]) -> str:
-    """One compact JSON line of ``record``: exactly ``json.dumps(jsonable(record))``, but the common
-    case — string keys, no NaN or infinity — is encoded in one pass of the C encoder (the per-cycle log
-    is written every frame); a record with a non-finite number (null in JSON) or a non-string key takes
-    :func:`jsonable` first."""
-    if all(type(k) is str for k in record):
+    """One compact JSON line of ``record``, equal to
+    ``json.dumps(jsonable(record), separators=(",", ":"), allow_nan=False)`` (tested).
+
+    The common case — string keys at every depth, no NaN or infinity — is encoded in one pass of the C
+    encoder (the per-cycle log is written every frame); anything else takes :func:`jsonable` first: a
+    non-string key anywhere (checked before encoding, since the C encoder would write some of them
+    differently and refuse others), a non-finite number (``ValueError``: JSON null, as jsonable writes
+    it), or a value the fast hook does not know (``TypeError``: the general path then raises the same
+    error ``json.dumps(jsonable(record))`` would)."""
+    if _only_str_keys(record):
         try:
             return json.dumps(record, separators=(",", ":"), allow_nan=False, default=_json_default)
-        except ValueError:  # a NaN or an infinity somewhere: JSON null, as jsonable writes it
+        except (ValueError, TypeError):
             pass
     return json.dumps(jsonable(record), separators=(",", ":"), allow_nan=False)
 

@@ -87,7 +87,9 @@ def test_text_output_names_the_effects(two_effects_csv, capsys):
     assert "backlash" in text and "delay" in text and "gain" in text
 
 
-def test_session_folder_with_its_robot(tmp_path, capsys):
+def _lag_session(folder: Path, config: dict) -> None:
+    """A session folder whose commands and poses show a 50 ms lag on actuator 2 (generated with the
+    shipped hexapod), recorded under ``config``."""
     robot = load_robot("gough_stewart")
     s = generate_session(
         robot,
@@ -97,8 +99,6 @@ def test_session_folder_with_its_robot(tmp_path, capsys):
         cmd_rate_hz=100,
         cam_rate_hz=100,
     )
-    folder = tmp_path / "session"
-    config = {"robot": {"name": robot.name, "source": robot.source, "n_legs": robot.n_legs, "dof": robot.dof}}
     with SessionWriter(folder, config) as w:
         for i, (t, c) in enumerate(zip(s.t_cmd_s, s.qdot_cmd)):
             rec: dict = {"cycle": i, "t": float(t), "qdot_cmd": c.tolist()}
@@ -107,11 +107,48 @@ def test_session_folder_with_its_robot(tmp_path, capsys):
                 rec["pose"] = s.pose[i].tolist()
             w.write_cycle(rec)
         w.finish({"cycles": int(s.t_cmd_s.size)})
+
+
+def test_session_folder_with_its_robot(tmp_path, capsys):
+    robot = load_robot("gough_stewart")
+    folder = tmp_path / "session"
+    config = {"robot": {"name": robot.name, "source": robot.source, "n_legs": robot.n_legs, "dof": robot.dof}}
+    _lag_session(folder, config)
     assert cli_main(["diagnose", str(folder), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert [(e["type"], e["actuator"]) for e in res["effects"]] == [("lag", 2)]
     assert res["effects"][0]["value"] == pytest.approx(0.05, rel=0.1)
     assert res["source"] == str(folder)
+    assert res["model_used"] == f"the session's robot ({robot.source})"
+
+
+def test_a_session_recorded_with_a_model_is_replayed_with_that_model(tmp_path, capsys):
+    """``sim --model FILE``: the commands were computed in the model's joint space, so diagnose loads the
+    model's file; a model that cannot be loaded (built in memory) falls back to the robot and says so."""
+    robot = load_robot("gough_stewart")
+    model_file = tmp_path / "hexapod_model.toml"
+    text = Path(robot.source).read_text()
+    model_file.write_text(text.replace('name = "gough_stewart"', 'name = "hexapod_model"', 1))
+    base = {"robot": {"name": robot.name, "source": robot.source, "n_legs": robot.n_legs, "dof": robot.dof}}
+    _lag_session(
+        tmp_path / "with-file",
+        {**base, "model": {"name": "hexapod_model", "source": str(model_file), "same_as_robot": False}},
+    )
+    assert cli_main(["diagnose", str(tmp_path / "with-file"), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["robot"] == "hexapod_model" and str(model_file) in res["model_used"]
+    assert [(e["type"], e["actuator"]) for e in res["effects"]] == [("lag", 2)]
+
+    derived = {
+        "name": robot.name,
+        "source": f"in-memory, derived from {robot.source}",
+        "same_as_robot": False,
+    }
+    _lag_session(tmp_path / "in-memory", {**base, "model": derived})
+    assert cli_main(["diagnose", str(tmp_path / "in-memory")]) == 0
+    printed = " ".join(capsys.readouterr().out.split())  # rich wraps long lines
+    assert f"model: the session's robot ({robot.source})" in printed
+    assert "cannot be loaded" in printed and "in-memory, derived from" in printed
 
 
 @pytest.mark.parametrize(

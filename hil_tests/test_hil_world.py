@@ -323,3 +323,57 @@ def test_batched_quiet_steps_give_the_same_run_as_single_steps(make_rig: Callabl
     (single_calls_b, t_b), (single_calls_s, t_s) = plant_steps
     assert t_b == t_s and single_calls_s == round(t_s / 1e-3)  # one call per step without batching
     assert single_calls_b < single_calls_s / 3  # most steps really were batched
+
+
+def test_a_pump_thread_that_does_not_stop_is_kept_and_never_doubled(make_rig: Callable[..., Rig]) -> None:
+    """stop_thread whose join times out keeps the thread: start() must not run a second pump beside
+    it; once it has ended, stop/start work again."""
+    import threading
+
+    from jointfree.errors import BusError
+
+    simbus = make_rig().world.simbus
+    inside, release = threading.Event(), threading.Event()
+    real_pump = simbus.pump
+
+    def blocked_pump() -> int:
+        inside.set()
+        release.wait(30.0)  # a handler stuck in a pump (bounded, so a failing test cannot hang)
+        return real_pump()
+
+    simbus.stop_thread()
+    simbus.pump = blocked_pump  # type: ignore[method-assign]
+    simbus.start()
+    assert inside.wait(10.0)
+    simbus.stop_thread(join_timeout_s=0.01)
+    assert simbus.thread_alive
+    with pytest.raises(BusError, match="did not stop"):
+        simbus.start()
+    release.set()
+    simbus.stop_thread(join_timeout_s=10.0)
+    assert not simbus.thread_alive
+    simbus.pump = real_pump  # type: ignore[method-assign]
+    simbus.start()
+    assert simbus.thread_alive
+    simbus.stop_thread()
+    assert not simbus.thread_alive
+
+
+def test_after_the_pump_stops_the_lockstep_bank_refuses_calls_that_wait_for_answers(
+    make_rig: Callable[..., Rig],
+) -> None:
+    from jointfree.control.runner import BLOCKING_BANK_CALLS, _refuse_blocking_calls
+    from jointfree.errors import BusError
+
+    r = make_rig()
+    r.world.simbus.stop_thread()
+    _refuse_blocking_calls(r.bank)
+    for name in BLOCKING_BANK_CALLS:
+        with pytest.raises(BusError, match=rf"{name}\(\) waits for the drives' answers"):
+            getattr(r.bank, name)(*([0, 0x6041] if name == "sdo_read" else []))
+    # what the loop does after enable only sends, and still works in lock-step
+    r.bank.set_velocities(np.full(6, 0.002))
+    r.world.step(CYCLE)
+    r.bank.halt()
+    r.world.step(CYCLE)
+    assert all(a.state == "OPERATION_ENABLED" for a in r.bank.health().axes)

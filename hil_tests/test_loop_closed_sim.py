@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jointfree.cli.report import plot_session, session_summary
-from jointfree.control.runner import SimConfig, motion_frames_after, run_sim
+from jointfree.control.runner import FaultSpec, SimConfig, motion_frames_after, run_sim
 from jointfree.control.session import read_session, session_to_diagnosis_csv
 
 
@@ -84,6 +84,27 @@ def test_same_seed_same_run_byte_for_byte(tmp_path: Path) -> None:
     other = run_sim(SimConfig(**{**cfg, "seed": 12}), session_dir=tmp_path / "c")
     assert other.summary["cycles"] > 0
     assert (tmp_path / "a" / "cycles.jsonl").read_bytes() != (tmp_path / "c" / "cycles.jsonl").read_bytes()
+
+
+def test_same_seed_same_run_byte_for_byte_with_frame_loss_and_a_drive_fault(tmp_path: Path) -> None:
+    """Frame loss draws from the seeded generator at every frame and a drive fault stops the loop: the
+    same seed must still give the same cycles and the same CAN traffic, byte for byte (the pump thread
+    is stopped before the first cycle, so no frame is handled at a scheduler-chosen moment)."""
+    faults = ("can-loss@0.2:0.1", "drive-fault@0.7:3")
+    cfg = dict(camera="geometric", duration_s=1.2, seed=5, converge_hold_s=None)
+    runs = {
+        name: run_sim(
+            SimConfig(**{**cfg, "seed": seed}, inject=[FaultSpec.parse(f) for f in faults]),
+            session_dir=tmp_path / name,
+        ).summary
+        for name, seed in (("a", 5), ("b", 5), ("c", 6))
+    }
+    assert runs["a"]["stop_reason"] == runs["b"]["stop_reason"] == "drive-fault"
+    assert runs["a"]["faults"] == list(faults)
+    for name in ("cycles.jsonl", "can.log"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    # without camera noise the seed only draws the lost frames: another seed loses other frames
+    assert (tmp_path / "a" / "can.log").read_bytes() != (tmp_path / "c" / "can.log").read_bytes()
 
 
 def test_leg_edge_servoing_converges_on_the_geometric_camera(tmp_path: Path) -> None:

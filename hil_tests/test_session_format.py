@@ -121,8 +121,19 @@ def test_a_session_folder_is_never_overwritten(tmp_path: Path) -> None:
         {},
         {"q_est": np.array([1.0, np.nan, np.inf]), "x": float("nan")},  # non-finite: JSON null
         {"n": np.int64(3), "flag": np.bool_(True), "f": np.float32(0.5), "p": Path("/tmp/x")},
+        # non-string keys below the top level: the C encoder would write true/null/NaN or refuse them
+        {"health": {True: 1, None: 2, float("nan"): 3, 1.5: 4, 7: 5}},
+        {"deep": [{"a": {np.int64(2): [1.0]}}, ({(1, 2): "t"},)]},
+        {"objects": np.array([{False: 1}], dtype=object)},
     ],
-    ids=["plain", "non-finite", "numpy-scalars"],
+    ids=[
+        "plain",
+        "non-finite",
+        "numpy-scalars",
+        "nested-bool-none-keys",
+        "nested-int64-tuple-keys",
+        "object-array",
+    ],
 )
 def test_the_fast_cycle_line_is_exactly_the_jsonable_encoding(extra: dict) -> None:
     rec = {
@@ -137,6 +148,7 @@ def test_the_fast_cycle_line_is_exactly_the_jsonable_encoding(extra: dict) -> No
     }
     assert json_line(rec) == json.dumps(jsonable(rec), separators=(",", ":"), allow_nan=False)
     assert json_line({1: 2.0, "a": [True]}) == '{"1":2.0,"a":[true]}'  # a non-string key: jsonable's way
+    assert json_line({"h": {True: None}}) == '{"h":{"True":null}}'  # nested: jsonable's way too
 
 
 def test_toml_writer_round_trips_nested_config() -> None:

@@ -17,6 +17,7 @@ No timing is asserted (``jointfree bench`` measures speed).
 from __future__ import annotations
 
 import uuid
+from pathlib import Path
 
 import can
 import numpy as np
@@ -34,7 +35,14 @@ from jointfree.control.laws.kinematic_sim import (
     run_closed_loop,
 )
 from jointfree.control.loop import pose_errors
-from jointfree.control.runner import SimConfig, build_law, prepare_sim, rendered_vision, run_sim
+from jointfree.control.runner import (
+    SimConfig,
+    build_law,
+    geometry_sha256,
+    prepare_sim,
+    rendered_vision,
+    run_sim,
+)
 from jointfree.errors import ConfigError
 from jointfree.sim_backends import camera_geometric as cg
 from jointfree.sim_backends.effects import EffectSpec
@@ -270,9 +278,61 @@ def test_the_true_platform_starts_at_the_start_pose_and_the_summary_names_the_mo
     true0 = np.asarray(first[0]["true_pose"])
     assert np.allclose(true0[:3], start[:3, 3], atol=1e-9)
     assert np.allclose(true0[3:], rotvec_from_pose(start), atol=1e-9)
-    assert out.summary["model"] == other.name and out.summary["robot"] == nominal.name
+    # an in-memory model derived from the robot's file is said to be derived, not the file's
+    assert out.summary["model"] == f"{other.name} (in-memory, derived from {nominal.source})"
+    assert out.summary["model_geometry_sha256"] == geometry_sha256(other) != geometry_sha256(nominal)
+    assert out.summary["robot"] == nominal.name
+
+
+def test_the_session_records_a_derived_model_with_its_geometry(tmp_path: Path) -> None:
+    """config.toml's [model] of a model built in memory (``with_joints``) holds "derived" and the whole
+    geometry (hash checked); a model object equal to its file, or the file itself, is that file."""
+    import tomllib
+
+    nominal = load_robot(HEXAPOD)
+    assert isinstance(nominal, DistanceLegRobot)
+    derived = _shifted(nominal, 7, 1e-3)
+    copy = nominal.with_joints(nominal.base_joints_m, nominal.platform_joints_m)
+    records = {}
+    for name, model in (("derived", derived), ("copy", copy), ("file", str(nominal.source))):
+        cfg = SimConfig(robot=nominal, model=model, camera="geometric", duration_s=0.05, converge_hold_s=None)
+        run_sim(cfg, session_dir=tmp_path / name)
+        records[name] = tomllib.loads((tmp_path / name / "config.toml").read_text())["model"]
+    d = records["derived"]
+    assert d["derived"] is True and d["source"] == f"in-memory, derived from {nominal.source}"
+    assert np.allclose(d["geometry"]["base_joints_m"], derived.base_joints_m, rtol=0, atol=0)
+    assert d["geometry_sha256"] == geometry_sha256(derived) != geometry_sha256(nominal)
+    for name in ("copy", "file"):
+        assert "derived" not in records[name] and "geometry" not in records[name]
+        assert records[name]["source"] == nominal.source
+        assert records[name]["geometry_sha256"] == geometry_sha256(nominal)
 
 
 def test_a_model_of_another_machine_is_refused_before_anything_is_built() -> None:
     with pytest.raises(ConfigError, match="--model"):
         prepare_sim(SimConfig(robot=HEXAPOD, model="five_bar", camera="geometric"))
+
+
+@pytest.mark.parametrize("option", ["--start", "--target"])
+def test_a_pose_outside_the_models_limits_is_refused_naming_the_model(option: str) -> None:
+    """The supervisor enforces the MODEL's limits: a start or target inside the robot's limits but not
+    the model's is refused before anything is built, and the message says it is the model's."""
+    from dataclasses import replace
+
+    nominal = load_robot(HEXAPOD)
+    cfg = SimConfig(robot=nominal, camera="geometric")
+    prepared = prepare_sim(cfg)  # inside the robot's own limits
+    this, other = (prepared.start_T, prepared.target_T)[:: 1 if option == "--start" else -1]
+    q_this, q_other = nominal.ikm(this), nominal.ikm(other)
+    i = int(np.argmax(np.abs(q_this - q_other)))  # the leg whose stroke can hold one pose and not the other
+    limits = np.array(nominal.joint_limits, dtype=float)
+    limits[i, 0 if q_this[i] < q_other[i] else 1] = 0.5 * (q_this[i] + q_other[i])
+    narrow = replace(nominal, joint_limits=limits)
+    poses = {"start": prepared.start_c, "target": prepared.target_c}  # the same poses for every run
+    with pytest.raises(ConfigError, match=rf"{option}.*leg {i + 1} of the controller's model") as exc:
+        prepare_sim(SimConfig(robot=nominal, model=narrow, camera="geometric", **poses))
+    assert "the robot" not in str(exc.value)
+    with pytest.raises(
+        ConfigError, match=rf"{option}.*leg {i + 1} of the robot \("
+    ):  # the world's own limits
+        prepare_sim(SimConfig(robot=narrow, camera="geometric", **poses))

@@ -19,10 +19,16 @@ Determinism: the simulator side never uses a notifier thread for physics-relevan
 :meth:`HilWorld.step` first pumps every frame already on the bus (``recv(timeout=0)``, synchronous),
 then advances drives and plant in fixed steps on the virtual clock; heartbeats, EMCY and TPDOs are
 produced inside those steps. A background pump thread answers frames while nobody steps (SDO during
-the controller's configuration, state changes during enable); pump and step share one lock and the
-virtual clock only moves inside step, so whichever of them handles a frame, it is handled at the same
-virtual time with the same result (a lock-step run stops the thread once the controller no longer waits
-for answers: :meth:`SimBus.stop_thread`). Randomness (frame loss) comes from ``np.random.default_rng(seed)``.
+the controller's configuration, state changes during enable). Pump and step share one lock and the
+virtual clock only moves inside step, but that does NOT make them interchangeable: a frame the thread
+handles between two of the controller's sends is answered before the later ones arrive, and its
+answer reaches the controller's queue (and ``can.log``) at a point set by thread scheduling — a
+lock-step run that kept the thread running through its control cycles wrote a different ``can.log``
+from one run to the next with the same seed. A run is reproducible only once the thread is stopped:
+the lock-step runner stops it (:meth:`SimBus.stop_thread`) right after enable, before the first
+control cycle; configuration and enable are request/answer exchanges in which the controller waits for
+each answer, with the virtual clock standing still, so their traffic order is the protocol's, not the
+scheduler's. Randomness (frame loss) comes from ``np.random.default_rng(seed)``.
 
 Speed: each frame goes only to the drives it can concern (COB-ID dispatch, :meth:`SimBus._route`), and
 the in-process channel copies frames cheaply (:class:`VirtualChannelBus`); a lock-step control cycle
@@ -35,9 +41,7 @@ controller never reads it.
 from __future__ import annotations
 
 import heapq
-import queue
 import threading
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +50,6 @@ from typing import Any
 import can
 import canopen
 import numpy as np
-from can.interfaces.virtual import VirtualBus
 
 from jointfree.clock import Clock, VirtualClock, WallClock
 from jointfree.config import Section
@@ -63,6 +66,7 @@ from jointfree.sim_backends.cia402_drive import (
 )
 from jointfree.sim_backends.effects import DEFAULT_DT_S, EffectSpec, load_effects
 from jointfree.sim_backends.plant import Plant, StopHit
+from jointfree.sim_backends.virtual_bus import VirtualChannelBus
 
 REVOLUTE_KINDS = ("five_bar", "par4")
 DEFAULT_DRIVE_TYPE = "jointfree_sim"
@@ -157,43 +161,6 @@ def resolve_axes(
 # -- the simulator's side of the bus ---------------------------------------------------------------
 
 
-class VirtualChannelBus(VirtualBus):
-    """python-can's in-process virtual bus, delivering the same frames (every other bus on the channel
-    gets its own copy, stamped, with ``channel`` and ``is_rx`` set exactly as ``VirtualBus.send`` does)
-    but copying each frame with the ``Message`` constructor instead of ``copy.deepcopy``: 2.7 µs
-    instead of 9.8 µs per copy (measured), and a lock-step run sends about fifteen frames a cycle to
-    two or three other buses. Falls back to ``VirtualBus.send`` for anything but a plain classic frame.
-    """
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.is_fd or type(msg) is not can.Message:
-            super().send(msg, timeout)
-            return
-        self._check_if_open()
-        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
-        all_sent = True
-        for bus_queue in self.channel:
-            if bus_queue is self.queue and not self.receive_own_messages:
-                continue
-            copy = can.Message(
-                timestamp=timestamp,
-                arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_error_frame=msg.is_error_frame,
-                channel=self.channel_id,
-                dlc=msg.dlc,
-                data=bytearray(msg.data),
-                is_rx=bus_queue is not self.queue,
-            )
-            try:
-                bus_queue.put(copy, block=True, timeout=timeout)
-            except queue.Full:
-                all_sent = False
-        if not all_sent:
-            raise can.CanOperationError("Could not send message to one or more recipients")
-
-
 class _SimNetwork(canopen.Network):
     """A canopen Network that sends through the SimBus (fault injection) and never starts a notifier."""
 
@@ -252,7 +219,7 @@ class SimBus:
         self.network = _SimNetwork(self)
         self.drives: list[SimulatedCia402Drive] = []
         self._routes: dict[int, list[SimulatedCia402Drive]] = {}
-        self._route_versions: tuple[int, ...] | None = None
+        self._route_versions: tuple[tuple[int, int], ...] | None = None
         self.stats = BusStats()
         self.loss_in = 0.0
         self.loss_out = 0.0
@@ -328,7 +295,9 @@ class SimBus:
         (an RPDO to its one drive, the SYNC to all) — the others would ignore it."""
         if can_id == 0x000 or 0x701 <= can_id <= 0x77F:
             return self.drives
-        versions = tuple(d.routing_version for d in self.drives)
+        # Keyed on the drives themselves too: a drive added, removed or replaced by another at the
+        # same routing version must rebuild the table as surely as a PDO remap does.
+        versions = tuple((id(d), d.routing_version) for d in self.drives)
         if versions != self._route_versions:
             routes: dict[int, list[SimulatedCia402Drive]] = {}
             for d in self.drives:
@@ -364,7 +333,11 @@ class SimBus:
     def start(self) -> None:
         """Answer frames while nobody steps (SDO, state changes): a thread that polls under the lock."""
         if self._thread is not None:
-            return
+            if self._thread.is_alive():
+                if self._stop.is_set():  # a stop that timed out: this thread has not ended yet
+                    raise BusError("the simulator's pump thread did not stop; cannot start another")
+                return
+            self._thread = None
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="jointfree-simbus-pump", daemon=True)
         self._thread.start()
@@ -380,14 +353,24 @@ class SimBus:
             idle = 0.0002 if n else min(idle * 2, 0.002)
             self._stop.wait(idle)
 
-    def stop_thread(self) -> None:
+    @property
+    def thread_alive(self) -> bool:
+        """True while the background pump thread runs (also after a stop that timed out)."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def stop_thread(self, join_timeout_s: float = 2.0) -> None:
         """Stop the background pump (idempotent; :meth:`start` restarts it). In lock-step, once the
         controller no longer blocks on answers (after configuration and enable), every frame is handled
         by the world's own synchronous pump at the start of each step; the thread would only keep
-        waking up (every 0.2–2 ms of wall time) to find the bus lock taken."""
+        waking up (every 0.2–2 ms of wall time) to find the bus lock taken. A thread still running
+        after ``join_timeout_s`` (wall time) is kept: :meth:`start` refuses to run a second one."""
         self._stop.set()
         if self._thread is not None:
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout=join_timeout_s)
+            if self._thread.is_alive():
+                # Still inside a pump (a handler blocked?): keep the reference so that start() does not
+                # run a second pump beside it; the set stop event ends it after that pump returns.
+                return
             self._thread = None
 
     def close(self) -> None:

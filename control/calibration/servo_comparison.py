@@ -197,23 +197,9 @@ def calibrate_to_file(
 # --------------------------------------------------------------------------------------------------
 def _check_inside(robot: ParallelRobot, T: np.ndarray, what: str, margin_m: float) -> np.ndarray:
     """Joint values of ``robot`` at ``T`` (n,), ConfigError when outside its limits minus ``margin_m``."""
-    from jointfree.errors import KinematicsError
+    from jointfree.control.runner import joints_inside
 
-    try:
-        q = robot.ikm(T)
-    except KinematicsError as exc:
-        raise ConfigError("servo comparison", what, f"outside the workspace of {robot.name}: {exc}") from None
-    inside = robot.within_limits(q, margin_m)
-    if not np.all(inside):
-        i = int(np.flatnonzero(~inside)[0])
-        lo, hi = robot.joint_limits[i]
-        raise ConfigError(
-            "servo comparison",
-            what,
-            f"puts leg {i + 1} of {robot.name} at {q[i]:.4f} m, not inside [{lo:.4f}, {hi:.4f}] "
-            f"with {margin_m * 1e3:g} mm to spare",
-        )
-    return np.asarray(q, dtype=float)
+    return joints_inside(robot, T, section="servo comparison", option=what, whose=robot.name, margin=margin_m)
 
 
 def _mean_pose(poses: Sequence[np.ndarray]) -> np.ndarray:

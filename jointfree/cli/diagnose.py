@@ -32,7 +32,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("file", metavar="FILE", help="diagnosis CSV, or a session folder")
     p.add_argument(
-        "--robot", help="nominal model: shipped robot name or TOML path (default for a session: its robot)"
+        "--robot",
+        help="nominal model: shipped robot name or TOML path (default for a session: the controller's "
+        "model it was recorded with, else its robot)",
     )
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--plot", metavar="DIR", help="write residual plots (PNG) into DIR")
@@ -40,19 +42,42 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run)
 
 
-def _session_robot(folder: Path) -> str | None:
+def _session_robot(folder: Path) -> tuple[str | None, str]:
+    """The kinematic model to replay a session with (a robot file or name, None: unknown) and a line
+    saying which one it is and why.
+
+    The commands of a session were computed in the joint space of the CONTROLLER's model: a session
+    recorded with ``jointfree sim --model FILE`` (config ``[model] same_as_robot = false``) is replayed
+    with that file when it still exists. A model that was built in memory (``source = "in-memory, …"``)
+    or whose file is gone cannot be loaded: the session's robot is used then, and the line says so —
+    the residuals then also hold the difference between the two models."""
     from jointfree.control.session import read_session
 
-    robot = read_session(folder).config.get("robot")
+    config = read_session(folder).config
+    robot = config.get("robot")
     if isinstance(robot, str):
-        return robot
+        return robot, f"the session's robot ({robot})"
+    robot_spec: str | None = None
     if isinstance(robot, dict):
-        src = robot.get("source")
+        src, name = robot.get("source"), robot.get("name")
         if isinstance(src, str) and src and Path(src).is_file():
-            return src
-        name = robot.get("name")
-        return name if isinstance(name, str) else None
-    return None
+            robot_spec = src
+        elif isinstance(name, str):
+            robot_spec = name
+    used = f"the session's robot ({robot_spec})"
+    model = config.get("model")
+    if not isinstance(model, dict) or model.get("same_as_robot", True):
+        return robot_spec, used
+    model_src = model.get("source")
+    if isinstance(model_src, str) and model_src and Path(model_src).is_file():
+        return (
+            model_src,
+            f"the controller's model ({model_src}), in whose joint space the commands were computed",
+        )
+    return robot_spec, (
+        f"{used}: the controller's model ({model.get('name')}, {model_src or 'no source'}) cannot be loaded, "
+        "so the residuals also hold the difference between that model and the robot"
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -67,7 +92,9 @@ def _run(args: argparse.Namespace) -> int:
         from jointfree.control.session import session_to_diagnosis_csv
 
         if robot_name is None:
-            robot_name = _session_robot(path)
+            robot_name, robot_used = _session_robot(path)
+        else:
+            robot_used = f"--robot {robot_name}"
         with tempfile.TemporaryDirectory(prefix="jointfree-diagnose-") as tmp:
             csv_path = Path(tmp) / "session.csv"
             session_to_diagnosis_csv(path, csv_path)
@@ -77,6 +104,7 @@ def _run(args: argparse.Namespace) -> int:
         if not path.exists():
             raise DataError(f"{path}: no such file or session folder")
         data = read_diagnosis_csv(path)
+        robot_used = f"--robot {robot_name}"
     if robot_name is None:
         raise ConfigError("command line", "--robot", "required (the nominal model of the recorded robot)")
     robot = load_robot(robot_name)
@@ -99,10 +127,11 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.json:
         out = dg.to_json()
+        out["model_used"] = robot_used
         out["written"] = written
         print_json(out)
         return 0
-    _print(dg, written)
+    _print(dg, written, robot_used)
     return 0
 
 
@@ -121,13 +150,14 @@ def _fmt_value(e: dict) -> str:
     return f"{v:.4f}"
 
 
-def _print(dg, written: list[str]) -> None:  # type: ignore[no-untyped-def]
+def _print(dg, written: list[str], robot_used: str) -> None:  # type: ignore[no-untyped-def]
     console = Console()
     rp = dg.replay
     console.print(
         f"[bold]{rp.robot.name}[/bold] — {rp.source}: {rp.q_meas.shape[0]} poses over "
         f"{rp.t_pose_s[-1] - rp.t_pose_s[0]:.1f} s, {rp.n_windows} replay windows, {rp.n_folds} folds"
     )
+    console.print(f"  model: {robot_used}")
     for note in rp.notes:
         console.print(f"  [yellow]data:[/yellow] {note}")
     table = Table(title="per actuator (held-out, per sample)")
