@@ -39,7 +39,11 @@ def test_every_model_names_a_non_finite_pose(name: str) -> None:
     for T in _spoiled(robot):
         features = (lambda T: cam_model.features(T, "edges"), LineModel(robot).jacobians)
         for model in (robot.ikm, robot.dinv, *features):
-            with pytest.raises(KinematicsError, match=r"non-finite .*NaN or inf"):
+            # inf·0 in the camera transform warns before the check names the pose: expected here.
+            with (
+                np.errstate(invalid="ignore"),
+                pytest.raises(KinematicsError, match=r"non-finite .*NaN or inf"),
+            ):
                 model(T)
     assert np.all(np.isfinite(robot.dinv(robot.home_T)))  # the check does not fire on a good pose
 
