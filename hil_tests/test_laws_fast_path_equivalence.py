@@ -254,11 +254,10 @@ def _cases() -> list[tuple[str, str, dict[str, Any]]]:
     return out
 
 
-@pytest.mark.parametrize("noisy", [False, True], ids=["clean", "rounded"])
-@pytest.mark.parametrize(("robot_name", "law_name", "options"), _cases())
-def test_each_law_matches_the_straightforward_way(
-    robot_name: str, law_name: str, options: dict[str, Any], noisy: bool
-) -> None:
+def _law_and_reference(
+    robot_name: str, law_name: str, options: dict[str, Any]
+) -> tuple[Any, Any, Any, StraightforwardLaw]:
+    """(robot, camera setup, law, its straightforward reference); skips where the law refuses the robot."""
     robot = load_robot(robot_name)
     setup = default_camera_setup(robot)
     opts = dict(options)
@@ -270,7 +269,15 @@ def test_each_law_matches_the_straightforward_way(
         law = make_law(law_name, robot, setup, robot.home_T, gain=2.0, **opts)
     except JointfreeError:
         pytest.skip(f"{law_name} cannot control {robot_name} (refused at construction, tested elsewhere)")
-    ref = StraightforwardLaw(law)
+    return robot, setup, law, StraightforwardLaw(law)
+
+
+@pytest.mark.parametrize("noisy", [False, True], ids=["clean", "rounded"])
+@pytest.mark.parametrize(("robot_name", "law_name", "options"), _cases())
+def test_each_law_matches_the_straightforward_way(
+    robot_name: str, law_name: str, options: dict[str, Any], noisy: bool
+) -> None:
+    robot, setup, law, ref = _law_and_reference(robot_name, law_name, options)
     frames = _frames(robot, setup, noisy)
     got: dict[str, list[np.ndarray]] = {"twist": [], "qdot": [], "error": []}
     want: dict[str, list[np.ndarray]] = {"twist": [], "qdot": [], "error": []}
@@ -323,17 +330,7 @@ def test_each_leg_law_matches_the_straightforward_way_with_lost_edges_and_legs(
     """The masked paths (valid rows, ``_edges_valid``, the stand-ins of lost legs' edges): frames lose
     edge 2 of the first leg, or the whole last leg (of the robot, observed or not), or nothing, in
     turn; the rest as in the test above. NaN-filled losses stop every law as a bad measurement."""
-    robot = load_robot(robot_name)
-    setup = default_camera_setup(robot)
-    opts = dict(options)
-    if opts.get("image_K") == "camera":
-        opts["image_K"] = setup.model.K
-    opts["initial_guess_T"] = robot.home_T @ pose_from_rotvec(np.full(3, 1e-3), np.zeros(3))
-    try:
-        law = make_law(law_name, robot, setup, robot.home_T, gain=2.0, **opts)
-    except JointfreeError:
-        pytest.skip(f"{law_name} cannot control {robot_name} (refused at construction, tested elsewhere)")
-    ref = StraightforwardLaw(law)
+    robot, setup, law, ref = _law_and_reference(robot_name, law_name, options)
     fill = math.nan if variant == "nan" else 0.0
     losses: list[tuple[int, ...] | None] = [None, (0, 1), (robot.n_legs - 1,)]
     frames = []
