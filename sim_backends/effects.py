@@ -39,7 +39,7 @@ TOML form (``configs/effects/*.toml``)::
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -201,6 +201,120 @@ def _deadband(c: np.ndarray, v0: np.ndarray) -> np.ndarray:
     return np.sign(c) * np.maximum(np.abs(c) - v0, 0.0)
 
 
+def _run_steps(
+    c: np.ndarray,
+    k: int,
+    dt: float,
+    hist: np.ndarray,
+    head: int,
+    delay_m: np.ndarray,
+    delay_f: np.ndarray,
+    has_delay: bool,
+    lag_a: np.ndarray,
+    lag_beta: np.ndarray,
+    lag_x: np.ndarray,
+    gain: np.ndarray,
+    deadband: np.ndarray,
+    saturation: np.ndarray,
+    has_pointwise: bool,
+    half_play: np.ndarray,
+    has_backlash: bool,
+    motor: np.ndarray,
+    joint: np.ndarray,
+    q: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    qdot_out: np.ndarray,
+) -> int:
+    """k steps of :meth:`ActuatorEffects.step` and of the fast loop plant's hard stops, compiled (numba,
+    :func:`_steps_kernel`): the same scalar operations in the same order as the numpy step, so the
+    results are bit-identical (hil_tests check it), without numpy's per-call overhead on 6-vectors
+    (~0.1 ms per 33-step frame).
+
+    Args (n actuators, k steps, L the delay ring's length, S lag stages; float64 unless said):
+        c: (k, n) commands, one per step, or (1, n) held over the k steps, m/s or rad/s.
+        k: the number of steps. dt: the step, s.
+        hist: (L, n) the delay ring, updated; head: its newest row. delay_m: (n,) int64 whole steps,
+            delay_f: (n,) the fraction. lag_a, lag_beta, lag_x: (S, n) lag coefficients and states
+            (updated). gain, deadband, saturation: (n,). half_play: (n,) b/2, m or rad.
+        motor, joint: (n,) motor and joint displacements, updated.
+        q: (n,) joint positions, integrated by v·dt (updated); lo, hi: (n,) its hard stops (±inf:
+            none): a joint past one is clipped to it and held there (:meth:`ActuatorEffects.hold_joint`,
+            displacements counted from q − joint at the start).
+        qdot_out: (k, n) written with each step's mean joint velocity (what ``step`` returns).
+
+    Returns:
+        the delay ring's new head.
+    """
+    n = c.shape[1]
+    held = c.shape[0] == 1
+    L = hist.shape[0]
+    n_stages = lag_a.shape[0]
+    origin = np.empty(n)  # the joints' displacements count from here (hold_joint)
+    for j in range(n):  # by elements: an array expression costs numba compile time
+        origin[j] = q[j] - joint[j]
+    v = np.empty(n)
+    for i in range(k):
+        ic = 0 if held else i
+        if has_delay:
+            head = (head + 1) % L
+            for j in range(n):
+                hist[head, j] = c[ic, j]
+            for j in range(n):
+                f = delay_f[j]
+                vj = (1.0 - f) * hist[(head - delay_m[j]) % L, j]
+                v[j] = vj + f * hist[(head - delay_m[j] - 1) % L, j]
+        else:
+            for j in range(n):
+                v[j] = c[ic, j]
+        for st in range(n_stages):
+            for j in range(n):
+                x = lag_x[st, j]
+                out = lag_beta[st, j] * x + (1.0 - lag_beta[st, j]) * v[j]
+                lag_x[st, j] = lag_a[st, j] * x + (1.0 - lag_a[st, j]) * v[j]
+                v[j] = out
+        if has_pointwise:
+            for j in range(n):
+                g = gain[j] * v[j]
+                sgn = 1.0 if g > 0.0 else (-1.0 if g < 0.0 else 0.0)
+                db = sgn * max(abs(g) - deadband[j], 0.0)
+                v[j] = min(max(db, -saturation[j]), saturation[j])
+        stopped = False
+        for j in range(n):
+            m = motor[j] + v[j] * dt
+            motor[j] = m
+            y = min(max(joint[j], m - half_play[j]), m + half_play[j]) if has_backlash else m  # the play
+            qd = (y - joint[j]) / dt
+            joint[j] = y
+            qdot_out[i, j] = qd
+            qj = q[j] + qd * dt
+            if qj < lo[j] or qj > hi[j]:
+                stopped = True
+            q[j] = qj
+        if stopped:  # the hard stops hold their joints, and the motors within the play
+            for j in range(n):
+                if q[j] < lo[j] or q[j] > hi[j]:
+                    qj = min(max(q[j], lo[j]), hi[j])
+                    q[j] = qj
+                    y = qj - origin[j]
+                    joint[j] = y
+                    motor[j] = min(max(motor[j], y - half_play[j]), y + half_play[j])
+    return head
+
+
+_STEPS_KERNEL: list[Callable[..., int]] = []
+
+
+def _steps_kernel() -> Callable[..., int]:
+    """:func:`_run_steps` compiled by numba on first use (numba takes ~0.4 s to import; ``cache=True``
+    keeps the machine code across processes)."""
+    if not _STEPS_KERNEL:
+        import numba
+
+        _STEPS_KERNEL.append(numba.njit(cache=True)(_run_steps))
+    return _STEPS_KERNEL[0]
+
+
 # -- stepwise (the plant) -----------------------------------------------------------------------------
 
 
@@ -234,6 +348,12 @@ class ActuatorEffects:
             np.any(p.gain != 1.0) or np.any(p.deadband > 0) or np.any(np.isfinite(p.saturation))
         )
         self._has_backlash = bool(np.any(p.backlash > 0))
+        self._half_play = np.ascontiguousarray(0.5 * p.backlash, dtype=float)
+        self._lag_x = np.ascontiguousarray(self._lag_x, dtype=float)
+        self._scratch = np.empty((0, n_actuators))
+        self._delay_m = np.ascontiguousarray(self._delay_m, dtype=np.int64)
+        self._lag_a = np.ascontiguousarray(self._lag_a, dtype=float)
+        self._lag_beta = np.ascontiguousarray(self._lag_beta, dtype=float)
         self.motor_m = np.zeros(n_actuators)
         """Motor-side position (∫ of the velocity entering backlash), m or rad, from 0."""
         self.joint_m = np.zeros(n_actuators)
@@ -309,56 +429,83 @@ class ActuatorEffects:
     def step_many(self, qdot_cmd: np.ndarray, k: int) -> np.ndarray:
         """``k`` steps with commands (n,) held or (k, n) one per step → mean joint velocity of each step (k, n).
 
-        The same discrete model as ``k`` calls of :meth:`step`, vectorised over the steps: delay,
-        lag, gain, deadband, saturation, motor integration and backlash give bit-identical results.
+        Bit-identical to ``k`` calls of :meth:`step` (the same operations, compiled: :func:`_run_steps`);
+        non-finite commands take the :meth:`step` calls themselves.
         """
-        n, dt = self.n, self.dt_s
         c = np.asarray(qdot_cmd, dtype=float)
-        c = np.broadcast_to(c.reshape(n), (k, n)) if c.ndim == 1 else c.reshape(k, n)
-        p = self.params
-        if self._has_delay:
-            L = self._hist_len
-            # The ring buffer oldest → newest, then the k new commands: row L-1+i+1 is step i's newest.
-            order = (self._head + 1 + np.arange(L)) % L
-            seq = np.vstack([self._hist[order], c])
-            newest = L + np.arange(k)[:, None]
-            cols = self._cols[None, :]
-            v = (1.0 - self._delay_f) * seq[newest - self._delay_m, cols]
-            v = v + self._delay_f * seq[newest - self._delay_m - 1, cols]
-            self._hist = seq[-L:].copy()
-            self._head = L - 1
-        else:
-            v = c.copy()
-        for s in range(p.lag_s.shape[0]):
-            # The state recursion is sequential (one small vector update per step, the same operations
-            # as step(), so bit-identical); the step means are then one vectorised expression.
-            a, one_minus_a, beta = self._lag_a[s], 1.0 - self._lag_a[s], self._lag_beta[s]
-            xs = np.empty((k, n))
-            x = self._lag_x[s]
-            for i in range(k):
-                xs[i] = x
-                x = a * x + one_minus_a * v[i]
-            self._lag_x[s] = x
-            v = beta * xs + (1.0 - beta) * v
-        if self._has_pointwise:
-            v = np.clip(_deadband(p.gain * v, p.deadband), -p.saturation, p.saturation)
-        # Sequential sums, in the same order as k single steps: bit-identical motor positions.
-        motor = np.add.accumulate(np.vstack([self.motor_m[None, :], v * dt]), axis=0)
-        joint = motor.copy()
-        joint[0] = self.joint_m
-        if self._has_backlash:
-            half = 0.5 * p.backlash
-            for j in np.flatnonzero(p.backlash > 0):
-                y, h = float(self.joint_m[j]), float(half[j])
-                col = motor[:, j]
-                for i in range(1, k + 1):
-                    m = float(col[i])
-                    y = min(max(y, m - h), m + h)  # = np.clip(y, m − h, m + h)
-                    joint[i, j] = y
-        qdot = np.diff(joint, axis=0) / dt
-        self.motor_m = motor[k].copy()
-        self.joint_m = joint[k].copy()
+        c = c.reshape(1, self.n) if c.ndim == 1 else c.reshape(k, self.n)
+        if not _finite(c):
+            return np.array([self.step(ci) for ci in np.broadcast_to(c, (k, self.n))]).reshape(k, self.n)
+        inf = np.full(self.n, np.inf)
+        qdot = np.empty((k, self.n))
+        self._run(c, k, np.zeros(self.n), -inf, inf, qdot)
         return qdot
+
+    def advance_with_stops(
+        self, qdot_cmd: np.ndarray, k: int, q: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> np.ndarray | None:
+        """``k`` steps with the command (n,) held, integrating joint positions ``q`` (n,) with hard stops
+        at ``lo``, ``hi`` (n,) → the new joint positions (n,), m or rad.
+
+        The fast loop plant's stepwise loop (``KinematicPlant.advance``: q += step()·dt; a joint past
+        a stop is clipped to it and held there by :meth:`hold_joint`, its displacement counted from
+        q − joint at the start) in one compiled call, bit-identical to it. None, with nothing changed,
+        for non-finite commands: that loop is the one to run them.
+        """
+        c = np.asarray(qdot_cmd, dtype=float).reshape(1, self.n)
+        if not _finite(c):
+            return None
+        q_new = np.array(q, dtype=float)
+        self._run(c, k, q_new, lo, hi, self._qdot_scratch(k))
+        return q_new
+
+    def _qdot_scratch(self, k: int) -> np.ndarray:
+        """A (k, n) array for the per-step velocities nobody reads (advance_with_stops), kept."""
+        if self._scratch.shape[0] < k:
+            self._scratch = np.empty((k, self.n))
+        return self._scratch[:k]
+
+    def _run(
+        self, c: np.ndarray, k: int, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, qdot: np.ndarray
+    ) -> None:
+        """The compiled steps (:func:`_run_steps`) on commands (k, n) or (1, n) held, from joints q
+        (n,) (changed in place) with stops lo, hi (n,), per-step velocities into qdot (k, n). The
+        motor and joint displacements become new arrays (as :meth:`step` makes them)."""
+        motor, joint = self.motor_m.astype(float), self.joint_m.astype(float)
+        p = self.params
+        self._head = _steps_kernel()(
+            np.ascontiguousarray(c, dtype=float),
+            k,
+            self.dt_s,
+            self._hist,
+            self._head,
+            self._delay_m,
+            self._delay_f,
+            self._has_delay,
+            self._lag_a,
+            self._lag_beta,
+            self._lag_x,
+            p.gain,
+            p.deadband,
+            p.saturation,
+            self._has_pointwise,
+            self._half_play,
+            self._has_backlash,
+            motor,
+            joint,
+            q,
+            np.ascontiguousarray(lo, dtype=float),
+            np.ascontiguousarray(hi, dtype=float),
+            qdot,
+        )
+        self.motor_m, self.joint_m = motor, joint
+
+
+def _finite(c: np.ndarray) -> bool:
+    """True when every command is finite — one dot product: NaN and inf reach it (and a sum of squares
+    that overflows from finite values only sends the caller to its stepwise fallback)."""
+    flat = c.reshape(-1)
+    return math.isfinite(float(np.dot(flat, flat)))
 
 
 # -- batch (diagnosis, tests) -------------------------------------------------------------------------

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
 from jointfree.config import Section
-from jointfree.control.kinematics.base import ParallelRobot, pack, require_finite
+from jointfree.control.kinematics.base import FkResult, ParallelRobot, pack, require_finite
 from jointfree.errors import KinematicsError
 
 SPATIAL_AXES = (0, 1, 2, 3, 4, 5)
@@ -74,6 +75,68 @@ class DistanceLegRobot(ParallelRobot):
             rows.extend(full if spatial else [full[k] for k in axes])
         return pack(rows, (len(rows) // len(axes), len(axes)))
 
+    def fkm(self, q: np.ndarray, T_guess: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`ParallelRobot.fkm`, by the compiled Newton iterations where they apply (see
+        :meth:`fkm_solve`)."""
+        fast = self._fkm_compiled(q, T_guess, 1e-12, 50)
+        return fast[0] if fast is not None else super().fkm(q, T_guess)
+
+    def fkm_solve(
+        self,
+        q: np.ndarray,
+        T_guess: np.ndarray | None = None,
+        *,
+        tol: float = 1e-12,
+        max_iter: int = 50,
+        lsq_residual_max: float = 5e-3,
+    ) -> FkResult:
+        """:meth:`ParallelRobot.fkm_solve`; with as many legs as DOF, the same Newton iterations in one
+        compiled call (:func:`.fk_kernel.fk_newton`: the simulator's plant solves the truth's FK every
+        frame, and numpy's per-call overhead on 6-vectors was ~0.1 ms an iteration). It converges by the
+        same test (joint residual < ``tol``) to the same pose, to rounding; whenever it does not
+        converge, the reference iterations run from the same guess, so a failure and its reason are
+        unchanged."""
+        fast = self._fkm_compiled(q, T_guess, tol, max_iter)
+        if fast is not None:
+            return FkResult(*fast)
+        return super().fkm_solve(q, T_guess, tol=tol, max_iter=max_iter, lsq_residual_max=lsq_residual_max)
+
+    def _fkm_compiled(
+        self, q: np.ndarray, T_guess: np.ndarray | None, tol: float, max_iter: int
+    ) -> tuple[np.ndarray, bool, int, float] | None:
+        """(T (4, 4), True, iterations, residual) of the compiled Newton FK when it applies (as many
+        legs as DOF) and converges; None otherwise (the caller runs the reference)."""
+        arrays = self._fk_arrays()
+        if arrays is None:
+            return None
+        q_arr = np.asarray(q, dtype=float).reshape(-1)
+        T0 = np.asarray(self.home_T if T_guess is None else T_guess, dtype=float)
+        if q_arr.shape != arrays[0].shape[:1] or T0.shape != (4, 4):
+            return None
+        # Non-finite joints or guess make the kernel fail: the reference then says why.
+        T = np.empty((4, 4))
+        status, it, residual = _fk_kernel()(
+            *arrays, np.ascontiguousarray(q_arr), np.ascontiguousarray(T0), tol, max_iter, T
+        )
+        return (T, True, it, residual) if status == 0 else None
+
+    def _fk_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(A (n, 3), B (n, 3), twist axes (dof,) int64) as the compiled FK takes them — contiguous
+        float64 copies, made again only when the joint arrays are replaced — or None when the robot
+        has more legs than DOF (least squares: the reference)."""
+        cached = self.__dict__.get("_fk_cache")
+        if cached is None or cached[0] is not self.base_joints_m or cached[1] is not self.platform_joints_m:
+            arrays = None
+            if self.n_legs == self.dof:
+                arrays = (
+                    np.ascontiguousarray(self.base_joints_m, dtype=float),
+                    np.ascontiguousarray(self.platform_joints_m, dtype=float),
+                    np.asarray(self.twist_axes, dtype=np.int64),
+                )
+            cached = (self.base_joints_m, self.platform_joints_m, arrays)
+            self.__dict__["_fk_cache"] = cached
+        return cached[2]
+
     def leg_segments(self, T: np.ndarray) -> np.ndarray:
         B_fixed = (self.platform_joints_m @ T[:3, :3].T) + T[:3, 3]
         return np.stack([self.base_joints_m, B_fixed], axis=1)
@@ -91,6 +154,19 @@ class DistanceLegRobot(ParallelRobot):
         return np.array([0.35 * span if i < 3 else 0.12 for i in self.pose_axes])
 
 
+_FK_KERNEL: list[Any] = []
+
+
+def _fk_kernel() -> Any:
+    """The compiled Newton FK (:func:`.fk_kernel.fk_newton`), its module imported on first use: numba
+    takes ~0.4 s to import and only FK loops need it."""
+    if not _FK_KERNEL:
+        from jointfree.control.kinematics import fk_kernel
+
+        _FK_KERNEL.append(fk_kernel.fk_newton)
+    return _FK_KERNEL[0]
+
+
 def default_home(robot: DistanceLegRobot) -> np.ndarray:
     """Home pose: all legs at mid-stroke, found by FK from a guess above the base centroid."""
     mid = robot.joint_limits.mean(axis=1)
@@ -106,7 +182,8 @@ def default_home(robot: DistanceLegRobot) -> np.ndarray:
         )
         guess[:3, 3] = [A_c[0] - B_c[0], A_c[1] - B_c[1], np.sqrt(max(mid.mean() ** 2 - horiz**2, 1e-6))]
     robot.home_T = guess
-    res = robot.fkm_solve(mid, guess, lsq_residual_max=np.inf)
+    # The reference iterations: a one-off at load, which need not import numba for the compiled FK.
+    res = ParallelRobot.fkm_solve(robot, mid, guess, lsq_residual_max=np.inf)
     if res.converged:
         # With more legs than DOF this is the least-squares mid-stroke pose; from_config checks its limits.
         return res.T

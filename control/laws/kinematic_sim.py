@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from jointfree.control.kinematics.base import ParallelRobot, inverse_pose, pose_from_rotvec, rotvec_from_pose
+from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.control.laws.base import CameraExtrinsics, Law, LawOutput
 from jointfree.control.laws.interaction import LineModel, edges_from_lines, lines_from_edges, transform_lines
 from jointfree.errors import KinematicsError
@@ -69,14 +70,33 @@ class GeometricFeatureCamera:
             raise ValueError("pixel noise or rounding needs camera intrinsics (model=CameraModel)")
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.lines = LineModel(robot_true)
+        # The compiled path (see _measure_compiled): a distance-leg robot seen by a fixed camera whose
+        # edges are exact; its base joints in the camera frame, once.
+        self._compiled: tuple[np.ndarray, np.ndarray] | None = None
+        ext = self.extrinsics
+        if isinstance(robot_true, DistanceLegRobot) and ext.mount == "eye_to_hand" and not self._pixelated:
+            R, t = ext.cam_T_base[:3, :3], ext.cam_T_base[:3, 3]
+            self._compiled = (
+                np.ascontiguousarray(robot_true.base_joints_m @ R.T + t, dtype=float),
+                np.ascontiguousarray(robot_true.platform_joints_m, dtype=float),
+            )
+
+    @property
+    def _pixelated(self) -> bool:
+        return self.round_px or self.pixel_noise_px > 0
 
     def measure(self, base_T_platform: np.ndarray, timestamp_s: float) -> Measurement:
+        """The features of the true pose ``base_T_platform`` (4, 4), captured at ``timestamp_s`` (s)."""
         ext = self.extrinsics
         cTp = ext.cam_T_pattern_from_platform(base_T_platform)
         st, sr = self.pose_noise
         if st > 0 or sr > 0:
             noise = pose_from_rotvec(self.rng.normal(0.0, st, 3), self.rng.normal(0.0, sr, 3))
             cTp = cTp @ noise
+        if self._compiled is not None:
+            fast = self._measure_compiled(base_T_platform, cTp, timestamp_s)
+            if fast is not None:
+                return fast
         u_b, h_b = self.lines.lines(base_T_platform)
         edges = directions = moments = None
         valid = None
@@ -105,6 +125,33 @@ class GeometricFeatureCamera:
             moments=moments,
         )
 
+    def _measure_compiled(
+        self, base_T_platform: np.ndarray, cTp: np.ndarray, timestamp_s: float
+    ) -> Measurement | None:
+        """:meth:`measure`'s exact-edge eye-to-hand features of a distance-leg robot in one compiled
+        call (:func:`_leg_features`) — the reference's numpy steps (``LineModel.lines``,
+        ``transform_lines``, ``edges_from_lines``) cost ~0.1 ms a frame in call overhead. The same
+        quantities to rounding (hil_tests/test_sim_fast_kernels.py); None where the reference would
+        raise (a zero-length leg, a non-finite pose, the camera within a leg's radius of its axis), so
+        that it does, with its message."""
+        assert self._compiled is not None
+        A_cam, B = self._compiled
+        n = A_cam.shape[0]
+        u = np.empty((n, 3))
+        h = np.empty((n, 3))
+        edges = np.empty((n, 2, 3))
+        cam_T_platform = np.ascontiguousarray(self.extrinsics.cam_T_base @ base_T_platform, dtype=float)
+        if not _features_kernel()(cam_T_platform, A_cam, B, self.robot.leg_radius_m, u, h, edges):
+            return None
+        return Measurement(
+            timestamp_s=float(timestamp_s),
+            cam_T_pattern=cTp,
+            edges=edges,
+            edge_valid=np.ones((n, 2), dtype=bool),
+            directions=u,
+            moments=h,
+        )
+
     def _pixelate(self, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         assert self.model is not None
         pts = self.model.normal_to_border_points(edges)  # (n, 2, 2 points, 2)
@@ -121,6 +168,78 @@ class GeometricFeatureCamera:
         degenerate = ~np.all(np.isfinite(n), axis=-1) | np.all(safe[..., 0, :] == safe[..., 1, :], axis=-1)
         valid = valid & ~degenerate
         return np.where(valid[..., None], n, 0.0), valid
+
+
+def _leg_features(
+    cam_T_platform: np.ndarray,
+    A_cam: np.ndarray,
+    B: np.ndarray,
+    radius_m: float,
+    u: np.ndarray,
+    h: np.ndarray,
+    edges: np.ndarray,
+) -> bool:
+    """The legs of a distance-leg robot as a fixed camera sees them, compiled (numba,
+    :func:`_features_kernel`): the Plücker lines of the leg axes and the limb-edge normals of their
+    cylinders (paper 003 eqs 6–7), camera frame — ``LineModel.lines`` + ``transform_lines`` +
+    ``edges_from_lines`` in one pass.
+
+    Args:
+        cam_T_platform: (4, 4) the platform in the camera frame (cam_T_base · base_T_platform).
+        A_cam: (n, 3) base joints in the camera frame, m. B: (n, 3) platform joints, platform frame, m.
+        radius_m: the legs' radius, m.
+        u: (n, 3) written with the unit leg directions (base joint → platform joint), camera frame.
+        h: (n, 3) written with the moments A × u, m. edges: (n, 2, 3) written with the unit normals.
+
+    Returns:
+        False (outputs undefined) for a leg shorter than 1e-9 m or non-finite, or an axis within one
+        radius of the camera centre (no limb edges): where the reference raises.
+    """
+    M = cam_T_platform
+    for i in range(A_cam.shape[0]):
+        b0, b1, b2 = B[i, 0], B[i, 1], B[i, 2]
+        a0, a1, a2 = A_cam[i, 0], A_cam[i, 1], A_cam[i, 2]
+        d0 = M[0, 0] * b0 + M[0, 1] * b1 + M[0, 2] * b2 + M[0, 3] - a0
+        d1 = M[1, 0] * b0 + M[1, 1] * b1 + M[1, 2] * b2 + M[1, 3] - a1
+        d2 = M[2, 0] * b0 + M[2, 1] * b1 + M[2, 2] * b2 + M[2, 3] - a2
+        q = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if not (q >= 1e-9 and q < math.inf):
+            return False
+        u0, u1, u2 = d0 / q, d1 / q, d2 / q
+        h0, h1, h2 = a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0
+        rho = math.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
+        if not rho > radius_m:
+            return False
+        hh0, hh1, hh2 = h0 / rho, h1 / rho, h2 / rho
+        sn = radius_m / rho
+        cs = math.sqrt(1.0 - sn * sn)
+        w0, w1, w2 = u1 * hh2 - u2 * hh1, u2 * hh0 - u0 * hh2, u0 * hh1 - u1 * hh0  # u × ĥ
+        u[i, 0], u[i, 1], u[i, 2] = u0, u1, u2
+        h[i, 0], h[i, 1], h[i, 2] = h0, h1, h2
+        edges[i, 0, 0], edges[i, 0, 1], edges[i, 0, 2] = (
+            -cs * hh0 - sn * w0,
+            -cs * hh1 - sn * w1,
+            -cs * hh2 - sn * w2,
+        )
+        edges[i, 1, 0], edges[i, 1, 1], edges[i, 1, 2] = (
+            cs * hh0 - sn * w0,
+            cs * hh1 - sn * w1,
+            cs * hh2 - sn * w2,
+        )
+    return True
+
+
+_FEATURES_KERNEL: list[Callable[..., bool]] = []
+
+
+def _features_kernel() -> Callable[..., bool]:
+    """:func:`_leg_features` compiled by numba on first use (numba takes ~0.4 s to import;
+    ``cache=True`` keeps the machine code across processes)."""
+    if not _FEATURES_KERNEL:
+        import numba
+
+        _FEATURES_KERNEL.append(numba.njit(cache=True)(_leg_features))
+    return _FEATURES_KERNEL[0]
 
 
 class KinematicPlant:
@@ -149,12 +268,14 @@ class KinematicPlant:
             self.effects = effects
         else:
             self.effects = ActuatorEffects(list(effects), robot_true.n_legs, self.dt_s) if effects else None
-        self.lo, self.hi = robot_true.joint_limits[:, 0], robot_true.joint_limits[:, 1]
+        self.lo = np.ascontiguousarray(robot_true.joint_limits[:, 0], dtype=float)
+        self.hi = np.ascontiguousarray(robot_true.joint_limits[:, 1], dtype=float)
+        self._redundant = robot_true.n_legs > robot_true.dof
 
     def advance(self, qdot_cmd: np.ndarray, duration_s: float) -> None:
         """Hold ``qdot_cmd`` (n,) for ``duration_s``, then update the true pose."""
         steps = max(1, round(duration_s / self.dt_s))
-        if self.robot.n_legs > self.robot.dof:
+        if self._redundant:
             # Redundant robots (cable robots): joints cannot move independently; the platform takes
             # the least-squares twist of the actual joint velocities and the joints follow it.
             for _ in range(steps):
@@ -178,18 +299,16 @@ class KinematicPlant:
         self.T = self.robot.fkm(self.q, self.T)
 
     def _advance_free(self, qdot_cmd: np.ndarray, steps: int) -> bool:
-        """The ``steps`` effect steps in one vectorised call when no joint reaches a hard stop on the
-        way (:meth:`ActuatorEffects.step_many` is bit-identical to as many ``step`` calls, and the joint
-        sums run in the same order as the stepwise loop's). False, with nothing changed, otherwise: the
-        stepwise loop then handles the stop."""
+        """The ``steps`` effect steps and joint integrations, hard stops included, in one compiled call
+        (:meth:`ActuatorEffects.advance_with_stops`, bit-identical to the stepwise loop of
+        :meth:`advance`). False, with nothing changed, for non-finite commands: the stepwise loop then
+        runs them. (Named for its first form, which batched free motion only; the tests force the
+        stepwise loop by replacing it.)"""
         assert self.effects is not None
-        saved = self.effects.snapshot()
-        v = self.effects.step_many(np.asarray(qdot_cmd, dtype=float), steps)
-        q = np.add.accumulate(np.vstack([self.q[None, :], v * self.dt_s]), axis=0)
-        if np.any((q[1:] < self.lo) | (q[1:] > self.hi)):
-            self.effects.restore(saved)
+        q = self.effects.advance_with_stops(qdot_cmd, steps, self.q, self.lo, self.hi)
+        if q is None:
             return False
-        self.q = q[-1].copy()
+        self.q = q
         return True
 
 
