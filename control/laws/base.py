@@ -248,6 +248,10 @@ class Law(ABC):
         self._qdot_prev = np.zeros(robot.n_legs)
         self._t_prev: float | None = None
         self._twist_axes = list(robot.twist_axes)
+        # compile (or load from numba's cache) the per-cycle kernels now, not on the first cycle
+        probe = np.eye(max(robot.n_legs, robot.dof), robot.dof)
+        gram_cond(probe)
+        lsq_twist(probe, np.ones(probe.shape[0]))
         self.set_target(base_T_target)
 
     # -- interface -------------------------------------------------------------------------------

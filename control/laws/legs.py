@@ -32,7 +32,16 @@ from jointfree.control.laws.base import (
     StepFailure,
 )
 from jointfree.control.laws.conditioning import ConditioningMonitor
-from jointfree.control.laws.fastpath import CameraLegModel, LegFeatureKind, gn_step, move, skew
+from jointfree.control.laws.fastpath import (
+    _CHOLESKY_COND_MAX,
+    _DIRECT_SOLVE_EIG_RATIO,
+    CameraLegModel,
+    LegFeatureKind,
+    gn_step,
+    kernels,
+    move,
+    skew,
+)
 from jointfree.control.laws.gains import Gain
 from jointfree.control.laws.interaction import edges_to_image, lines_from_edges, skew_batch
 from jointfree.control.laws.limits import Limits
@@ -81,6 +90,8 @@ class LegLaw(Law):
         # the camera frame is needed by the model before Law.__init__ computes the desired features
         extrinsics = CameraExtrinsics.from_setup(camera) if camera is not None else CameraExtrinsics()
         self.cam_model = CameraLegModel(robot, extrinsics.cam_T_base, self.legs)
+        self._kernels = kernels()
+        self._axes_i64 = np.asarray(robot.twist_axes, dtype=np.int64)
         camera = extrinsics
         self.estimator_iterations = int(estimator_iterations)
         self._initial_guess = np.array(
@@ -96,6 +107,17 @@ class LegLaw(Law):
             )
         s_d, J_d = self.model_features(self.base_T_target)
         self._refuse_if_uncontrollable(self._interaction(J_d, s_d), self.describe_features())
+        # compile (or load from numba's cache) the estimate's step now, not on the first cycle
+        s_flat, J_flat = self.model_flat(self.base_T_target)
+        self._kernels.gn_move(
+            np.ascontiguousarray(self.base_T_target),
+            J_flat,
+            s_flat,
+            self._axes_i64,
+            0.1,
+            _CHOLESKY_COND_MAX,
+            _DIRECT_SOLVE_EIG_RATIO,
+        )
 
     # -- model side -----------------------------------------------------------------------------
     def describe_features(self) -> str:
@@ -162,23 +184,28 @@ class LegLaw(Law):
         max_iter = 50 if cold else 10
         min_iter = 1 if cold else max(1, self.estimator_iterations)
         target = s_meas if rows is None else s_meas[rows]
-        axes = self._twist_axes
+        k = self._kernels
+        axes = self._axes_i64
         for it in range(max_iter):
             s, J = model(T)
             if rows is None:
                 r = target - s
-                step = gn_step(J, r)
+                Jr = J
             else:
                 r = target - s[rows]
-                step = gn_step(J[rows], r)
-            norm = math.sqrt(float(np.dot(step, step)))
+                Jr = np.ascontiguousarray(J[rows])
+            # T·exp(J⁺r), the step damped to 0.1 (keeps a cold start from jumping to another assembly
+            # mode) — it is ≤ 1e-4 whenever the loop stops on a step it takes, so never damped then
+            status, T_next, norm = k.gn_move(T, Jr, r, axes, 0.1, _CHOLESKY_COND_MAX, _DIRECT_SOLVE_EIG_RATIO)
+            if status != k.OK:  # near rank deficiency: the pseudo-inverse's eigen path
+                step = gn_step(Jr, r)
+                norm = math.sqrt(float(np.dot(step, step)))
+                T_next = move(T, step * (0.1 / norm) if norm > 0.1 else step, axes)
             if norm < 1e-10 or (not cold and it + 1 >= min_iter and norm < 1e-4):
                 if norm >= 1e-10:
-                    T = move(T, step, axes)
+                    T = T_next
                 break
-            if norm > 0.1:  # damped: keeps a cold start from jumping to another assembly mode
-                step *= 0.1 / norm
-            T = move(T, step, axes)
+            T = T_next
         rms = math.sqrt(float(np.dot(r, r)) / r.size) if r.size else math.inf
         if not rms <= self.max_estimate_rms:
             self._T_est = None
@@ -285,6 +312,7 @@ class LegDirectionLaw(LegLaw):
                 "law leg-direction", "pose_from", f"expected auto, lines or directions, got {pose_from!r}"
             )
         self.pose_from = pose_from
+        self._edge_lines: tuple[Measurement, np.ndarray, np.ndarray] | None = None
         super().__init__(*args, **kwargs)
 
     def _line_features(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -304,7 +332,11 @@ class LegDirectionLaw(LegLaw):
             return super().estimator_features(m, s, valid)
         if not has_lines:
             raise StepFailure(STOP_TRACKING, "pose_from='lines' but the measurement has no moments or edges")
-        s_lines, valid_lines = _measured_lines(self, m)
+        # the legs whose two edges are valid: known from the directions' validity (legs, 1); the
+        # lines of edges-only measurements: already computed by measured_flat for their directions
+        cached = self._edge_lines
+        lines = cached[1:] if cached is not None and cached[0] is m else None
+        s_lines, valid_lines = _measured_lines(self, m, None if valid is None else valid[:, 0], lines)
         return self._line_features, s_lines, valid_lines
 
     # cond(N) of leg directions is ~5–40 over the shipped robots' workspaces (hexapod, Par4,
@@ -318,12 +350,14 @@ class LegDirectionLaw(LegLaw):
     def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
         edge_valid = self._edges_valid(m)
         valid = None if edge_valid is None else np.all(edge_valid, axis=1)[:, None]
+        self._edge_lines = None
         if m.directions is not None:
             u = self._legs_array("directions", m.directions, (3,))
         else:
             edges = self._legs_array("directions (or edges)", m.edges, (2, 3))
             ok = None if valid is None else valid[:, 0]
-            u, _ = lines_from_edges(_stand_in_lost_legs(edges, ok), self.robot.leg_radius_m)
+            u, h = lines_from_edges(_stand_in_lost_legs(edges, ok), self.robot.leg_radius_m)
+            self._edge_lines = (m, u, h)  # for the pose estimate of this frame (estimator_features)
         return u.reshape(-1), valid
 
 
@@ -366,7 +400,8 @@ class LegEdgeLaw(LegLaw):
         n, dof = len(self.legs), J.shape[-1]
         n_im, L_im = edges_to_image(self.image_K, s.reshape(n, 2, 3), J.reshape(n, 2, 3, dof))
         assert L_im is not None
-        return n_im.reshape(-1), L_im.reshape(-1, dof)
+        # C-contiguous float64: the layout the compiled estimate step is built for
+        return np.ascontiguousarray(n_im.reshape(-1)), np.ascontiguousarray(L_im.reshape(-1, dof))
 
     def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
         edges = self._legs_array("edges", m.edges, (2, 3))
@@ -401,14 +436,27 @@ class PluckerLineLaw(LegLaw):
         return _measured_lines(self, m)
 
 
-def _measured_lines(law: LegLaw, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
+_UNKNOWN: Any = object()
+
+
+def _measured_lines(
+    law: LegLaw,
+    m: Measurement,
+    ok: np.ndarray | None = _UNKNOWN,
+    from_edges: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Measured leg lines, flat (6·legs,) = (u_i, h_i) per leg, and validity (legs, 2) or None when all
-    are valid, from directions+moments or from the edges."""
-    edge_valid = law._edges_valid(m)
-    ok = None if edge_valid is None else np.all(edge_valid, axis=1)
+    are valid, from directions+moments or from the edges. ``ok``: (legs,) bool, the legs whose two
+    edges are valid, or None when all are, if the caller already knows (read from ``m`` otherwise).
+    ``from_edges``: (u, h) (legs, 3) each, the lines of ``m``'s edges if the caller already has them."""
+    if ok is _UNKNOWN:
+        edge_valid = law._edges_valid(m)
+        ok = None if edge_valid is None else np.all(edge_valid, axis=1)
     if m.directions is not None and m.moments is not None:
         u = law._legs_array("directions", m.directions, (3,))
         h = law._legs_array("moments", m.moments, (3,))
+    elif from_edges is not None:
+        u, h = from_edges
     else:
         edges = law._legs_array("lines (directions and moments, or edges)", m.edges, (2, 3))
         u, h = lines_from_edges(_stand_in_lost_legs(edges, ok), law.robot.leg_radius_m)
