@@ -39,11 +39,21 @@ front hides the one behind (paper 001 §8).
   ``cv2.addWeighted``. :meth:`Renderer.render` exposes the drawn box only; outside it the frame is one
   of a bank of pre-exposed background frames (see there).
 * Frame to frame: the same scene as the last frame (a robot at rest, bit for bit) is not drawn again;
-  only its sensor noise is new.
+  only its sensor noise is new. The drawing buffer and the z-buffer are reset only where the last frame
+  wrote (a leg's grid rows, the plate's and the cards' boxes).
+* Compiled kernels (numba, ``cache=True``, compiled or loaded once per process when the first renderer
+  is built): a leg's pixels (:func:`_leg_pixels`: limb coverage, end ramps, shading, z-buffered
+  composite), its row spans (:func:`_span_rows`), the plate's composite (:func:`_plate_pixels`) and the
+  buffers' reset (:func:`_reset_rows`). Each does the float operations of the numpy code it replaced in
+  the same order: the frames are the same bit for bit (``hil_tests/test_render_kernels.py``, against
+  that numpy code kept as the reference path, ``Renderer._reference_kernels``, and against statistics
+  of frames drawn before the kernels).
 
 Cost (CPU, 1024×768, default options, ``jointfree.sim_backends.render_bench``; a 2-core VM shared with
-other work): see that module — numpy's per-call cost (≈ 100 calls per leg) and the gathers into the
-frame dominate; the 1–1.5 ms budget of issue 11 is not reached.
+other work): see that module. Before the kernels, numpy's per-call cost (≈ 100 calls per leg) dominated:
+7.8–9 ms a hexapod frame; with them ≈ 2.5–3 ms, of which the legs' per-object set-up in Python ≈ 0.6 ms,
+the plate ≈ 0.7 ms (outline rasterization, print warp), the lens blur and the exposure of the drawn box
+≈ 0.6 ms; the 1–1.5 ms budget of issue 11 is not reached.
 """
 
 from __future__ import annotations
@@ -182,6 +192,368 @@ def _limb_pair(ux: float, uy: float, uz: float, hx: float, hy: float, hz: float,
     )
 
 
+def _leg_pixels_reference(
+    color: np.ndarray,
+    inv_depth: np.ndarray,
+    row_start: np.ndarray,
+    count: np.ndarray,
+    K: int,
+    q_slope: np.ndarray,
+    q_base: np.ndarray,
+    kb_l: int,
+    band_base: np.ndarray,
+    band_lines: np.ndarray,
+    limb_ab: np.ndarray,
+    shading: np.ndarray,
+    first_in_box: bool,
+) -> None:
+    """The numpy path of :func:`_leg_pixels` (the renderer's code before the kernel, kept for the
+    equivalence test only; ``Renderer._reference_kernels``). Same arguments, same result bit for bit."""
+    ng = len(row_start)
+    kk = np.arange(K, dtype=np.float32)
+    idx = row_start[:, None] + np.arange(K, dtype=np.intp)
+    Q = (q_slope[:, None] * kk)[:, None, :]  # (q, 1, K)
+    Q = Q + q_base[:, :, None]  # (q, n, K)
+    ramps = Q[:2]
+    _clamp(ramps, np.float32(0.0), np.float32(1.0), out=ramps)
+    if kb_l > 0:
+        kb_r = band_lines.shape[0] - kb_l
+        cov = np.less(kk, count[:, None]).astype(np.float32)
+        pr = (count - np.float32(1.0))[:, None] - kk[:kb_r]  # (n, kb_r)
+        pr = np.where(pr >= 0, pr, np.float32(K - 1))
+        at = np.concatenate([np.broadcast_to(kk[:kb_l], (ng, kb_l)), pr], axis=1)
+        d = at * band_lines[:, 0]
+        d += band_base
+        f = _box_coverage(d, np.abs(band_lines[:, 0]), np.abs(band_lines[:, 1]))
+        cov[:, :kb_l] *= f[:, :kb_l]
+        cf = cov.reshape(-1)
+        flat = np.arange(ng)[:, None] * K + pr.astype(np.intp)
+        cf[flat] *= f[:, kb_l:]
+    else:
+        cov = _box_coverage(Q[5], limb_ab[0], limb_ab[1])
+        cov *= _box_coverage(Q[6], limb_ab[2], limb_ab[3])
+    cov *= ramps[0]
+    cov *= ramps[1]
+    iz, lat, den = Q[2], Q[3], Q[4]
+    np.maximum(den, np.float32(1e-3), out=den)
+    lat /= den
+    _clamp(lat, np.float32(-1.0), np.float32(1.0), out=lat)
+    ndl = np.square(lat)
+    np.subtract(np.float32(1.0), ndl, out=ndl)
+    np.sqrt(ndl, out=ndl)
+    ndl *= shading[0]
+    lat *= shading[1]
+    ndl += lat
+    ndl = _clamp(ndl, np.float32(0.0), np.float32(1.0))
+    ndl *= shading[2]
+    ndl += shading[3]
+    # Renderer._composite
+    old = color[idx]
+    if first_in_box:
+        cov *= iz > 0
+        dz = None
+    else:
+        dz = inv_depth[idx]
+        cov *= iz > dz
+    ndl -= old
+    ndl *= cov
+    ndl += old
+    color[idx] = ndl
+    taken = iz * (cov >= 0.5)
+    inv_depth[idx] = taken if dz is None else np.maximum(dz, taken)
+
+
+def _box_coverage_1(d: Any, ca: Any, cb: Any) -> Any:
+    """:func:`_box_coverage` of one float32 value (the same float32 operations in the same order), for
+    the compiled kernels: ``d``, ``ca``, ``cb`` float32 scalars → float32."""
+    a = max(ca, cb)
+    b = max(min(ca, cb), np.float32(0.005))
+    full = np.float32(0.5) * (a + b)
+    lin = np.float32(0.5) * (a - b)
+    dc = min(max(d, -full), full)
+    acc = (dc + full) * (dc + full)
+    t = max(dc + lin, np.float32(0.0))
+    acc -= t * t
+    t = max(dc - lin, np.float32(0.0))
+    acc -= t * t
+    return acc * (np.float32(0.5) / (a * b))
+
+
+def _leg_pixels(
+    color: np.ndarray,
+    inv_depth: np.ndarray,
+    row_start: np.ndarray,
+    count: np.ndarray,
+    K: int,
+    q_slope: np.ndarray,
+    q_base: np.ndarray,
+    kb_l: int,
+    band_base: np.ndarray,
+    band_lines: np.ndarray,
+    limb_ab: np.ndarray,
+    shading: np.ndarray,
+    first_in_box: bool,
+) -> None:
+    """One leg's pixels: coverage, shading and the z-buffered over-composite, compiled (numba; the
+    numpy path did ≈ 60 whole-array calls a leg on a few thousand pixels, its per-call cost dominant).
+
+    Every float32 operation of the numpy path (:func:`_leg_pixels_reference`) is done in the same
+    order, so the pixels are the same bit for bit. Grid pixel (j, k): image pixel ``row_start[j] + k``
+    (flat), k = 0 … K − 1; each is visited once.
+
+    Args:
+        color, inv_depth: (H·W,) float32, the drawing buffer (DN) and the z-buffer (1/m), updated.
+        row_start: (n,) intp flat index of every grid row's first pixel. count: (n,) float32 span lengths.
+        K: grid width. q_slope: (q,) float32 per-pixel step along a row of every affine quantity, and
+            q_base (q, n) float32 its value at k = 0: the two end ramps, 1/z, (d² − d¹)·cosθ, d¹ + d²,
+            then (q = 7, dense) the two limb distances.
+        kb_l: left band width (0: dense limb coverage from q_base[5:7]); band_base (n, kb) float32 and
+            band_lines (kb, 3) float32: the band lines (left kb_l, then right) at k = 0 and their
+            coefficients. limb_ab: (4,) float32 |a|, |b| of limb 1 then limb 2 (dense path).
+        shading: (4,) float32 −w·L, −h̲·L, albedo·(1 − ambient), albedo·ambient.
+        first_in_box: the z-buffer is known empty under the grid (depth test against 0).
+    """
+    zero, one, half = np.float32(0.0), np.float32(1.0), np.float32(0.5)
+    kb_r = band_lines.shape[0] - kb_l
+    cov_row = np.empty(K, np.float32)
+    iz_row = np.empty(K, np.float32)
+    shade_row = np.empty(K, np.float32)
+    s0, s1, s2, s3, s4 = q_slope[0], q_slope[1], q_slope[2], q_slope[3], q_slope[4]
+    w_l, h_l, s_mul, s_add = shading[0], shading[1], shading[2], shading[3]
+    for j in range(row_start.shape[0]):
+        cnt = count[j]
+        base = row_start[j]
+        # The limb coverage of the row first (the band factors in the numpy path's order: left, right).
+        if kb_l > 0:
+            # Banded: coverage 0 past the span (k ≥ count), where the composite changes nothing.
+            k_end: int = min(K, int(cnt))
+            for k in range(k_end):
+                cov_row[k] = one
+            for k in range(min(kb_l, k_end)):
+                d = np.float32(k) * band_lines[k, 0] + band_base[j, k]
+                cov_row[k] *= _box_coverage_1(d, abs(band_lines[k, 0]), abs(band_lines[k, 1]))
+            for m in range(min(kb_r, k_end)):
+                mm = kb_l + m
+                d = (cnt - one - np.float32(m)) * band_lines[mm, 0] + band_base[j, mm]
+                cov_row[k_end - 1 - m] *= _box_coverage_1(d, abs(band_lines[mm, 0]), abs(band_lines[mm, 1]))
+        else:
+            k_end = K
+            s5, b5, s6, b6 = q_slope[5], q_base[5, j], q_slope[6], q_base[6, j]
+            for k in range(K):
+                kf = np.float32(k)
+                c = _box_coverage_1(s5 * kf + b5, limb_ab[0], limb_ab[1])
+                cov_row[k] = c * _box_coverage_1(s6 * kf + b6, limb_ab[2], limb_ab[3])
+        b0, b1, b2, b3, b4 = q_base[0, j], q_base[1, j], q_base[2, j], q_base[3, j], q_base[4, j]
+        # Pass 1, arithmetic only (no stores into the buffers: the compiler vectorizes it).
+        for k in range(k_end):
+            kf = np.float32(k)
+            cov = cov_row[k] * min(max(s0 * kf + b0, zero), one)  # the two end ramps
+            cov_row[k] = cov * min(max(s1 * kf + b1, zero), one)
+            iz_row[k] = s2 * kf + b2
+            den = max(s4 * kf + b4, np.float32(1e-3))
+            lat = min(max((s3 * kf + b3) / den, -one), one)
+            ndl = np.sqrt(one - lat * lat) * w_l + lat * h_l
+            shade_row[k] = min(max(ndl, zero), one) * s_mul + s_add
+        # Pass 2: the z-buffered over-composite along the image row.
+        for k in range(k_end):
+            p = base + k
+            cov, iz, old = cov_row[k], iz_row[k], color[p]
+            if first_in_box:
+                cov = cov if iz > zero else cov * zero
+                color[p] = (shade_row[k] - old) * cov + old
+                inv_depth[p] = iz if cov >= half else iz * zero
+            else:
+                dz = inv_depth[p]
+                cov = cov if iz > dz else cov * zero
+                color[p] = (shade_row[k] - old) * cov + old
+                inv_depth[p] = max(dz, iz if cov >= half else iz * zero)
+
+
+def _span_rows(C: np.ndarray, v0: int, v1: int, W: int) -> tuple[Any, ...]:
+    """:meth:`Renderer._span_grid` after its row range, compiled (numba): the pixels u of rows v = v0 …
+    v1 with e0·u + e1·v + c ≥ 0 for every row (e0, e1, c) of ``C`` (k, 3) float64, within [0, W − 1],
+    the rows trimmed to the first and last non-empty one → (any, row_start (n,) intp, rows (n,)
+    float64, u0 (n,) float64, count (n,) float32, K, clipped, and the box r0, r1, c0, c1, inclusive).
+    The numpy path's float64 operations in its order (``Renderer._reference_kernels``), so the same
+    values."""
+    k = C.shape[0]
+    n = v1 - v0 + 1
+    ulo = np.empty(n)
+    uhi = np.empty(n)
+    i0, i1 = -1, -1
+    for j in range(n):
+        v = np.float64(v0 + j)
+        lo_j, hi_j, has_pos, has_neg = -np.inf, np.inf, False, False
+        excluded = False
+        for i in range(k):
+            fi = C[i, 1] * v + C[i, 2]
+            e = C[i, 0]
+            if e > 1e-12:
+                lo_j = max(lo_j, fi / -e)
+                has_pos = True
+            elif e < -1e-12:
+                hi_j = min(hi_j, fi / -e)
+                has_neg = True
+            elif fi < 0:
+                excluded = True
+        lo = max(lo_j, 0.0) if has_pos else 0.0
+        hi = min(hi_j, W - 1.0) if has_neg else W - 1.0
+        if excluded:
+            hi = -1.0
+        ulo[j] = np.ceil(lo)
+        uhi[j] = np.floor(hi)
+        if uhi[j] >= ulo[j]:
+            if i0 < 0:
+                i0 = j
+            i1 = j + 1
+    if i0 < 0:
+        e_i, e_f = np.zeros(0, np.intp), np.zeros(0)
+        return False, e_i, e_f, e_f, np.zeros(0, np.float32), 0, False, 0, 0, 0, 0
+    m = i1 - i0  # a convex region: no empty row in between
+    rows = np.empty(m)
+    count = np.empty(m)
+    for j in range(m):
+        rows[j] = np.float64(v0 + i0 + j)
+        count[j] = (uhi[i0 + j] - ulo[i0 + j]) + 1.0
+    K = np.int64(count.max())
+    u_lo = ulo[i0:i1]
+    u_max = u_lo.max()
+    clipped = u_max > W - K  # some window must start before its span (the image's right border)
+    u0 = np.minimum(u_lo, np.float64(W - K)) if clipped else u_lo.copy()
+    c0 = np.int64(min(u_lo.min(), np.float64(W - K)))
+    c1 = np.int64(min(u_max, np.float64(W - K))) + K - 1
+    row_start = np.empty(m, np.intp)
+    for j in range(m):
+        row_start[j] = np.intp(rows[j] * W + u0[j])
+    return (
+        True,
+        row_start,
+        rows,
+        u0,
+        count.astype(np.float32),
+        K,
+        clipped,
+        np.int64(rows[0]),
+        np.int64(rows[-1]),
+        c0,
+        c1,
+    )
+
+
+def _plate_pixels(
+    color: np.ndarray,
+    inv_depth: np.ndarray,
+    W: int,
+    u0: int,
+    v0: int,
+    cov: np.ndarray,
+    albedo: np.ndarray,
+    light: float,
+    iz_abc: np.ndarray,
+) -> None:
+    """The plate's z-buffered over-composite on its box, compiled (numba): the numpy/OpenCV path of
+    :meth:`Renderer._draw_plate_undistorted` (``_reference_kernels``) in one pass, the same values —
+    cv2.addWeighted on float32 works in float64 with its weight as a float32 (checked bit for bit by
+    the kernels' test), cv2.multiply and cv2.add in float32. A pixel the outline does not cover (0)
+    is left as it is, as the composite leaves it.
+
+    Args:
+        color, inv_depth: (H·W,) float32, the drawing buffer (DN) and the z-buffer (1/m), updated.
+        W: image width. u0, v0: the box's first pixel. cov: (th, tw) float32 outline coverage.
+        albedo: (th, tw) float32 print, DN. light: the shading factor (a float32 value). iz_abc: (3,)
+        float32 a, b, c of 1/z = a·u + (c + b·v).
+    """
+    th, tw = cov.shape
+    a, b, c = iz_abc[0], iz_abc[1], iz_abc[2]
+    zero, half = np.float32(0.0), np.float32(0.5)
+    for i in range(th):
+        row = c + b * np.float32(v0 + i)
+        base = (v0 + i) * W + u0
+        for j in range(tw):
+            cv = cov[i, j]
+            if cv == zero:
+                continue
+            p = base + j
+            iz = a * np.float32(u0 + j) + row
+            cv = cv if iz > inv_depth[p] else cv * zero  # in front only
+            old = color[p]
+            color[p] = old + np.float32(np.float64(albedo[i, j]) * light - np.float64(old)) * cv
+            if cv >= half:
+                inv_depth[p] = iz
+
+
+def _reset_rows(
+    buf: np.ndarray, background: np.ndarray, inv_depth: np.ndarray, row_start: np.ndarray, K: int
+) -> None:
+    """Undo a leg's grid (compiled, numba): the drawing buffer ``buf`` back to ``background`` and the
+    z-buffer ``inv_depth`` back to 0 (all (H·W,) float32) at pixels ``row_start[j]`` … ``row_start[j] +
+    K − 1`` of every grid row j, the only pixels :func:`_leg_pixels` writes."""
+    for j in range(row_start.shape[0]):
+        base = row_start[j]
+        for k in range(K):
+            buf[base + k] = background[base + k]
+            inv_depth[base + k] = 0.0
+
+
+_KERNELS: dict[str, Any] = {}
+_WARM = False
+
+
+def _warm_kernels() -> None:
+    """Compile (or load from numba's cache) and run every kernel once on a tiny input, once per process:
+    a renderer's first frame then costs what the others do (the simulator builds its camera before
+    it times the loop)."""
+    global _WARM
+    if _WARM:
+        return
+    f32 = np.float32
+    color = np.zeros(4, f32)
+    _kernel("leg")(
+        color,
+        np.zeros(4, f32),
+        np.zeros(1, np.intp),
+        np.ones(1, f32),
+        2,
+        np.zeros(7, f32),
+        np.zeros((7, 1), f32),
+        0,
+        np.zeros((0, 3), f32),
+        np.zeros((0, 3), f32),
+        np.ones(4, f32),
+        np.zeros(4, f32),
+        True,
+    )
+    _kernel("span")(np.array([[1.0, 0.0, 0.0]]), 0, 1, 4)
+    _kernel("span")(np.array([[1.0, 0.0, -9.0]]), 0, 1, 4)  # the empty result's types too
+    _kernel("plate")(
+        color, np.zeros(4, f32), 2, 0, 0, np.ones((2, 2), f32), np.ones((2, 2), f32), 1.0, np.ones(3, f32)
+    )
+    _kernel("reset")(color, np.zeros(4, f32), np.zeros(4, f32), np.zeros(1, np.intp), 2)
+    _WARM = True
+
+
+def _kernel(name: str) -> Any:
+    """The compiled kernel ``name`` (``leg``: :func:`_leg_pixels`, ``span``: :func:`_span_rows`,
+    ``plate``: :func:`_plate_pixels`, ``reset``: :func:`_reset_rows`), compiled on first use (numba is
+    imported here: ~0.4 s, and only a rendered camera needs it; ``cache=True`` keeps the machine code
+    across processes)."""
+    fn = _KERNELS.get(name)
+    if fn is None:
+        import numba
+
+        global _box_coverage_1
+        if not isinstance(_box_coverage_1, numba.core.registry.CPUDispatcher):
+            # The kernels call it: compiled too, and inlined (the kernels resolve it at compile time).
+            _box_coverage_1 = numba.njit(cache=True, inline="always", error_model="numpy")(_box_coverage_1)
+        # error_model="numpy": no ZeroDivisionError check per division (every divisor here is bounded
+        # away from 0), so the loops stay branch-free.
+        fn = numba.njit(cache=True, error_model="numpy")(
+            {"leg": _leg_pixels, "span": _span_rows, "plate": _plate_pixels, "reset": _reset_rows}[name]
+        )
+        _KERNELS[name] = fn
+    return fn
+
+
 class Renderer:
     """Renders the robot seen by ``setup``'s camera (see module docstring).
 
@@ -265,6 +637,11 @@ class Renderer:
         # exposed-background bank, each frame's noise at its own fixed shift of the noise bank.
         self._radiance: np.ndarray | None = None
         self._dirty: list[tuple[int, int, int, int]] = []  # half-open boxes that differ from background
+        # Leg grids (row starts, width) drawn in the last frame: the only pixels of the drawing buffer
+        # and of the z-buffer a leg changed (reset there alone: its box can be 10× larger); by index of
+        # the leg's box in _touched while a frame is drawn.
+        self._dirty_rows: list[tuple[np.ndarray, int]] = []
+        self._grids: dict[int, tuple[np.ndarray, int]] = {}
         self._exposed_bg: list[np.ndarray | None] = [None] * _EXPOSED_BANK
         self._exposed_bg_shift = [
             (int(rng.integers(_NOISE_BANK)), *(int(v) for v in rng.integers(0, _NOISE_PAD, 2)))
@@ -280,6 +657,9 @@ class Renderer:
             | None
         ) = None
         self._lens_cache: tuple[tuple[int, int, int, int], np.ndarray] | None = None
+        # The numpy reference paths instead of the compiled kernels (the equivalence tests only).
+        self._reference_kernels = False
+        _warm_kernels()
         pat = setup.pattern
         hx, hy = pat.half_extent_m()
         if plate_outline_pattern is None:
@@ -386,32 +766,43 @@ class Renderer:
 
     def _span_grid(
         self, cons: list[tuple[float, float, float]], v_lo: float, v_hi: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool] | None:
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, bool] | None:
         """The pixels (u, v) with e0·u + e1·v + c ≥ 0 for every (e0, e1, c) of ``cons``, rows
         ``v_lo``..``v_hi`` (a convex region, one span per image row), as a sheared grid: row j of the
         grid is image row v[j], pixels u0[j] … u0[j] + K − 1 with K the longest span, so that every span
         lies in its grid row, a per-pixel affine quantity is one broadcast (no mask, no np.repeat) and
         the composite's gathers and scatters run along image rows. The grid's extra pixels lie outside
         the region: the caller's coverage must be exactly 0 there (constraints grown by more than the
-        box filter's reach). Returns (flat indices (n, K) intp, v (n,) float64, u0 (n,) float64, k = 0 …
-        K − 1 (K,) float32, the span lengths (n,) float32, whether some window had to start before its
-        span (at the image's right border)) or None (undistorted camera only)."""
+        box filter's reach). Returns (flat index of every grid row's first pixel (n,) intp, v (n,)
+        float64, u0 (n,) float64, the span lengths (n,) float32, K, whether some window had to start
+        before its span (at the image's right border)) or None (undistorted camera only). Compiled
+        (:func:`_span_rows`) but for the reference path."""
         H, W = self.shape
         v0, v1 = max(math.ceil(v_lo), 0), min(math.floor(v_hi), H - 1)
         if v1 < v0:
             return None
-        rows = np.arange(v0, v1 + 1, dtype=np.float64)
         C = np.asarray(cons, dtype=np.float64)  # (k, 3)
-        f = C[:, 1:2] * rows
-        f += C[:, 2:3]  # e1·v + c per constraint and row: the span is e0·u ≥ −f
-        e0 = C[:, 0].tolist()
-        pos = [i for i, e in enumerate(e0) if e > 1e-12]
-        neg = [i for i, e in enumerate(e0) if e < -1e-12]
-        flat = [i for i, e in enumerate(e0) if abs(e) <= 1e-12]  # on v alone: empties the rows it excludes
-        lo = np.maximum((f[pos] / -C[pos, :1]).max(axis=0), 0.0) if pos else np.zeros_like(rows)
-        hi = np.minimum((f[neg] / -C[neg, :1]).min(axis=0), W - 1.0) if neg else np.full_like(rows, W - 1.0)
-        if flat:
-            hi[(f[flat] < 0).any(axis=0)] = -1.0
+        if self._reference_kernels:
+            rows = np.arange(v0, v1 + 1, dtype=np.float64)
+            f = C[:, 1:2] * rows
+            f += C[:, 2:3]  # e1·v + c per constraint and row: the span is e0·u ≥ −f
+            e0 = C[:, 0].tolist()
+            pos = [i for i, e in enumerate(e0) if e > 1e-12]
+            neg = [i for i, e in enumerate(e0) if e < -1e-12]
+            # On v alone: empties the rows it excludes.
+            flat = [i for i, e in enumerate(e0) if abs(e) <= 1e-12]
+            lo = np.maximum((f[pos] / -C[pos, :1]).max(axis=0), 0.0) if pos else np.zeros_like(rows)
+            hi = np.full_like(rows, W - 1.0)
+            if neg:
+                hi = np.minimum((f[neg] / -C[neg, :1]).min(axis=0), W - 1.0)
+            if flat:
+                hi[(f[flat] < 0).any(axis=0)] = -1.0
+        else:
+            ok, row_start, rows, u0, count32, K, clipped, *box = _kernel("span")(C, v0, v1, W)
+            if not ok:
+                return None
+            self._touched.append(tuple(box))
+            return row_start, rows, u0, count32, K, clipped
         ulo = np.ceil(lo)
         uhi = np.floor(hi)
         nz = np.flatnonzero(uhi >= ulo)
@@ -429,8 +820,7 @@ class Renderer:
         self._touched.append((int(rows[0]), int(rows[-1]), int(u_lo), int(min(u_max, W - K)) + K - 1))
         start = rows * W
         start += u0
-        idx = start.astype(np.intp)[:, None] + np.arange(K, dtype=np.intp)
-        return idx, rows, u0, np.arange(K, dtype=np.float32), count.astype(np.float32), clipped
+        return start.astype(np.intp), rows, u0, count.astype(np.float32), K, clipped
 
     def _plane_line_px(self, n: np.ndarray | tuple[float, float, float]) -> tuple[float, float, float]:
         """(a, b, c) of the signed pixel distance a·u + b·v + c (> 0 where n·(x, y, 1) < 0) to the image
@@ -511,8 +901,9 @@ class Renderer:
         grid = self._span_grid(cons, v_lo - grow, v_hi + grow)
         if grid is None:
             return True
-        idx, v_rows, u_first, kk, count, clipped = grid
-        ng, Kg = idx.shape
+        row_start, v_rows, u_first, count, Kg, clipped = grid
+        ng = len(row_start)
+        self._grids[len(self._touched) - 1] = (row_start, Kg)  # the pixels drawn (see _restore)
         # The limb on the left of every span (inside towards +u) and the one on its right.
         left, right = (l1, l2) if l1[0] > 0 else (l2, l1)
         # A limb's factor differs from 1 only where its distance is below the box filter's reach
@@ -541,51 +932,42 @@ class Renderer:
         ]
         if not banded:
             quantities += [l1, l2]
-        M = np.vstack([u_first, v_rows, np.ones(ng)])  # (3, n)
+        M = np.empty((3, ng))  # (3, n): (u0, v, 1) of every grid row
+        M[0] = u_first
+        M[1] = v_rows
+        M[2] = 1.0
         qa = np.asarray(quantities)
-        Q = (qa[:, :1].astype(np.float32) * kk)[:, None, :]  # (q, 1, K)
-        Q = Q + (qa @ M).astype(np.float32)[:, :, None]  # (q, n, K)
-        ramps = Q[:2]
-        _clamp(ramps, np.float32(0.0), np.float32(1.0), out=ramps)
         if banded:
-            cov = np.less(kk, count[:, None]).astype(np.float32)  # the spans' own pixels (the grid is wider)
-            # Down-column positions: the left band's grid rows 0 … kb_l − 1, the right band's
-            # count − 1 − m; a span shorter than the right band sends its extra entries to its grid's
-            # last row, past the span (coverage already 0). Both bands in one box-filter evaluation.
-            pr = (count - np.float32(1.0))[:, None] - kk[:kb_r]  # (n, kb_r)
-            pr = np.where(pr >= 0, pr, np.float32(Kg - 1))
-            at = np.concatenate([np.broadcast_to(kk[:kb_l], (ng, kb_l)), pr], axis=1)
-            lines = np.repeat(np.array([left, right]), [kb_l, kb_r], axis=0)  # (kb_l + kb_r, 3)
+            lines = np.array([left] * kb_l + [right] * kb_r)  # (kb_l + kb_r, 3)
+            # (n, kb_l + kb_r): the band lines at k = 0 (C order: the kernel is compiled for it).
+            band_base = np.ascontiguousarray((lines @ M).T, dtype=np.float32)
             lines32 = lines.astype(np.float32)
-            d = at * lines32[:, 0]
-            d += (lines @ M).T.astype(np.float32)
-            f = _box_coverage(d, np.abs(lines32[:, 0]), np.abs(lines32[:, 1]))
-            cov[:, :kb_l] *= f[:, :kb_l]
-            cf = cov.reshape(-1)
-            flat = np.arange(ng)[:, None] * Kg + pr.astype(np.intp)
-            cf[flat] *= f[:, kb_l:]
         else:
-            cov = _box_coverage(Q[5], np.float32(abs(l1[0])), np.float32(abs(l1[1])))
-            cov *= _box_coverage(Q[6], np.float32(abs(l2[0])), np.float32(abs(l2[1])))
-        cov *= ramps[0]
-        cov *= ramps[1]
-        iz, lat, den = Q[2], Q[3], Q[4]
-        # Shading as the general path: sin ψ = (d² − d¹)/(d¹ + d²)·cosθ, Lambert + ambient (the sum and
-        # the difference of two affine distances are affine).
-        np.maximum(den, np.float32(1e-3), out=den)
-        lat /= den
-        _clamp(lat, np.float32(-1.0), np.float32(1.0), out=lat)
-        lt = self._light
-        ndl = np.square(lat)
-        np.subtract(np.float32(1.0), ndl, out=ndl)
-        np.sqrt(ndl, out=ndl)
-        ndl *= np.float32(-w @ lt)
-        lat *= np.float32(-h_unit @ lt)
-        ndl += lat
+            band_base = lines32 = np.zeros((0, 3), np.float32)
         r0, r1, c0, c1 = self._touched[-1]  # this leg's box (from _span_grid)
         first = not any(a <= r1 and r0 <= b and c <= c1 and c0 <= d for a, b, c, d in self._touched[:-1])
-        shade = self._shade(ndl, self.options.leg_albedo_dn)
-        self._composite(idx, cov, shade, iz, color, inv_depth, first_in_box=first)
+        a = self.options.ambient
+        albedo = self.options.leg_albedo_dn
+        shading = np.array(
+            [-w @ self._light, -h_unit @ self._light, albedo * (1.0 - a), albedo * a], dtype=np.float32
+        )
+        args = (
+            color,
+            inv_depth,
+            row_start,
+            count,
+            Kg,
+            qa[:, 0].astype(np.float32),
+            (qa @ M).astype(np.float32),  # (q, n): every quantity at k = 0 (the matmul as before)
+            kb_l if banded else 0,
+            band_base,
+            lines32,
+            np.array([abs(l1[0]), abs(l1[1]), abs(l2[0]), abs(l2[1])], dtype=np.float32),
+            shading,
+            first,
+        )
+        leg_pixels: Any = _leg_pixels_reference if self._reference_kernels else _kernel("leg")
+        leg_pixels(*args)
         return True
 
     def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
@@ -755,9 +1137,10 @@ class Renderer:
         g = self._grid
         ny, nx = g.shape
         k = round(1.1 ** round(math.log(max(texels_per_cell, 1.0)) / math.log(1.1)))
-        k = int(np.clip(k, 1, max(1, 3000 // max(nx, ny))))  # at most ~3000 texels across
+        # (np.clip's values, with plain min/max: np.clip costs µs a call on a scalar.)
+        k = int(min(max(k, 1), max(1, 3000 // max(nx, ny))))  # at most ~3000 texels across
         # The footprint in texels, in quarter-texel steps (at most one cell, as the general path).
-        wx, wy = (round(4.0 * float(np.clip(b, 1e-3, 1.0)) * k) / 4.0 for b in box_cells)
+        wx, wy = (round(4.0 * min(max(float(b), 1e-3), 1.0) * k) / 4.0 for b in box_cells)
         key = (k, wx, wy)
         tex = self._tex_cache.get(key)
         if tex is None:
@@ -825,13 +1208,17 @@ class Renderer:
         light = float(self._shade(np.array([float(-N @ self._light)], np.float32), 1.0)[0])
         # 1/z = N·r / N·O, affine in the pixel.
         a, b, c = self._affine_px(N, 1.0 / NO)
+        ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
+        zt = inv_depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
+        cov = self._plate_coverage(V, px, u0, v0, th, tw)
+        if not self._reference_kernels:
+            iz_abc = np.array([a, b, c], dtype=np.float32)
+            _kernel("plate")(color, inv_depth, W, u0, v0, cov, albedo, light, iz_abc)
+            return
         iz = np.add(
             (np.float32(a) * np.arange(u0, u1 + 1, dtype=np.float32))[None, :],
             (np.float32(c) + np.float32(b) * np.arange(v0, v1 + 1, dtype=np.float32))[:, None],
         )
-        ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
-        zt = inv_depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
-        cov = self._plate_coverage(V, px, u0, v0, th, tw)
         cov *= np.greater(iz, zt)  # in front only (iz > 0 wherever the plate covers: it faces the camera)
         # ct += cov·(light·albedo − ct), the z-buffer takes the plate where it covers at least half —
         # OpenCV's loops on the box's strided view (numpy's are 3× slower there; copyto/where 20×).
@@ -1005,16 +1392,25 @@ class Renderer:
             min(math.ceil(float(pd[:, 0].max())) + margin + 1, W),
         )
 
-    def _restore(self) -> np.ndarray:
+    def _restore(self, depth: bool = False) -> np.ndarray:
         """The persistent drawing buffer (H, W) float32 DN — the unblurred scene — reset to the unblurred
         background where the last frame drew (only there: a full-frame copy per frame would cost a
-        third of the frame's budget)."""
+        third of the frame's budget); ``depth``: the z-buffer reset to 0 there too."""
         if self._radiance is None:
             self._radiance = self._background_raw.copy()  # lazily: a canvas gets its background late
         buf = self._radiance
+        d2 = self._inv_depth.reshape(self.shape)
         for r0, r1, c0, c1 in self._dirty:
             buf[r0:r1, c0:c1] = self._background_raw[r0:r1, c0:c1]
+            if depth:
+                d2[r0:r1, c0:c1] = 0.0
+        if self._dirty_rows:
+            reset = _kernel("reset")
+            flat_buf, flat_bg = buf.reshape(-1), self._background_raw.reshape(-1)
+            for row_start, K in self._dirty_rows:
+                reset(flat_buf, flat_bg, self._inv_depth, row_start, K)
         self._dirty = []
+        self._dirty_rows = []
         return buf
 
     def _lens(self, buf: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
@@ -1091,21 +1487,23 @@ class Renderer:
             )
             self._dirty = [(r0, r1, c0, c1)]
             return img, (r0, r1, c0, c1)
-        img = self._restore()
+        # The drawing buffer and the z-buffer persist between frames: only what the last frame drew is
+        # reset — the boxes of its plate, cards and general-path legs, the grids of its fast-path legs
+        # (every write lies in one of them).
+        img = self._restore(depth=True)
         color = img.reshape(-1)
-        # The z-buffer persists between frames: only the boxes the last frame drew in are reset (every
-        # depth write lies in a box recorded in _touched before it is made).
         inv_depth = self._inv_depth
-        d2 = inv_depth.reshape(H, W)
-        for r0, r1, c0, c1 in self._touched:
-            d2[r0 : r1 + 1, c0 : c1 + 1] = 0.0
         self._touched = []
+        self._grids = {}
         cam_T_base = self.setup.cam_T_base(base_T_platform)
         seg = segments_base @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
         cam_T_pattern = cam_T_base @ self.setup.base_T_pattern_at(base_T_platform)
         # Far to near, so that partially covered edge pixels composite in the right order; the
         # z-buffer settles the rest (legs that cross in depth).
-        items: list[tuple[float, int]] = [(float(np.mean(seg[i, :, 2])), i) for i in range(len(seg))]
+        # (The mean depth of a leg's ends as np.mean gives it: (z0 + z1) / 2.)
+        items: list[tuple[float, int]] = [
+            ((z0 + z1) / 2.0, i) for i, (z0, z1) in enumerate(seg[:, :, 2].tolist())
+        ]
         items.append((float(cam_T_pattern[2, 3]), -1))
         for _, i in sorted(items, reverse=True):
             if i < 0:
@@ -1115,12 +1513,17 @@ class Renderer:
         for i, frac in (occluded_legs or {}).items():
             if 0 <= i < len(seg) and frac > 0:
                 self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, inv_depth)
+        self._dirty = [
+            (r0, r1 + 1, c0, c1 + 1)
+            for i, (r0, r1, c0, c1) in enumerate(self._touched)
+            if i not in self._grids
+        ]
+        self._dirty_rows = list(self._grids.values())
         if not self._touched:
             return img, None
         t = np.array(self._touched)
         r0, r1 = max(int(t[:, 0].min()) - reach, 0), min(int(t[:, 1].max()) + reach + 1, H)
         c0, c1 = max(int(t[:, 2].min()) - reach, 0), min(int(t[:, 3].max()) + reach + 1, W)
-        self._dirty = [(r0, r1, c0, c1)]
         return img, (r0, r1, c0, c1)
 
     def render_radiance(

@@ -22,6 +22,7 @@ Frame conventions of paper 000 eqs 16–17 (the sensor fixed frame f and mobile 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any, TypeAlias
 
@@ -45,11 +46,17 @@ class Chessboard:
     square_m: float
 
     def object_points(self) -> np.ndarray:
-        """(cols·rows, 3) inner corners in the pattern frame, m, row by row (OpenCV's order)."""
-        j, i = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
-        x = (j.ravel() - (self.cols - 1) / 2.0) * self.square_m
-        y = (i.ravel() - (self.rows - 1) / 2.0) * self.square_m
-        return np.column_stack([x, y, np.zeros_like(x)])
+        """(cols·rows, 3) inner corners in the pattern frame, m, row by row (OpenCV's order). A new
+        array each call (made once per board: the loop asks every frame)."""
+        return _chessboard_points(self.cols, self.rows, self.square_m).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _chessboard_points(cols: int, rows: int, square_m: float) -> np.ndarray:
+    j, i = np.meshgrid(np.arange(cols), np.arange(rows))
+    x = (j.ravel() - (cols - 1) / 2.0) * square_m
+    y = (i.ravel() - (rows - 1) / 2.0) * square_m
+    return np.column_stack([x, y, np.zeros_like(x)])
 
 
 @dataclass(frozen=True)
@@ -194,66 +201,198 @@ def detect_chessboard(image: Any, cols: int, rows: int, *, sector_based: bool = 
     return _refine_corners(img, corners, int(cols), int(rows))
 
 
+def _grid_spacing(corners: np.ndarray, cols: int, rows: int) -> float:
+    """The board's corner spacing in the image, px: the smaller of the median distances between
+    neighbours along the rows and along the columns of ``corners`` (cols·rows, 2)."""
+    grid = np.asarray(corners, dtype=float).reshape(int(rows), int(cols), 2)
+    return min(
+        _median(np.linalg.norm(np.diff(grid, axis=1), axis=2)),
+        _median(np.linalg.norm(np.diff(grid, axis=0), axis=2)),
+    )
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a small array, the same value (the mean of the two middle values for an even
+    count), without np.median's ~20 µs of overhead."""
+    s = np.sort(x, axis=None)
+    n = s.size
+    return float(s[n // 2]) if n % 2 else float((s[n // 2 - 1] + s[n // 2]) / 2.0)
+
+
+def _subpix_half(spacing: float) -> int:
+    """cornerSubPix's half window for a corner spacing, px: 40 % of it, in [2, 11]."""
+    return int(np.clip(np.floor(0.4 * spacing), 2, 11))
+
+
 def _refine_corners(img: np.ndarray, corners: Any, cols: int, rows: int) -> np.ndarray:
     """``cornerSubPix`` on the full image, window sized to the squares; (cols·rows, 2) px."""
     # The refinement window must stay inside one square: a window wider than the squares converges
     # onto the wrong saddle (boards seen small, as on a robot platform). Half-size = 40 % of the spacing.
     corners = np.asarray(corners)
-    c = corners.reshape(-1, 2).astype(float)
-    grid = c.reshape(int(rows), int(cols), 2)
-    spacing = min(
-        float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))),
-        float(np.median(np.linalg.norm(np.diff(grid, axis=0), axis=2))),
-    )
-    half = int(np.clip(np.floor(0.4 * spacing), 2, 11))
+    half = _subpix_half(_grid_spacing(corners, cols, rows))
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
     corners = cv2.cornerSubPix(img, corners.astype(np.float32), (half, half), (-1, -1), criteria)
     return np.asarray(corners, dtype=float).reshape(-1, 2)
 
 
 class ChessboardTracker:
-    """Chessboard detection along an image sequence: the board is searched first in a region of
-    interest around its corners in the previous frame (``findChessboardCorners`` on the crop, on a 2×
-    enlarged crop when the squares are small — a full detection, so a board found there is as checked as
-    one found in the whole frame), and only when that fails in the whole image
-    (:func:`detect_chessboard`). The corner order is kept from frame to frame (the detector may list a
-    board from either end). Corners are refined with ``cornerSubPix`` on the full image either way.
+    """Chessboard detection along an image sequence, cheapest first:
+
+    1. **refinement** (``refine``): the previous frame's corners moved on by their last frame-to-frame
+       motion (constant velocity) are refined by ``cornerSubPix`` on this frame directly — no detection
+       — and kept only if they still are the board: every corner moved less than ``max_step`` of the
+       corner spacing from its prediction (a corner that jumped to a neighbouring saddle moved about a
+       spacing), and the squares between them alternate dark and light as the board's do (at least
+       ``min_contrast_dn`` apart, on 90 % of the inner squares: not a texture, not a flat wall) with
+       the phase the board had in the last frame (a grid one square off along a row or a column has
+       the other phase);
+    2. **region of interest**: ``findChessboardCorners`` on a crop around the previous corners (on a 2×
+       enlarged crop when the squares are small — a full detection, so a board found there is as
+       checked as one found in the whole frame);
+    3. **the whole image** (:func:`detect_chessboard`) when both fail.
+
+    The corner order is kept from frame to frame (the detector may list a board from either end).
+    Corners are refined with ``cornerSubPix`` on the full image, same window, every way.
 
     Args:
         cols, rows: inner corners (OpenCV ``patternSize``).
         grow: the region of interest is the previous corners' box grown on each side by this fraction of
             its size plus two squares (the largest motion between frames it follows).
+        refine: try step 1 (False: detection in the region of interest every frame).
+        max_step: step 1's bound on a corner's correction, as a fraction of the corner spacing.
+        min_contrast_dn: step 1's least difference between neighbouring squares, grey levels.
+
+    Attributes:
+        last: (cols·rows, 2) px, the previous frame's corners (None: none, the next frame is searched
+            whole).
+        lost: the last frame's board was not found (by any of the three).
+        roi_hits: frames found around the previous corners (step 1 or 2); refine_hits: by step 1.
     """
 
-    def __init__(self, cols: int, rows: int, *, grow: float = 0.5) -> None:
+    def __init__(
+        self,
+        cols: int,
+        rows: int,
+        *,
+        grow: float = 0.5,
+        refine: bool = True,
+        max_step: float = 0.3,
+        min_contrast_dn: float = 20.0,
+    ) -> None:
         self.cols, self.rows = int(cols), int(rows)
         self.grow = float(grow)
-        self.last: np.ndarray | None = None  # (cols·rows, 2) px, the previous frame's corners
-        self.roi_hits = 0  # frames found in the region of interest (for benchmarks and logs)
+        self.refine = bool(refine)
+        self.max_step = float(max_step)
+        self.min_contrast_dn = float(min_contrast_dn)
+        self.last: np.ndarray | None = None
+        self.lost = False
+        self.roi_hits = 0
+        self.refine_hits = 0
+        # The corners' last frame-to-frame motion (cols·rows, 2) px, and the corners it led to (the
+        # motion is used only while ``last`` is still those corners).
+        self._motion: tuple[np.ndarray, np.ndarray] | None = None
+        # The phase of the squares' dark/light alternation in corner order (see _squares), of ``last``.
+        self._phase = 0.0
 
     def reset(self) -> None:
         """Forget the previous corners (the next frame is searched whole)."""
         self.last = None
+        self._motion = None
+        self._phase = 0.0
 
     def detect(self, image: Any) -> np.ndarray | None:
         """Inner corners (cols·rows, 2), px, or None when the board is not found."""
         img = _grey(image)
-        pts = self._detect_roi(img) if self.last is not None else None
+        prev = self.last
+        pts = None
+        refined = False
+        if prev is not None:
+            pts = self._refine_prediction(img, prev) if self.refine else None
+            refined = pts is not None
+            if refined:
+                self.refine_hits += 1
+            else:
+                pts = self._detect_roi(img)
         if pts is None:
             pts = detect_chessboard(img, self.cols, self.rows)
         else:
             self.roi_hits += 1
+        if pts is not None and not refined:
+            self._phase, _ = self._squares(img, pts)  # a detection: the phase its corner order gives
+        self._motion = (pts - prev, pts) if pts is not None and prev is not None else None
         self.last = pts
+        self.lost = pts is None
         return pts
+
+    def _refine_prediction(self, img: np.ndarray, prev: np.ndarray) -> np.ndarray | None:
+        """Step 1: cornerSubPix from the constant-velocity prediction, checked (see the class)."""
+        pred = prev
+        if self._motion is not None and self._motion[1] is prev:
+            pred = prev + self._motion[0]
+        h, w = img.shape
+        spacing = _grid_spacing(pred, self.cols, self.rows)
+        half = _subpix_half(spacing)
+        lo, hi = pred.min(axis=0), pred.max(axis=0)
+        if (
+            spacing < 4.0
+            or lo[0] < half + 1
+            or lo[1] < half + 1
+            or hi[0] > w - half - 2
+            or hi[1] > h - half - 2
+        ):
+            return None  # squares too small to check, or a window leaving the image
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+        got = cv2.cornerSubPix(img, pred.astype(np.float32), (half, half), (-1, -1), criteria)
+        pts = np.asarray(got, dtype=float).reshape(-1, 2)
+        if not np.all(np.isfinite(pts)):
+            return None
+        step = np.sqrt(np.max(np.sum((pts - pred) ** 2, axis=1)))
+        if step > self.max_step * spacing:
+            return None
+        phase, good = self._squares(img, pts)
+        if phase == 0.0 or phase != self._phase or good < 0.9:
+            return None
+        return pts
+
+    def _squares(self, img: np.ndarray, pts: np.ndarray) -> tuple[float, float]:
+        """How the inner squares between the corners ``pts`` (cols·rows, 2) alternate dark and light:
+        (phase, fraction). The grey level at each square's centre (the mean of its four corners) minus
+        the mean of its neighbours', times (−1)^(i + j) for square (i, j) in corner order, has one sign
+        on a chessboard — the phase, ±1 (0: undetermined) — and is at least ``min_contrast_dn`` / 2 in
+        magnitude; fraction: the squares where both hold (legs crossing the plate may spoil a few)."""
+        g = pts.reshape(self.rows, self.cols, 2)
+        centres = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])  # (rows−1, cols−1, 2)
+        if centres.shape[0] < 2 or centres.shape[1] < 2:
+            return 0.0, 0.0
+        h, w = img.shape
+        if not np.all(np.isfinite(centres)):
+            return 0.0, 0.0
+        c = np.rint(centres).astype(np.intp)
+        c[..., 0] = np.clip(c[..., 0], 0, w - 1)
+        c[..., 1] = np.clip(c[..., 1], 0, h - 1)
+        v = img[c[..., 1], c[..., 0]].astype(float)
+        parity = np.where((np.add.outer(np.arange(v.shape[0]), np.arange(v.shape[1])) % 2) == 0, 1.0, -1.0)
+        # Each square against the mean of its (up to 4) neighbours: + for the light class.
+        nb = np.zeros_like(v)
+        n = np.zeros_like(v)
+        nb[1:] += v[:-1]
+        nb[:-1] += v[1:]
+        nb[:, 1:] += v[:, :-1]
+        nb[:, :-1] += v[:, 1:]
+        n[1:] += 1
+        n[:-1] += 1
+        n[:, 1:] += 1
+        n[:, :-1] += 1
+        signed = (v - nb / n) * parity
+        med = _median(signed)
+        sign = 1.0 if med > 0 else -1.0 if med < 0 else 0.0
+        good = signed * sign > 0.5 * self.min_contrast_dn
+        return sign, float(np.mean(good))
 
     def _detect_roi(self, img: np.ndarray) -> np.ndarray | None:
         assert self.last is not None
         size = (self.cols, self.rows)
-        grid = self.last.reshape(self.rows, self.cols, 2)
-        spacing = min(
-            float(np.median(np.linalg.norm(np.diff(grid, axis=1), axis=2))),
-            float(np.median(np.linalg.norm(np.diff(grid, axis=0), axis=2))),
-        )
+        spacing = _grid_spacing(self.last, self.cols, self.rows)
         lo, hi = self.last.min(axis=0), self.last.max(axis=0)
         g = self.grow * (hi - lo) + 2.0 * spacing
         h, w = img.shape
