@@ -834,17 +834,13 @@ class RenderedLegVision:
     def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Model limb normals (n, 2, 3), their normalized image extents (n, 2, 2, 2) and the leg axis
         segments (n, 2, 3), all in the camera frame, at the pose estimate ``T``."""
-        from jointfree.vision.lines import limb_normals, plucker_from_points
+        from jointfree.vision.edge_tracker import model_limb_edges
 
         cam_T_base = self.cam_T_base
         seg_cam = self.robot.leg_segments(T) @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
-        u_c, h_c = plucker_from_points(seg_cam[:, 0], seg_cam[:, 1])  # = robot.leg_lines, camera frame
-        R = np.reshape(np.asarray(self.robot.leg_radius_m, dtype=float), (-1, 1, 1, 1))
-        normals = limb_normals(u_c, h_c, self.robot.leg_radius_m)  # (n, 2, 3)
-        # Each limb is the axis shifted by R·nʲ (as lines.limb_segments), from the normals just made.
-        limbs = seg_cam[:, None, :, :] + R * normals[:, :, None, :]  # (n, 2 edges, 2 ends, 3)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = limbs[..., :2] / limbs[..., 2:3]
+        # The limb normals (lines.limb_normals of the axes) and each limb, the axis shifted by R·nʲ (as
+        # lines.limb_segments), divided by its depth: one compiled pass.
+        normals, xy = model_limb_edges(seg_cam, self.robot.leg_radius_m)
         return normals, xy, seg_cam
 
     def _visible_sites(
@@ -858,9 +854,8 @@ class RenderedLegVision:
         return visible_site_mask(self.setup.model, seg_cam, edges, extents, occluders_cam=[plate_cam])
 
     def __call__(self, frame: Any) -> Any:
-        from jointfree.vision.edge_tracker import measurable_edges
+        from jointfree.vision.edge_tracker import leg_lines, measurable_edges, predict_edges
         from jointfree.vision.features import Measurement
-        from jointfree.vision.lines import align_sign, lines_from_edges
 
         if frame.image is None:
             from jointfree.errors import CameraError
@@ -874,7 +869,8 @@ class RenderedLegVision:
         pred = model_n.copy()
         fresh = np.ones((n, 2), dtype=bool)
         if self.last is not None and self.last_valid is not None:
-            pred = np.where(self.last_valid[..., None], align_sign(self.last, model_n), model_n)
+            # The last measurement (oriented like the model) where valid, the model elsewhere.
+            pred = predict_edges(self.last, self.last_valid, model_n)
             fresh = ~self.last_valid
         flat_pred = pred.reshape(-1, 3)
         flat_ext = extents.reshape(-1, 2, 2)
@@ -892,11 +888,9 @@ class RenderedLegVision:
         valid = np.asarray(res.valid, dtype=bool).reshape(n, 2)
         self.last = np.where(valid[..., None], normals, pred)
         self.last_valid = valid
-        edges = np.where(valid[..., None], normals, 0.0)
-        both = np.all(valid, axis=1)
-        u, h = lines_from_edges(np.where(both[:, None, None], edges, model_n), self.robot.leg_radius_m)
-        u = np.where(both[:, None], np.nan_to_num(u), 0.0)
-        h = np.where(both[:, None], np.nan_to_num(h), 0.0)
+        # Zeros for lost edges and for the lines of legs with a lost edge (lines.lines_from_edges of
+        # the others): never NaN, never a guess.
+        edges, u, h = leg_lines(normals, valid, self.robot.leg_radius_m)
         quality = {"edges_valid": float(valid.sum()), "edges_total": float(valid.size)}
         return Measurement(
             timestamp_s=frame.timestamp_s,

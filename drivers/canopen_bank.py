@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import struct
 import threading
 import time
@@ -78,6 +79,8 @@ REQUIRED_OBJECTS = {
 }
 DEVICE_PROFILE_402 = 402
 _RPDO1 = struct.Struct("<Hi")  # controlword, target velocity
+_TPDO1 = struct.Struct("<H")  # statusword
+_CW_ENABLE_OPERATION = Command.ENABLE_OPERATION.controlword  # an enum property: looked up once
 MODES = {"pv": cia402.MODE_PROFILE_VELOCITY, "csv": cia402.MODE_CYCLIC_SYNC_VELOCITY}
 
 
@@ -299,6 +302,9 @@ class _AxisRuntime:
     emcy_active: bool = False
     last_controlword: int = 0
     rpdo_cob_id: int = 0
+    # (raw units per joint SI unit, lowest raw, highest raw) of the axis's (frozen) scaling, once:
+    # its properties are recomputed on every access, and set_velocities runs every frame.
+    raw_scale: tuple[float, int, int] = (0.0, 0, 0)
 
 
 class CanopenBank:
@@ -363,7 +369,10 @@ class CanopenBank:
             od = load_object_dictionary(a.drive.eds, a.node_id)
             check_velocity_dictionary(od, a.node_id, str(a.drive.eds))
             node = BaseNode402(a.node_id, od)
-            self._axes.append(_AxisRuntime(axis=a, node=node))
+            lo, hi = a.scaling.raw_range
+            self._axes.append(
+                _AxisRuntime(axis=a, node=node, raw_scale=(a.scaling.raw_per_joint_si, int(lo), int(hi)))
+            )
 
         try:
             self.bus = bus if bus is not None else can.Bus(**can_kwargs)
@@ -435,7 +444,8 @@ class CanopenBank:
         """One RPDO (controlword enable operation + target velocity) per drive, then one SYNC."""
         self._check_open()
         q = check_velocities(qdot, self.n_axes)
-        raws = [rt.axis.scaling.joint_to_drive(v) for rt, v in zip(self._axes, q)]  # may refuse: nothing sent
+        # Scaled (and range-checked) before anything is sent: a refusal sends nothing.
+        raws = [self._raw_velocity(rt, v) for rt, v in zip(self._axes, q.tolist())]
         if not self._enabled:
             raise DriveFault("refused velocity command: the bank is not enabled (call enable())")
         bad = [rt for rt in self._axes if self._state(rt) is not State.OPERATION_ENABLED]
@@ -447,8 +457,20 @@ class CanopenBank:
                 )
             )
         for rt, raw in zip(self._axes, raws):
-            self._send_rpdo(rt, Command.ENABLE_OPERATION.controlword, raw)
+            self._send_rpdo(rt, _CW_ENABLE_OPERATION, raw)
         self._sync()
+
+    @staticmethod
+    def _raw_velocity(rt: _AxisRuntime, v_si: float) -> int:
+        """``rt.axis.scaling.joint_to_drive(v_si)`` for a finite ``v_si``, from the cached scale; a
+        value outside the raw range goes through ``joint_to_drive`` itself, which refuses it."""
+        k, lo, hi = rt.raw_scale
+        x = v_si * k
+        if math.isfinite(x):
+            raw = round(x)
+            if lo <= raw <= hi:
+                return int(raw)
+        return rt.axis.scaling.joint_to_drive(v_si)
 
     def halt(self) -> None:
         """Velocity 0 to every enabled drive, which stays enabled. Never re-enables a stopped drive."""
@@ -586,11 +608,15 @@ class CanopenBank:
         rt.node.emcy.add_callback(on_emcy)
 
     def _on_status(self, rt: _AxisRuntime, pdo: Any) -> None:
-        try:
-            sw = int(pdo[0].raw)
-        except Exception:  # a short or garbled TPDO: keep the last good status, count nothing
-            log.warning("%s: undecodable TPDO1 %r", rt.axis.label, bytes(pdo.data))
+        # TPDO1's layout is the one _configure_axis wrote (0x6041 UNSIGNED16 alone), so the statusword
+        # is unpacked directly rather than through the PDO variable's getter, which BaseNode402's own
+        # callback has just run for its cache (this runs in the notifier thread for every drive on
+        # every SYNC: measured 16 → 6 µs per TPDO, both callbacks).
+        data = pdo.data
+        if data is None or len(data) < _TPDO1.size:  # a short TPDO: keep the last good status, count nothing
+            log.warning("%s: undecodable TPDO1 %r", rt.axis.label, None if data is None else bytes(data))
             return
+        sw = _TPDO1.unpack_from(data)[0]
         with self._status_cond:
             rt.statusword = sw
             rt.status_count += 1
