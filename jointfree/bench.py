@@ -138,12 +138,20 @@ def bench_bus_load(quick: bool) -> dict[str, Any]:
 
 
 def _pin_one_core() -> str:
+    """Pin this thread to one CPU and keep BLAS and OpenCV single-threaded: their worker threads were
+    started at import with the old affinity, so pinning alone would let them run on another core (a
+    CPU time above the wall time was seen in the vision stage)."""
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)
+    cv2.setNumThreads(1)
     try:
         cpu = sorted(os.sched_getaffinity(0))[0]
         os.sched_setaffinity(0, {cpu})
-        return f"pinned to CPU {cpu}"
+        return f"pinned to CPU {cpu}, BLAS and OpenCV single-threaded"
     except (AttributeError, OSError):
-        return "not pinned"
+        return "not pinned, BLAS and OpenCV single-threaded"
 
 
 def machine_description() -> str:
