@@ -19,10 +19,25 @@ brightness rise just inside a shaded limb): a limb-shading term in the sub-pixel
 collinear with the edge offset over a ±4 px window, and trading it for the offset made the fit worse,
 not better. Closer views help the hexapod only partly (the same tracker at 0.4–0.6 of the default
 distance, most legs cut by the image border: median 0.5–1.4 mrad, max 5–11 mrad; Par4 still 6–8
-mrad median). So the 1 mrad target is kept below as a strict xfail with the measured numbers.
+mrad median).
+
+The shaded-cylinder refinement (jointfree.vision.limb_profile.refine_legs: both limbs, the Lambert +
+ambient shading between them and the background on either side fitted at once to every pixel of the
+leg, through the pixel's box filter and the lens PSF) removes the bias. Default appearance, 6 poses,
+legs refined / legs with both limbs, tracker → refined over the refined legs: hexapod 31/33, directions median 3.7 → 0.30 mrad, max 12.7 → 2.0
+mrad, edges median 0.066 → 0.004 px, max 0.18 → 0.021 px; Par4 23/23, directions median 21 → 1.2
+mrad, max 78 → 4.4 mrad, edges median 0.16 → 0.0045 px, max 0.24 → 0.10 px. What limits it: the 1 DN
+read noise and the textured background (its finest octave varies over 4 px, faster than the
+background model's knots): noise-free but textured, hexapod median 0.20 / max 1.1 mrad, Par4 0.94 /
+2.0 mrad; plain background without noise, hexapod 0.08 / 0.39 mrad (edges max 0.0044 px), Par4 0.19
+/ 0.86 mrad; flat-shaded, hexapod 0.07 / 0.17 mrad (edges max 0.003 px), Par4 0.15 / 0.70 mrad. So the 1 mrad target is kept below as a strict xfail with the measured
+numbers: met in the median for the hexapod only, and in the maximum for neither on the default
+appearance.
 """
 
 from __future__ import annotations
+
+from functools import lru_cache
 
 import numpy as np
 import pytest
@@ -34,12 +49,29 @@ from jointfree.sim_backends.camera_geometric import true_features
 from jointfree.sim_backends.camera_render import Renderer, RenderOptions
 from jointfree.vision.camera_setup import default_camera_setup
 from jointfree.vision.edge_tracker import LegEdgeTracker
-from jointfree.vision.lines import limb_segments
+from jointfree.vision.limb_profile import LimbFitParams, refine_legs
+from jointfree.vision.lines import direction_from_edges, limb_segments
 
 FLAT = RenderOptions(background="plain", ambient=1.0, sensor_noise_dn=0.0)
 
 
-def _run(name: str, options: RenderOptions | None, n_poses: int = 6) -> list[dict[str, np.ndarray]]:
+def _edge_errors(cam, ends: np.ndarray, edges: np.ndarray, valid: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """(n, 2) px: the largest distance of each valid edge line from the true limb segment's two
+    projected ends ``ends`` (n·2, 2, 2); NaN for an invalid edge."""
+    line = cam.normal_to_pixel_line(np.where(valid[..., None], edges, np.nan).reshape(-1, 3))
+    return np.abs(np.sum(ends * line[:, None, :2], -1) + line[:, None, 2]).max(axis=1).reshape(-1, 2)
+
+
+@lru_cache(maxsize=8)
+def _run(
+    name: str,
+    options: RenderOptions | None,
+    n_poses: int = 6,
+    refine: bool = False,
+    params: LimbFitParams | None = None,
+) -> list[dict[str, np.ndarray]]:
+    """Track the legs in ``n_poses`` rendered frames (cached: several tests share a run); ``refine``:
+    also refine every leg with both limbs by the shaded-cylinder fit (jointfree.vision.limb_profile)."""
     robot = load_robot(name)
     setup = default_camera_setup(robot)
     cam = setup.model
@@ -60,22 +92,42 @@ def _run(name: str, options: RenderOptions | None, n_poses: int = 6) -> list[dic
         assert meas.edges is not None and meas.edge_valid is not None and meas.directions is not None
         ends = cam.project(limb_segments(seg_cam[:, 0], seg_cam[:, 1], robot.leg_radius_m).reshape(-1, 3))
         ends = ends.reshape(-1, 2, 2)  # (n·2 edges, 2 ends, 2)
-        line = cam.normal_to_pixel_line(
-            np.where(meas.edge_valid[..., None], meas.edges, np.nan).reshape(-1, 3)
-        )
-        err = np.abs(np.sum(ends * line[:, None, :2], -1) + line[:, None, 2]).max(axis=1).reshape(-1, 2)
+        err = _edge_errors(cam, ends, meas.edges, meas.edge_valid)
         both = meas.edge_valid.all(axis=1)
         ang = np.arccos(np.clip(np.sum(meas.directions * truth.directions[0], axis=1), -1.0, 1.0))
-        out.append(
-            {
-                "valid": meas.edge_valid,
-                "visible": truth.visible_fraction[0],
-                "err_px": err,
-                "dir_rad": np.where(both, ang, np.nan),
-                "edges": meas.edges,
-                "true_edges": truth.edges[0],
-            }
-        )
+        frame = {
+            "valid": meas.edge_valid,
+            "visible": truth.visible_fraction[0],
+            "err_px": err,
+            "dir_rad": np.where(both, ang, np.nan),
+            "edges": meas.edges,
+            "true_edges": truth.edges[0],
+        }
+        if refine:
+            # Tracker → refinement → directions (eq 8) of the legs the fit refined; NaN elsewhere.
+            ref = refine_legs(
+                img,
+                cam,
+                meas.edges,
+                meas.edge_valid,
+                seg_cam,
+                robot.leg_radius_m,
+                occluders_cam=[plate_cam],
+                params=params,
+            )
+            ok = ref.refined
+            u = direction_from_edges(np.where(ok[:, None, None], ref.edges, meas.edges))
+            ang_ref = np.arccos(np.clip(np.sum(u * truth.directions[0], axis=1), -1.0, 1.0))
+            frame["refined"] = ok
+            frame["psf_sigma_px"] = ref.psf_sigma_px
+            frame["both"] = both
+            frame["ref_edges"] = ref.edges
+            frame["ref_err_px"] = np.where(
+                ok[:, None], _edge_errors(cam, ends, ref.edges, meas.edge_valid), np.nan
+            )
+            frame["ref_dir_rad"] = np.where(ok, ang_ref, np.nan)
+            frame["tracker_dir_rad_of_refined"] = np.where(ok, ang, np.nan)
+        out.append(frame)
     return out
 
 
@@ -104,12 +156,59 @@ def test_rendered_leg_edges_are_accurate_and_none_is_silently_wrong(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="1 mrad needs ≈0.02 px (hexapod) / 0.005 px (Par4) edges at the default views; measured median 3.6 / 21 mrad, max 13 / 78 mrad",
+    reason="tracker + shaded-cylinder refinement, default appearance: max 2.0 (hexapod) / 4.4 (Par4) mrad, "
+    "limited by the 1 DN read noise and the textured background (noise-free: max 1.1 / 2.0 mrad)",
 )
 @pytest.mark.parametrize("name", ["gough_stewart", "par4"])
 def test_rendered_leg_directions_within_1_mrad(name: str) -> None:
-    worst = max(float(np.nanmax(f["dir_rad"])) for f in _run(name, None))
+    """The target of issue 6: every leg's direction within 1 mrad, from the tracker's edges refined by
+    the shaded-cylinder fit (tracker → jointfree.vision.limb_profile.refine_legs → eq 8)."""
+    worst = max(float(np.nanmax(f["ref_dir_rad"])) for f in _run(name, None, refine=True))
     assert worst < 1e-3, f"{name}: direction error {worst * 1e3:.1f} mrad"
+
+
+@pytest.mark.parametrize(
+    ("name", "median_mrad", "max_mrad", "max_px"),
+    [("gough_stewart", 0.5, 3.0, 0.04), ("par4", 2.0, 6.0, 0.15)],
+)
+def test_refined_leg_directions_and_edges_as_measured(
+    name: str, median_mrad: float, max_mrad: float, max_px: float
+) -> None:
+    """The shaded-cylinder refinement on the default appearance (textured background, Lambert shading,
+    1 DN noise), 6 poses. Measured (legs refined / legs with both limbs tracked): hexapod 31/33,
+    directions median 3.7 → 0.30 mrad, max 12.7 → 2.0 mrad, edges median 0.066 → 0.004 px, max 0.18
+    → 0.021 px; Par4 23/23, directions median 21 → 1.2 mrad, max 78 → 4.4 mrad, edges median 0.16 →
+    0.0045 px, max 0.24 → 0.10 px (one leg whose clear stretch is short, σ 0.013 px). The hexapod's
+    legs not refined: half hidden by the plate or a neighbouring leg (a clear stretch under half the
+    leg)."""
+    frames = _run(name, None, refine=True)
+    refined = sum(int(f["refined"].sum()) for f in frames)
+    both = sum(int(f["both"].sum()) for f in frames)
+    assert refined >= 0.85 * both, f"{name}: refined {refined} of {both} legs"
+    dirs = np.concatenate([f["ref_dir_rad"] for f in frames])
+    before = np.concatenate([f["tracker_dir_rad_of_refined"] for f in frames])
+    assert float(np.nanmedian(dirs)) < median_mrad * 1e-3
+    assert float(np.nanmax(dirs)) < max_mrad * 1e-3
+    assert float(np.nanmedian(dirs)) < 0.2 * float(np.nanmedian(before))  # the refinement's own gain
+    err = np.concatenate([f["ref_err_px"].ravel() for f in frames])
+    assert float(np.nanmax(err)) < max_px
+    assert float(np.nanmedian(err)) < 0.01
+    # Oriented as the tracker's (the control laws use oriented normals).
+    for f in frames:
+        ok = f["refined"]
+        assert (np.sum(f["ref_edges"][ok] * f["true_edges"][ok], axis=-1) > 0.999).all()
+
+
+def test_refined_leg_directions_without_noise_on_a_plain_background() -> None:
+    """With the shading kept but a plain background and no read noise, the refinement leaves only the
+    8-bit rounding: measured hexapod median 0.08 / max 0.39 mrad (edges max 0.0044 px), Par4 median 0.19
+    / max 0.86 mrad — the 1 mrad target holds, so the model itself is not what limits the default case."""
+    options = RenderOptions(background="plain", sensor_noise_dn=0.0)
+    for name in ("gough_stewart", "par4"):
+        frames = _run(name, options, refine=True)
+        dirs = np.concatenate([f["ref_dir_rad"] for f in frames])
+        assert np.isfinite(dirs).sum() >= 0.85 * sum(int(f["both"].sum()) for f in frames)
+        assert float(np.nanmax(dirs)) < 1e-3, f"{name}: {np.nanmax(dirs) * 1e3:.2f} mrad"
 
 
 @pytest.mark.parametrize(
@@ -197,3 +296,17 @@ def test_sequence_tracked_from_its_own_measurements() -> None:
     assert min(found) >= 10, (
         f"edges found per frame: {found}"
     )  # measured: 12 → 10 (a back leg goes behind the plate)
+
+
+def test_refinement_fits_the_psf_when_its_calibration_is_off() -> None:
+    """The PSF's σ matters: set 0.1 px off (0.6 or 0.8 for the renderer's 0.7), the Par4's directions
+    fall back to median 4–6 mrad. With ``fit_psf`` the σ is fitted per leg: from a start of 0.85 px it
+    comes back within 0.01 px of 0.7 (measured 0.697–0.701) and the directions are as with the true σ
+    (measured on 6 poses: median 1.0–1.2, max 4.6 mrad whether started at 0.6, 0.7 or 0.8)."""
+    frames = _run("par4", None, 3, True, LimbFitParams(fit_psf=True, psf_sigma_px=0.85))
+    sig = np.concatenate([f["psf_sigma_px"][f["refined"]] for f in frames])
+    assert sig.size >= 10
+    assert np.abs(sig - 0.7).max() < 0.01
+    dirs = np.concatenate([f["ref_dir_rad"] for f in frames])
+    assert float(np.nanmedian(dirs)) < 2e-3
+    assert float(np.nanmax(dirs)) < 6e-3
