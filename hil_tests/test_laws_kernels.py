@@ -11,6 +11,11 @@ compiles once per process), and that leg directions from edges-only measurements
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+import types
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,6 +28,7 @@ from jointfree.control.laws.fastpath import (
     _CHOLESKY_COND_MAX,
     _DIRECT_SOLVE_EIG_RATIO,
     CameraLegModel,
+    gn_move,
     gn_step,
     gram_cond,
     lsq_twist,
@@ -113,6 +119,12 @@ def test_a_camera_on_a_leg_axis_has_no_limb_edges_but_lines() -> None:
         model.features(T, "edges")
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    out = np.array(a, dtype=float)
+    out.flags.writeable = False
+    return out
+
+
 def test_one_compiled_variant_of_each_kernel_serves_every_robot_and_law() -> None:
     for name in ROBOTS:
         robot = load_robot(name)
@@ -127,6 +139,10 @@ def test_one_compiled_variant_of_each_kernel_serves_every_robot_and_law() -> Non
                 continue
             outs = [law.compute(cam.measure(start, 0.04 * k)) for k in range(3)]
             assert all(o.stop_reason is None for o in outs), [o.stop_message for o in outs]
+            # read-only inputs (numba types them apart: they would compile a second variant)
+            law.set_target(_read_only(robot.home_T))
+            out = law.compute(cam.measure(_read_only(start), 0.2))
+            assert out.stop_reason is None, out.stop_message
     compiled = {
         getattr(kern, n).py_func.__name__: len(getattr(kern, n).signatures)
         for n in dir(kern)
@@ -134,6 +150,61 @@ def test_one_compiled_variant_of_each_kernel_serves_every_robot_and_law() -> Non
     }
     for n in ("distance_features", "par4_features", "planar_features", "gn_move", "lsq_solve", "gram_cond"):
         assert compiled[n] == 1, compiled
+    # the fallback's exponential too (warmed by the leg laws; its one variant)
+    assert compiled["se3_move"] == 1, compiled
+
+
+def test_the_estimate_fallback_step_is_the_pseudo_inverse_step() -> None:
+    """fastpath.gn_move on a rank-deficient J: the eigen path (pinv's rank cut), damped, then moved."""
+    rng = np.random.default_rng(5)
+    axes = np.arange(6, dtype=np.int64)
+    T = pose_from_rotvec(rng.normal(size=3) * 0.1, rng.normal(size=3) * 0.1)
+    J = rng.normal(size=(12, 6))
+    J[:, 5] = J[:, 0]
+    for scale in (1e-3, 10.0):  # undamped, damped
+        r = rng.normal(size=12) * scale
+        step = np.linalg.pinv(J) @ r
+        norm = float(np.linalg.norm(step))
+        T_next, got_norm = gn_move(T, J, r, axes)
+        assert got_norm == pytest.approx(norm, rel=1e-8)
+        np.testing.assert_allclose(T_next, move(T, step * min(1.0, 0.1 / norm), axes), atol=1e-12)
+
+
+_NO_CACHE_SCRIPT = """
+import warnings
+import numpy as np
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    from jointfree.control.laws import kernels
+    from jointfree.control.kinematics import fk_kernel
+    from jointfree.numba_kernels import NumbaCacheWarning, njit_cached
+
+    @njit_cached
+    def twice(x):
+        return 2.0 * x
+
+    assert twice(1.5) == 3.0
+    T = kernels.se3_move(np.eye(4), np.array([0.1, 0.0, 0.0]), np.array([0, 1, 5], dtype=np.int64))
+    assert abs(T[0, 3] - 0.1) < 1e-15
+    assert not kernels.se3_move.stats.cache_hits  # compiled here, no cache
+ours = [w for w in caught if issubclass(w.category, NumbaCacheWarning)]
+assert len(ours) == 1, [str(w.message) for w in caught]
+assert "no writable cache directory" in str(ours[0].message)
+print("ok")
+"""
+
+
+def test_kernels_work_without_a_writable_numba_cache() -> None:
+    """A read-only install with no writable cache directory: numba refuses cache=True (RuntimeError at
+    decoration); njit_cached compiles without the cache, with one warning."""
+    env = dict(os.environ)
+    env["NUMBA_CACHE_LOCATOR_CLASSES"] = "UserProvidedCacheLocator"
+    env["NUMBA_CACHE_DIR"] = "/proc/jointfree-no-cache"  # never writable
+    done = subprocess.run(
+        [sys.executable, "-c", _NO_CACHE_SCRIPT], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.strip() == "ok"
 
 
 def test_leg_directions_from_edges_only_compute_the_lines_once(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -180,3 +251,52 @@ def test_leg_directions_from_edges_only_compute_the_lines_once(monkeypatch: pyte
         assert a.stop_reason is None and b.stop_reason is None
         np.testing.assert_array_equal(a.qdot, b.qdot)
         np.testing.assert_array_equal(a.base_T_platform, b.base_T_platform)
+
+
+def _fresh_chains(robot: Any, T: np.ndarray) -> Any:
+    """Par4Robot.chains without its memo (the computation itself)."""
+    return robot._chains(
+        T[:3].tolist(),
+        robot.motor_points_m.tolist(),
+        robot.attachments_m.tolist(),
+        robot.motor_angles_rad.tolist(),
+        robot.rod_m.tolist(),
+    )
+
+
+def test_par4_chains_memo_is_never_stale() -> None:
+    robot = load_robot("par4")
+    T = robot.move(robot.home_T, 0.05 * robot.workspace_half_range())
+    first = robot.chains(T)
+    assert robot.chains(T.copy()) is first  # the same pose by value: the memo
+    assert first == _fresh_chains(robot, T)
+    robot.motor_points_m[0, 0] += 1e-3  # mutated in place (same array): not the memo's geometry
+    moved = robot.chains(T)
+    assert moved == _fresh_chains(robot, T) and moved != first
+    robot.arm_length_m += 1e-3  # a scalar of the geometry
+    assert robot.chains(T) == _fresh_chains(robot, T)
+    bad = T.copy()
+    bad[0, 3] = np.nan
+    robot.chains(T)
+    with pytest.raises(KinematicsError, match="non-finite"):
+        robot.chains(bad)
+    with pytest.raises(KinematicsError, match="non-finite"):
+        robot.chains(bad)  # again: NaN never equals the memo's key
+
+
+def test_par4_leg_laws_give_the_same_qdot_with_and_without_the_chains_memo() -> None:
+    robot = load_robot("par4")
+    setup = default_camera_setup(robot)
+    cam = GeometricFeatureCamera(robot, setup)
+    start = robot.move(robot.home_T, 0.03 * robot.workspace_half_range())
+    poses = [robot.move(start, 0.004 * k * robot.workspace_half_range()) for k in range(6)]
+    for law_name in ("leg-direction", "leg-edge", "line"):
+        outs = []
+        for memo in (True, False):
+            r = load_robot("par4")
+            if not memo:
+                r.chains = types.MethodType(_fresh_chains, r)  # type: ignore[method-assign]
+            law = make_law(law_name, r, setup, robot.home_T, gain=2.0, initial_guess_T=start)
+            outs.append([law.compute(cam.measure(T, 0.04 * k)).qdot for k, T in enumerate(poses)])
+        np.testing.assert_array_equal(np.array(outs[0]), np.array(outs[1]))
+        assert np.any(np.array(outs[0]) != 0.0)

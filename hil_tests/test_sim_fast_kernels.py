@@ -158,7 +158,7 @@ def test_compiled_plant_steps_hold_hard_stops_as_the_stepwise_loop() -> None:
     robot = _hexapod()
     fast = KinematicPlant(robot, robot.home_T, effects=ALL_EFFECTS)
     slow = KinematicPlant(robot, robot.home_T, effects=ALL_EFFECTS)
-    slow._advance_free = lambda *_: False  # type: ignore[method-assign]  # the stepwise loop
+    slow._advance_compiled = lambda *_: False  # type: ignore[method-assign]  # the stepwise loop
     lo, hi = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
     at_stop = 0
     for k in range(120):
@@ -187,8 +187,8 @@ def test_compiled_camera_features_equal_the_line_model_path() -> None:
     robot, setup = _hexapod_setup()
     fast = GeometricFeatureCamera(robot, setup, pose_noise=(5e-4, 1e-3), rng=np.random.default_rng(3))
     ref = GeometricFeatureCamera(robot, setup, pose_noise=(5e-4, 1e-3), rng=np.random.default_rng(3))
-    assert fast._compiled is not None
-    ref._compiled = None  # the reference: LineModel, transform_lines, edges_from_lines
+    assert fast.compiled_path()
+    ref.allow_compiled = False  # the reference: LineModel, transform_lines, edges_from_lines
     for T in robot.sample_poses(np.random.default_rng(6), 50):
         a, b = fast.measure(T, 0.25), ref.measure(T, 0.25)
         np.testing.assert_array_equal(a.cam_T_pattern, b.cam_T_pattern)  # same pose noise stream
@@ -208,7 +208,7 @@ def test_compiled_camera_features_equal_the_line_model_path() -> None:
 
 def test_the_camera_keeps_its_reference_path_for_pixel_noise() -> None:
     robot, setup = _hexapod_setup()
-    assert GeometricFeatureCamera(robot, setup, round_px=True)._compiled is None
+    assert not GeometricFeatureCamera(robot, setup, round_px=True).compiled_path()
 
 
 # -- the fast closed loop --------------------------------------------------------------------------------
@@ -222,8 +222,8 @@ def test_the_fast_loop_follows_the_reference_trajectory(law_name: str) -> None:
         cam = GeometricFeatureCamera(robot, prep.setup)
         plant = KinematicPlant(robot, prep.start_T, effects=prep.effects)
         if not compiled:
-            cam._compiled = None
-            plant._advance_free = lambda *_: False  # type: ignore[method-assign]
+            cam.allow_compiled = False
+            plant._advance_compiled = lambda *_: False  # type: ignore[method-assign]
         initial_T = pose_estimator(prep.robot, prep.setup)(cam.measure(prep.start_T, 0.0))
         law = build_law(cfg, prep.robot, prep.setup, prep.target_T, initial_T)
         traces.append(run_closed_loop(law, plant, cam, duration_s=2.0, rate_hz=1.0 / prep.period))
@@ -233,3 +233,105 @@ def test_the_fast_loop_follows_the_reference_trajectory(law_name: str) -> None:
     np.testing.assert_allclose(fast.qdot, ref.qdot, rtol=0, atol=1e-11)
     moved = np.abs(fast.base_T_platform[-1, :3, 3] - fast.base_T_platform[0, :3, 3]).max()
     assert moved > 1e-3  # the loop did drive the platform
+
+
+# -- FK near a singular D_inv, reassigned camera, one compiled variant ------------------------------------
+def _parallel_legs_planar(eps: float) -> tuple[DistanceLegRobot, np.ndarray]:
+    """A planar 3-leg robot whose legs are all vertical at pose (1, 1, 0) — D_inv has a zero vx column
+    there — with base joint 3 shifted by ``eps`` m (a near-singular D_inv)."""
+    A = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0 + eps, 0.0, 0.0]])
+    B = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    robot = DistanceLegRobot(
+        name="parallel3",
+        kind="cable_planar",
+        joint_limits=np.tile([0.05, 3.0], (3, 1)),
+        leg_radius_m=0.005,
+        home_T=np.eye(4),
+        twist_axes=PLANAR_AXES,
+        base_joints_m=A,
+        platform_joints_m=B,
+    )
+    return robot, robot.pose([1.0, 1.0, 0.0])
+
+
+@pytest.mark.parametrize("eps", [0.0, 1e-13])
+def test_compiled_fk_near_a_singular_dinv_hands_over_to_the_reference(eps: float) -> None:
+    """The kernel's pivot test (below 1e-10 of the largest entry) refuses the step; the reference's
+    iterations then run from the same guess, so the result is the reference's."""
+    from jointfree.control.kinematics import fk_kernel
+
+    robot, guess = _parallel_legs_planar(eps)
+    q = robot.ikm(guess) + np.array([0.0, 1e-3, 0.0])
+    A, B, axes = robot._fk_arrays() or (None, None, None)
+    assert A is not None and B is not None and axes is not None
+    T = np.empty((4, 4))
+    status, _, _ = fk_kernel.fk_newton(A, B, axes, q, guess.copy(), 1e-12, 50, T)
+    assert status == 1  # refused: the reference decides
+    fast, ref = robot.fkm_solve(q, guess), ParallelRobot.fkm_solve(robot, q, guess)
+    assert (fast.converged, fast.iterations, fast.reason) == (ref.converged, ref.iterations, ref.reason)
+    np.testing.assert_array_equal(fast.T, ref.T)
+
+
+def test_the_fk_arrays_follow_the_twist_axes() -> None:
+    robot, _ = _parallel_legs_planar(0.5)
+    first = robot._fk_arrays()
+    assert first is not None and first[2].tolist() == list(PLANAR_AXES)
+    robot.twist_axes = (0, 1, 2)  # same joint arrays, other axes: not the cached ones
+    again = robot._fk_arrays()
+    assert again is not None and again[2].tolist() == [0, 1, 2]
+
+
+def test_the_camera_follows_reassigned_extrinsics() -> None:
+    """The compiled path reads the camera pose on each call, as the reference does."""
+    robot, setup = _hexapod_setup()
+    other = replace(setup, base_T_cam=setup.base_T_cam @ np.diag([1.0, -1.0, -1.0, 1.0]))
+    other.base_T_cam[:3, 3] += (0.02, -0.01, 0.03)
+    fast, ref = GeometricFeatureCamera(robot, setup), GeometricFeatureCamera(robot, setup)
+    ref.allow_compiled = False
+    moved = GeometricFeatureCamera(robot, other)
+    fast.extrinsics = ref.extrinsics = moved.extrinsics
+    T = robot.sample_poses(np.random.default_rng(2), 1)[0]
+    a, b = fast.measure(T, 0.0), ref.measure(T, 0.0)
+    assert fast.compiled_path()
+    for name in ("edges", "directions", "moments"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(a.cam_T_pattern, b.cam_T_pattern)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    out = np.array(a, dtype=float)
+    out.flags.writeable = False
+    return out
+
+
+def test_one_compiled_variant_of_each_sim_kernel_with_read_only_inputs() -> None:
+    """Read-only (or strided) inputs take the kernels' one layout: numba would compile a second
+    variant (seconds) for each read-only array type."""
+    from jointfree.control.kinematics.distance_leg import _fk_kernels
+    from jointfree.control.laws.kinematic_sim import _features_kernel
+    from jointfree.sim_backends.effects import _steps_kernel
+
+    robot, setup = _hexapod_setup()
+    T = robot.sample_poses(np.random.default_rng(1), 1)[0]
+    q = robot.ikm(T)
+    ro = robot.with_joints(_read_only(robot.base_joints_m), _read_only(robot.platform_joints_m))
+    ro.base_joints_m.flags.writeable = False
+    ro.platform_joints_m.flags.writeable = False
+    for rb in (robot, ro):
+        np.testing.assert_allclose(rb.fkm(_read_only(q), _read_only(robot.home_T)), T, atol=1e-12)
+        np.testing.assert_allclose(rb.fkm(q[::1], robot.home_T.T.T), T, atol=1e-12)
+        cam = GeometricFeatureCamera(rb, setup)
+        assert cam.compiled_path()
+        a, b = cam.measure(_read_only(T), 0.0), cam.measure(T, 0.0)
+        np.testing.assert_array_equal(a.edges, b.edges)
+    fx = ActuatorEffects(ALL_EFFECTS, 6, 1e-3)
+    v = fx.step_many(_read_only(np.full(6, 0.01)), 5)
+    assert v.shape == (5, 6) and np.all(np.isfinite(v))
+    cmd, lo, hi = _read_only(np.full(6, 0.01)), _read_only(q - 1), _read_only(q + 1)
+    q_new = fx.advance_with_stops(cmd, 50, _read_only(q), lo, hi)
+    assert q_new is not None and np.all(q_new > q)
+    plant = KinematicPlant(robot, _read_only(T), effects=ALL_EFFECTS)
+    plant.advance(cmd, 0.05)
+    assert np.all(plant.q > q)
+    for kernel in (_fk_kernels().fk_newton, _features_kernel(), _steps_kernel()):
+        assert len(kernel.signatures) == 1, (kernel.py_func.__name__, kernel.signatures)

@@ -39,7 +39,7 @@ TOML form (``configs/effects/*.toml``)::
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,6 +47,7 @@ import numpy as np
 
 from jointfree.config import load_toml
 from jointfree.errors import ConfigError
+from jointfree.numba_kernels import as_f64, lazy_njit
 
 EFFECT_TYPES: tuple[str, ...] = ("delay", "lag", "gain", "deadband", "saturation", "backlash")
 """The effect types, in the order they are applied."""
@@ -302,17 +303,8 @@ def _run_steps(
     return head
 
 
-_STEPS_KERNEL: list[Callable[..., int]] = []
-
-
-def _steps_kernel() -> Callable[..., int]:
-    """:func:`_run_steps` compiled by numba on first use (numba takes ~0.4 s to import; ``cache=True``
-    keeps the machine code across processes)."""
-    if not _STEPS_KERNEL:
-        import numba
-
-        _STEPS_KERNEL.append(numba.njit(cache=True)(_run_steps))
-    return _STEPS_KERNEL[0]
+#: :func:`_run_steps` compiled on first use (:func:`jointfree.numba_kernels.lazy_njit`)
+_steps_kernel = lazy_njit(_run_steps)
 
 
 # -- stepwise (the plant) -----------------------------------------------------------------------------
@@ -473,8 +465,10 @@ class ActuatorEffects:
         motor and joint displacements become new arrays (as :meth:`step` makes them)."""
         motor, joint = self.motor_m.astype(float), self.joint_m.astype(float)
         p = self.params
+        # as_f64: C-contiguous writable float64, the kernel's one compiled variant (a read-only
+        # command or stop array would otherwise compile a second one, seconds, mid-run)
         self._head = _steps_kernel()(
-            np.ascontiguousarray(c, dtype=float),
+            as_f64(c),
             k,
             self.dt_s,
             self._hist,
@@ -485,17 +479,17 @@ class ActuatorEffects:
             self._lag_a,
             self._lag_beta,
             self._lag_x,
-            p.gain,
-            p.deadband,
-            p.saturation,
+            as_f64(p.gain),
+            as_f64(p.deadband),
+            as_f64(p.saturation),
             self._has_pointwise,
             self._half_play,
             self._has_backlash,
             motor,
             joint,
             q,
-            np.ascontiguousarray(lo, dtype=float),
-            np.ascontiguousarray(hi, dtype=float),
+            as_f64(lo),
+            as_f64(hi),
             qdot,
         )
         self.motor_m, self.joint_m = motor, joint

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any
 
 import numpy as np
 
 from jointfree.config import Section
 from jointfree.control.kinematics.base import FkResult, ParallelRobot, pack, require_finite
 from jointfree.errors import KinematicsError
+from jointfree.numba_kernels import as_f64, as_i64, lazy_module
 
 SPATIAL_AXES = (0, 1, 2, 3, 4, 5)
 PLANAR_AXES = (0, 1, 5)
@@ -75,12 +75,6 @@ class DistanceLegRobot(ParallelRobot):
             rows.extend(full if spatial else [full[k] for k in axes])
         return pack(rows, (len(rows) // len(axes), len(axes)))
 
-    def fkm(self, q: np.ndarray, T_guess: np.ndarray | None = None) -> np.ndarray:
-        """:meth:`ParallelRobot.fkm`, by the compiled Newton iterations where they apply (see
-        :meth:`fkm_solve`)."""
-        fast = self._fkm_compiled(q, T_guess, 1e-12, 50)
-        return fast[0] if fast is not None else super().fkm(q, T_guess)
-
     def fkm_solve(
         self,
         q: np.ndarray,
@@ -95,7 +89,7 @@ class DistanceLegRobot(ParallelRobot):
         frame, and numpy's per-call overhead on 6-vectors was ~0.1 ms an iteration). It converges by the
         same test (joint residual < ``tol``) to the same pose, to rounding; whenever it does not
         converge, the reference iterations run from the same guess, so a failure and its reason are
-        unchanged."""
+        unchanged. (:meth:`ParallelRobot.fkm` calls this: the compiled FK serves it too.)"""
         fast = self._fkm_compiled(q, T_guess, tol, max_iter)
         if fast is not None:
             return FkResult(*fast)
@@ -109,33 +103,39 @@ class DistanceLegRobot(ParallelRobot):
         arrays = self._fk_arrays()
         if arrays is None:
             return None
-        q_arr = np.asarray(q, dtype=float).reshape(-1)
-        T0 = np.asarray(self.home_T if T_guess is None else T_guess, dtype=float)
+        # as_f64: the kernel's one compiled variant (C-contiguous, writable: a read-only q or guess
+        # would compile another, seconds)
+        q_arr = as_f64(np.asarray(q, dtype=float).reshape(-1))
+        T0 = as_f64(self.home_T if T_guess is None else T_guess)
         if q_arr.shape != arrays[0].shape[:1] or T0.shape != (4, 4):
             return None
         # Non-finite joints or guess make the kernel fail: the reference then says why.
         T = np.empty((4, 4))
-        status, it, residual = _fk_kernel()(
-            *arrays, np.ascontiguousarray(q_arr), np.ascontiguousarray(T0), tol, max_iter, T
-        )
+        status, it, residual = _fk_kernels().fk_newton(*arrays, q_arr, T0, float(tol), int(max_iter), T)
         return (T, True, it, residual) if status == 0 else None
 
     def _fk_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(A (n, 3), B (n, 3), twist axes (dof,) int64) as the compiled FK takes them — contiguous
-        float64 copies, made again only when the joint arrays are replaced — or None when the robot
-        has more legs than DOF (least squares: the reference)."""
+        """(A (n, 3), B (n, 3), twist axes (dof,) int64) in the compiled FK's layout (C-contiguous,
+        writable; views of the joint arrays when they already are), or None when the robot has more
+        legs than DOF (least squares: the reference).
+
+        Kept between calls, keyed on the identity of the joint arrays and the twist axes' values:
+        calibration and :meth:`with_joints` *replace* the arrays — to change the geometry, replace
+        them, never mutate them in place (a mutated array keeps its identity)."""
+        axes = tuple(self.twist_axes)
         cached = self.__dict__.get("_fk_cache")
-        if cached is None or cached[0] is not self.base_joints_m or cached[1] is not self.platform_joints_m:
+        if (
+            cached is None
+            or cached[0] is not self.base_joints_m
+            or cached[1] is not self.platform_joints_m
+            or cached[2] != axes
+        ):
             arrays = None
             if self.n_legs == self.dof:
-                arrays = (
-                    np.ascontiguousarray(self.base_joints_m, dtype=float),
-                    np.ascontiguousarray(self.platform_joints_m, dtype=float),
-                    np.asarray(self.twist_axes, dtype=np.int64),
-                )
-            cached = (self.base_joints_m, self.platform_joints_m, arrays)
+                arrays = (as_f64(self.base_joints_m), as_f64(self.platform_joints_m), as_i64(axes))
+            cached = (self.base_joints_m, self.platform_joints_m, axes, arrays)
             self.__dict__["_fk_cache"] = cached
-        return cached[2]
+        return cached[3]
 
     def leg_segments(self, T: np.ndarray) -> np.ndarray:
         B_fixed = (self.platform_joints_m @ T[:3, :3].T) + T[:3, 3]
@@ -154,17 +154,8 @@ class DistanceLegRobot(ParallelRobot):
         return np.array([0.35 * span if i < 3 else 0.12 for i in self.pose_axes])
 
 
-_FK_KERNEL: list[Any] = []
-
-
-def _fk_kernel() -> Any:
-    """The compiled Newton FK (:func:`.fk_kernel.fk_newton`), its module imported on first use: numba
-    takes ~0.4 s to import and only FK loops need it."""
-    if not _FK_KERNEL:
-        from jointfree.control.kinematics import fk_kernel
-
-        _FK_KERNEL.append(fk_kernel.fk_newton)
-    return _FK_KERNEL[0]
+#: the compiled Newton FK's module (:mod:`.fk_kernel`), imported on first use: only FK loops need numba
+_fk_kernels = lazy_module("jointfree.control.kinematics.fk_kernel")
 
 
 def default_home(robot: DistanceLegRobot) -> np.ndarray:

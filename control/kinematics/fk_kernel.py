@@ -2,20 +2,29 @@
 
 The simulator's plant solves the TRUE geometry's FK once per camera frame; in numpy each Newton
 iteration (IKM, D_inv, a 6×6 solve, the pose update) cost ~0.1 ms of call overhead on 6-vectors, here
-the whole solve takes a few µs. Imported on first use by :mod:`.distance_leg` (numba itself takes
-~0.4 s to import); ``cache=True`` keeps the machine code across processes. The reference is
-:meth:`ParallelRobot.fkm_solve` (hil_tests/test_kinematics_fk_kernel.py compares them).
+the whole solve takes a few µs. Imported on first use by :mod:`.distance_leg` (importing numba
+costs ≈0.25 s CPU); compiled through :func:`jointfree.numba_kernels.njit_cached` (cached on disk
+across processes where a cache directory is writable). The reference is
+:meth:`ParallelRobot.fkm_solve` (hil_tests/test_sim_fast_kernels.py compares them).
+
+Its leg vectors R·B_i + t − A_i and its SE(3) exponential are the same mathematics as the laws' model
+kernels (:func:`jointfree.control.laws.kernels.distance_features`, ``se3_move``), written
+separately on purpose: this solves the simulator's TRUTH (the plant's pose), and a truth computed by
+the model's own code would hide the model's bugs from every closed-loop test. Each side is checked
+against its own numpy reference instead (``ParallelRobot.fkm_solve`` here; ``LineModel`` and
+``interaction.se3_exp_fast`` for the laws).
 """
 
 from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
 
+from jointfree.numba_kernels import njit_cached
 
-@numba.njit(cache=True)
+
+@njit_cached
 def solve_in_place(M: np.ndarray, x: np.ndarray) -> bool:
     """x ← M⁻¹ x for a square M (n, n), by Gaussian elimination with partial pivoting (M is overwritten).
 
@@ -54,7 +63,7 @@ def solve_in_place(M: np.ndarray, x: np.ndarray) -> bool:
     return True
 
 
-@numba.njit(cache=True)
+@njit_cached
 def _copy44(src: np.ndarray, dst: np.ndarray) -> None:
     """dst[:, :] = src for (4, 4) arrays, by elements: numba's slice assignment alone took ~10 s to
     compile (its shape-mismatch error path)."""
@@ -63,7 +72,7 @@ def _copy44(src: np.ndarray, dst: np.ndarray) -> None:
             dst[r, c] = src[r, c]
 
 
-@numba.njit(cache=True)
+@njit_cached
 def fk_newton(
     A: np.ndarray,
     B: np.ndarray,

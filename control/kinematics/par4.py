@@ -91,7 +91,7 @@ class Par4Chains(NamedTuple):
     theta: float
     rod: tuple[float, float, float]
     rotation: tuple[tuple[float, float, float], ...]
-    arms: list[Par4Arm]
+    arms: tuple[Par4Arm, ...]
 
 
 @dataclass(kw_only=True)
@@ -183,23 +183,66 @@ class Par4Robot(ParallelRobot):
         form (eq 40) with the arm frames, and the rod. Raises like :meth:`ikm`.
 
         The models (IKM, D_inv, the laws' leg lines) run every control cycle on four chains: numpy
-        calls on (4, 3) arrays would cost more than the arithmetic."""
+        calls on (4, 3) arrays would cost more than the arithmetic.
+
+        One-entry memo: a leg law evaluates its model at last frame's T̂ after D_inv did, and several
+        models per cycle call this at the same pose — a repeat returns the same (immutable) result. The
+        key is the pose's top rows *and* every geometry value the result depends on, by value (the
+        geometry arrays as floats, the scalars), so a calibration that replaces or even mutates them
+        cannot get a stale answer; NaN never compares equal, so a non-finite pose always reaches the
+        check below and raises. A hit costs the key (≈2 µs), a miss ≈11 µs."""
         top = T[:3].tolist()
+        points, attach, psis, rod_e = (
+            self.motor_points_m.tolist(),
+            self.attachments_m.tolist(),
+            self.motor_angles_rad.tolist(),
+            self.rod_m.tolist(),
+        )
+        scalars = (
+            self.arm_length_m,
+            self.forearm_length_m,
+            self.amplification,
+            self.nacelle_angle_limit_rad,
+            self.elbow,
+            self.name,
+        )
+        memo = self.__dict__.get("_chains_memo")
+        if (
+            memo is not None
+            and memo[0] == top
+            and memo[1] == scalars
+            and memo[2] == points
+            and memo[3] == attach
+            and memo[4] == psis
+            and memo[5] == rod_e
+        ):
+            return memo[6]
+        result = self._chains(top, points, attach, psis, rod_e)
+        self.__dict__["_chains_memo"] = (top, scalars, points, attach, psis, rod_e, result)
+        return result
+
+    def _chains(
+        self,
+        top: list[list[float]],
+        points: list[list[float]],
+        attach: list[list[float]],
+        psis: list[float],
+        rod_e: list[float],
+    ) -> Par4Chains:
+        """:meth:`chains` computed: the pose's top rows and the geometry as Python floats."""
         (r00, r01, r02, ex), (r10, r11, r12, ey), (r20, r21, r22, ez) = top
         # NaN would pass every range test below unnoticed (or fail as a misleading "out of reach")
         require_finite(self.name, "pose", top[0] + top[1] + top[2])
         theta = self._theta(r00, r10, max(abs(r02), abs(r12), abs(r20), abs(r21)))
         c, s = math.cos(theta), math.sin(theta)
-        e0, e1, e2 = self.rod_m.tolist()
+        e0, e1, e2 = rod_e
         rod = (c * e0 - s * e1, s * e0 + c * e1, e2)
         l, L = self.arm_length_m, self.forearm_length_m
         l2_L2 = l * l - L * L
         elbow = self.elbow
         arms: list[Par4Arm] = []
         ratios: list[float] = []
-        for i, ((a0, a1, a2), (c0, c1, c2), psi) in enumerate(
-            zip(self.motor_points_m.tolist(), self.attachments_m.tolist(), self.motor_angles_rad.tolist())
-        ):
+        for i, ((a0, a1, a2), (c0, c1, c2), psi) in enumerate(zip(points, attach, psis)):
             n0, n1, n2 = ex + c0, ey + c1, ez + c2  # N_i = E + [R_z(θ)e] + c_i
             if i in ROD_CHAINS:
                 n0, n1, n2 = n0 + rod[0], n1 + rod[1], n2 + rod[2]
@@ -220,7 +263,10 @@ class Par4Robot(ParallelRobot):
                 f"{self.name}: pose out of reach of chain {leg} (arm cannot meet its forearm)"
             )
         return Par4Chains(
-            theta=theta, rod=rod, rotation=((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)), arms=arms
+            theta=theta,
+            rod=rod,
+            rotation=((r00, r01, r02), (r10, r11, r12), (r20, r21, r22)),
+            arms=tuple(arms),
         )
 
     # -- models -----------------------------------------------------------------------------------

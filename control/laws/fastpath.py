@@ -3,7 +3,8 @@ written with few numpy calls on small arrays (issue 11: each law step ≤ 100 µ
 
 A law step works on a handful of 3-vectors per leg, where numpy's per-call overhead (≈1 µs, far more
 for ``np.cross``, ``np.linalg.*`` wrappers or ``np.stack``) dominates the arithmetic. So the per-frame
-arithmetic runs in a few small compiled kernels (:mod:`.kernels`, numba, compiled once per machine):
+arithmetic runs in a few small compiled kernels (:mod:`.kernels`, numba through :mod:`jointfree.numba_kernels`, compiled once per machine where a cache
+directory is writable):
 
 - each family's kernel evaluates the leg lines, and the laws' features on them (directions, lines,
   limb edges), straight in the camera frame in one pass (:meth:`CameraLegModel.features`), from the
@@ -28,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Sequence
-from types import ModuleType
 from typing import Literal
 
 import numpy as np
@@ -39,6 +39,7 @@ from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.control.kinematics.par4 import ROD_CHAINS, Par4Robot
 from jointfree.control.kinematics.planar_two_leg import PlanarTwoLegRobot
 from jointfree.errors import KinematicsError
+from jointfree.numba_kernels import as_f64, as_i64, lazy_module
 from jointfree.vision.lines import cross_rows
 
 # Levi-Civita ε_ijk: [a]×_ik = ε_ijk a_j (one matmul).
@@ -107,23 +108,13 @@ def gn_step(J: np.ndarray, r: np.ndarray) -> np.ndarray:
     return x if status == k.OK else _eig_solve(J, r)[0]
 
 
-_KERNELS: ModuleType | None = None
+#: :mod:`.kernels`, imported on first use (:func:`jointfree.numba_kernels.lazy_module`: importing
+#: numba costs ≈0.25 s CPU, which the tools and drivers that import the laws never pay); every law
+#: uses it (the monitor's cond, the twist), the leg laws for their camera model too
+kernels = lazy_module("jointfree.control.laws.kernels")
 
-
-def kernels() -> ModuleType:
-    """:mod:`.kernels`, imported on first use: numba takes ~0.6 s to import, and only the leg laws
-    need it (``cache=True`` keeps the compiled code across processes)."""
-    global _KERNELS
-    if _KERNELS is None:
-        from jointfree.control.laws import kernels as module
-
-        _KERNELS = module
-    return _KERNELS
-
-
-def _f64(a: np.ndarray) -> np.ndarray:
-    """``a`` as a C-contiguous float64 array (the kernels' layout: no other compiled variant)."""
-    return np.ascontiguousarray(a, dtype=np.float64)
+#: the kernels' one array layout (C-contiguous, writable float64): see :func:`.numba_kernels.as_f64`
+_f64 = as_f64
 
 
 def square_solve(N: np.ndarray, e: np.ndarray, *, gram: bool = False) -> tuple[np.ndarray, float]:
@@ -167,7 +158,49 @@ def gram_cond(D: np.ndarray) -> float:
 def move(T: np.ndarray, step: np.ndarray, axes: Sequence[int] | np.ndarray) -> np.ndarray:
     """T·exp(ν̂) for a reduced twist ``step`` over ``axes`` (closed form, as interaction.se3_exp_fast;
     compiled: :func:`.kernels.se3_move`)."""
-    return kernels().se3_move(_f64(T), _f64(step), np.asarray(axes, dtype=np.int64))
+    return kernels().se3_move(_f64(T), _f64(step), as_i64(axes))
+
+
+#: the pose estimate's damping: a Gauss–Newton step longer than this (m and rad of the reduced
+#: twist) is scaled down to it — keeps a cold start from jumping to another assembly mode
+_ESTIMATE_MAX_STEP = 0.1
+
+
+def gn_move(
+    T: np.ndarray, J: np.ndarray, r: np.ndarray, axes: np.ndarray, max_norm: float = _ESTIMATE_MAX_STEP
+) -> tuple[np.ndarray, float]:
+    """One damped Gauss–Newton step of the pose estimate: (T·exp(ν̂) (4, 4), ‖ν‖) with ν = J⁺r (dof,)
+    scaled down to ``max_norm`` when longer.
+
+    Compiled (:func:`.kernels.gn_move`: Cholesky where NᵀN is provably far from rank deficient, see
+    :func:`gn_step`); otherwise the pseudo-inverse's eigen path (:func:`_eig_solve`, numpy/LAPACK)
+    and the compiled exponential (:func:`.kernels.se3_move`, warmed by :func:`warm_gn_move`).
+
+    Args (the kernels' layout, C-contiguous writable float64 — :func:`.numba_kernels.as_f64` — which
+    the caller guarantees: this runs two or three times a control cycle, and the layout checks would
+    cost ≈1 µs a call; any other layout still gives the right answer, after a second compile):
+        T: (4, 4) the current estimate, base frame. J: (k, dof) the features' interaction. r: (k,)
+            the residual s_meas − s(T). axes: (dof,) int64 twist axes (``as_i64(robot.twist_axes)``).
+    """
+    k = kernels()
+    status, T_next, norm = k.gn_move(T, J, r, axes, max_norm, _CHOLESKY_COND_MAX, _DIRECT_SOLVE_EIG_RATIO)
+    if status == k.OK:
+        return T_next, norm
+    step = _eig_solve(J, r)[0]  # near rank deficiency: the kernel's own test already failed
+    norm = math.sqrt(float(np.dot(step, step)))
+    if norm > max_norm:
+        step = step * (max_norm / norm)
+    return k.se3_move(T, step, axes), norm
+
+
+def warm_gn_move(T: np.ndarray, J: np.ndarray, r: np.ndarray, axes: np.ndarray) -> None:
+    """Compile (or load from numba's cache) both paths of :func:`gn_move` now — the fused kernel and
+    the fallback's exponential — so that neither costs a compile or a cache load (20–30 ms) inside a
+    control cycle."""
+    k = kernels()
+    Tc = _f64(T)
+    k.gn_move(Tc, _f64(J), _f64(r), axes, _ESTIMATE_MAX_STEP, _CHOLESKY_COND_MAX, _DIRECT_SOLVE_EIG_RATIO)
+    k.se3_move(Tc, np.zeros(axes.shape[0]), axes)
 
 
 # -- legs in the camera frame ---------------------------------------------------------------------

@@ -4,6 +4,11 @@ own kinematics — and the small linear algebra of a step (:func:`gn_move`, :fun
 :func:`gram_cond`: each returns :data:`NEEDS_EIGEN_PATH` where its fast test fails, and
 :mod:`.fastpath` takes its LAPACK path).
 
+Compile cost (cold, no cache, measured CPU on the CI machine): ``lsq_solve`` and ``gram_cond`` call
+``np.linalg.eigvalsh`` inside numba, ≈2 s of the ≈4.5 s they take together. Kept: the same step
+from numpy/scipy (``np.dot`` + LAPACK ``dsyevd``/``dposv`` through scipy) measured +5 µs per law step
+(9.3 → 14.5 µs for the pair on an (18, 6) N), and the laws' per-step budget is the binding one.
+
 A leg-law frame evaluates the camera model once or twice (the pose estimate's Gauss–Newton steps); in
 Python floats that arithmetic — a few hundred multiplications per evaluation, the (legs, 6, dof) products
 and the limb edges — cost 15–80 µs an evaluation. Here it is the same formulas, in the same order, in
@@ -34,8 +39,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from jointfree.numba_kernels import njit_cached
 
 OK = 0
 BAD_LEG_LENGTH = 1
@@ -48,7 +54,7 @@ KIND_CODES = {"directions": 0, "lines": 1, "edges": 2}
 
 # error_model="numpy": a division by zero gives inf/NaN (caught by the law's residual check) rather
 # than a Python exception from compiled code; the kernels test the denominators they divide by.
-_jit = numba.njit(cache=True, error_model="numpy")
+_jit = njit_cached(error_model="numpy")
 
 
 @_jit

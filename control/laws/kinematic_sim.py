@@ -31,6 +31,7 @@ from jointfree.control.kinematics.distance_leg import DistanceLegRobot
 from jointfree.control.laws.base import CameraExtrinsics, Law, LawOutput
 from jointfree.control.laws.interaction import LineModel, edges_from_lines, lines_from_edges, transform_lines
 from jointfree.errors import KinematicsError
+from jointfree.numba_kernels import as_f64, lazy_njit
 from jointfree.sim_backends.effects import ActuatorEffects, EffectSpec
 from jointfree.vision.camera_model import CameraModel
 from jointfree.vision.features import Measurement
@@ -70,20 +71,24 @@ class GeometricFeatureCamera:
             raise ValueError("pixel noise or rounding needs camera intrinsics (model=CameraModel)")
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.lines = LineModel(robot_true)
-        # The compiled path (see _measure_compiled): a distance-leg robot seen by a fixed camera whose
-        # edges are exact; its base joints in the camera frame, once.
-        self._compiled: tuple[np.ndarray, np.ndarray] | None = None
-        ext = self.extrinsics
-        if isinstance(robot_true, DistanceLegRobot) and ext.mount == "eye_to_hand" and not self._pixelated:
-            R, t = ext.cam_T_base[:3, :3], ext.cam_T_base[:3, 3]
-            self._compiled = (
-                np.ascontiguousarray(robot_true.base_joints_m @ R.T + t, dtype=float),
-                np.ascontiguousarray(robot_true.platform_joints_m, dtype=float),
-            )
+        #: take the compiled path where it applies (:meth:`compiled_path`); False: always the numpy
+        #: reference (the tests compare the two)
+        self.allow_compiled = True
 
     @property
     def _pixelated(self) -> bool:
         return self.round_px or self.pixel_noise_px > 0
+
+    def compiled_path(self) -> bool:
+        """Whether :meth:`measure` takes the compiled path now — decided per call from the current
+        robot, extrinsics and noise settings (public attributes: they may be reassigned between
+        frames): exact edges of a distance-leg robot seen by a fixed camera."""
+        return (
+            self.allow_compiled
+            and isinstance(self.robot, DistanceLegRobot)
+            and self.extrinsics.mount == "eye_to_hand"
+            and not self._pixelated
+        )
 
     def measure(self, base_T_platform: np.ndarray, timestamp_s: float) -> Measurement:
         """The features of the true pose ``base_T_platform`` (4, 4), captured at ``timestamp_s`` (s)."""
@@ -93,7 +98,7 @@ class GeometricFeatureCamera:
         if st > 0 or sr > 0:
             noise = pose_from_rotvec(self.rng.normal(0.0, st, 3), self.rng.normal(0.0, sr, 3))
             cTp = cTp @ noise
-        if self._compiled is not None:
+        if self.compiled_path():
             fast = self._measure_compiled(base_T_platform, cTp, timestamp_s)
             if fast is not None:
                 return fast
@@ -134,14 +139,23 @@ class GeometricFeatureCamera:
         quantities to rounding (hil_tests/test_sim_fast_kernels.py); None where the reference would
         raise (a zero-length leg, a non-finite pose, the camera within a leg's radius of its axis), so
         that it does, with its message."""
-        assert self._compiled is not None
-        A_cam, B = self._compiled
-        n = A_cam.shape[0]
+        robot = self.robot
+        assert isinstance(robot, DistanceLegRobot)
+        n = robot.n_legs
         u = np.empty((n, 3))
         h = np.empty((n, 3))
         edges = np.empty((n, 2, 3))
-        cam_T_platform = np.ascontiguousarray(self.extrinsics.cam_T_base @ base_T_platform, dtype=float)
-        if not _features_kernel()(cam_T_platform, A_cam, B, self.robot.leg_radius_m, u, h, edges):
+        ok = _features_kernel()(
+            as_f64(self.extrinsics.cam_T_base),
+            as_f64(base_T_platform),
+            as_f64(robot.base_joints_m),
+            as_f64(robot.platform_joints_m),
+            float(robot.leg_radius_m),
+            u,
+            h,
+            edges,
+        )
+        if not ok:
             return None
         return Measurement(
             timestamp_s=float(timestamp_s),
@@ -171,8 +185,9 @@ class GeometricFeatureCamera:
 
 
 def _leg_features(
-    cam_T_platform: np.ndarray,
-    A_cam: np.ndarray,
+    cam_T_base: np.ndarray,
+    base_T_platform: np.ndarray,
+    A: np.ndarray,
     B: np.ndarray,
     radius_m: float,
     u: np.ndarray,
@@ -182,23 +197,42 @@ def _leg_features(
     """The legs of a distance-leg robot as a fixed camera sees them, compiled (numba,
     :func:`_features_kernel`): the Plücker lines of the leg axes and the limb-edge normals of their
     cylinders (paper 003 eqs 6–7), camera frame — ``LineModel.lines`` + ``transform_lines`` +
-    ``edges_from_lines`` in one pass.
+    ``edges_from_lines`` in one pass. Stateless: everything it uses is an argument of this call.
+
+    The TRUTH side of the simulator, written independently of the laws' model kernels
+    (:func:`.kernels.distance_features`, whose leg vector and limb-edge formulas are the same
+    mathematics): a truth computed by the model's own code would hide the model's bugs from every
+    closed-loop test. hil_tests/test_sim_fast_kernels.py checks this against the numpy reference.
 
     Args:
-        cam_T_platform: (4, 4) the platform in the camera frame (cam_T_base · base_T_platform).
-        A_cam: (n, 3) base joints in the camera frame, m. B: (n, 3) platform joints, platform frame, m.
+        cam_T_base: (4, 4) the fixed camera. base_T_platform: (4, 4) the true pose.
+        A: (n, 3) base joints, base frame, m. B: (n, 3) platform joints, platform frame, m.
         radius_m: the legs' radius, m.
         u: (n, 3) written with the unit leg directions (base joint → platform joint), camera frame.
-        h: (n, 3) written with the moments A × u, m. edges: (n, 2, 3) written with the unit normals.
+        h: (n, 3) written with the moments A × u, m (camera frame). edges: (n, 2, 3) written with the
+            unit edge normals.
+        (float64, C-contiguous, writable: :func:`jointfree.numba_kernels.as_f64`.)
 
     Returns:
         False (outputs undefined) for a leg shorter than 1e-9 m or non-finite, or an axis within one
         radius of the camera centre (no limb edges): where the reference raises.
     """
-    M = cam_T_platform
-    for i in range(A_cam.shape[0]):
+    C = cam_T_base
+    M = np.empty((3, 4))  # cam_T_platform, first three rows
+    for r in range(3):
+        for c in range(4):
+            M[r, c] = (
+                C[r, 0] * base_T_platform[0, c]
+                + C[r, 1] * base_T_platform[1, c]
+                + C[r, 2] * base_T_platform[2, c]
+                + C[r, 3] * base_T_platform[3, c]
+            )
+    for i in range(A.shape[0]):
         b0, b1, b2 = B[i, 0], B[i, 1], B[i, 2]
-        a0, a1, a2 = A_cam[i, 0], A_cam[i, 1], A_cam[i, 2]
+        p0, p1, p2 = A[i, 0], A[i, 1], A[i, 2]  # the base joint in the camera frame
+        a0 = C[0, 0] * p0 + C[0, 1] * p1 + C[0, 2] * p2 + C[0, 3]
+        a1 = C[1, 0] * p0 + C[1, 1] * p1 + C[1, 2] * p2 + C[1, 3]
+        a2 = C[2, 0] * p0 + C[2, 1] * p1 + C[2, 2] * p2 + C[2, 3]
         d0 = M[0, 0] * b0 + M[0, 1] * b1 + M[0, 2] * b2 + M[0, 3] - a0
         d1 = M[1, 0] * b0 + M[1, 1] * b1 + M[1, 2] * b2 + M[1, 3] - a1
         d2 = M[2, 0] * b0 + M[2, 1] * b1 + M[2, 2] * b2 + M[2, 3] - a2
@@ -229,17 +263,8 @@ def _leg_features(
     return True
 
 
-_FEATURES_KERNEL: list[Callable[..., bool]] = []
-
-
-def _features_kernel() -> Callable[..., bool]:
-    """:func:`_leg_features` compiled by numba on first use (numba takes ~0.4 s to import;
-    ``cache=True`` keeps the machine code across processes)."""
-    if not _FEATURES_KERNEL:
-        import numba
-
-        _FEATURES_KERNEL.append(numba.njit(cache=True)(_leg_features))
-    return _FEATURES_KERNEL[0]
+#: :func:`_leg_features` compiled on first use (:func:`jointfree.numba_kernels.lazy_njit`)
+_features_kernel = lazy_njit(_leg_features)
 
 
 class KinematicPlant:
@@ -268,8 +293,10 @@ class KinematicPlant:
             self.effects = effects
         else:
             self.effects = ActuatorEffects(list(effects), robot_true.n_legs, self.dt_s) if effects else None
-        self.lo = np.ascontiguousarray(robot_true.joint_limits[:, 0], dtype=float)
-        self.hi = np.ascontiguousarray(robot_true.joint_limits[:, 1], dtype=float)
+        # the hard stops (n,), m or rad: contiguous float64 COPIES of the robot's joint limits, taken
+        # here (the compiled steps' layout) — a later change of robot_true.joint_limits is not seen
+        self.lo = as_f64(robot_true.joint_limits[:, 0].copy())
+        self.hi = as_f64(robot_true.joint_limits[:, 1].copy())
         self._redundant = robot_true.n_legs > robot_true.dof
 
     def advance(self, qdot_cmd: np.ndarray, duration_s: float) -> None:
@@ -286,7 +313,7 @@ class KinematicPlant:
             return
         if self.effects is None:
             self.q = np.clip(self.q + qdot_cmd * steps * self.dt_s, self.lo, self.hi)
-        elif not self._advance_free(qdot_cmd, steps):
+        elif not self._advance_compiled(qdot_cmd, steps):
             origin = self.q - self.effects.joint_m  # joint displacement counted from here
             for _ in range(steps):
                 v = self.effects.step(qdot_cmd)
@@ -298,12 +325,11 @@ class KinematicPlant:
                 self.q = q
         self.T = self.robot.fkm(self.q, self.T)
 
-    def _advance_free(self, qdot_cmd: np.ndarray, steps: int) -> bool:
+    def _advance_compiled(self, qdot_cmd: np.ndarray, steps: int) -> bool:
         """The ``steps`` effect steps and joint integrations, hard stops included, in one compiled call
         (:meth:`ActuatorEffects.advance_with_stops`, bit-identical to the stepwise loop of
         :meth:`advance`). False, with nothing changed, for non-finite commands: the stepwise loop then
-        runs them. (Named for its first form, which batched free motion only; the tests force the
-        stepwise loop by replacing it.)"""
+        runs them. (The tests force the stepwise loop by replacing it.)"""
         assert self.effects is not None
         q = self.effects.advance_with_stops(qdot_cmd, steps, self.q, self.lo, self.hi)
         if q is None:

@@ -33,19 +33,17 @@ from jointfree.control.laws.base import (
 )
 from jointfree.control.laws.conditioning import ConditioningMonitor
 from jointfree.control.laws.fastpath import (
-    _CHOLESKY_COND_MAX,
-    _DIRECT_SOLVE_EIG_RATIO,
     CameraLegModel,
     LegFeatureKind,
-    gn_step,
-    kernels,
-    move,
+    gn_move,
     skew,
+    warm_gn_move,
 )
 from jointfree.control.laws.gains import Gain
 from jointfree.control.laws.interaction import edges_to_image, lines_from_edges, skew_batch
 from jointfree.control.laws.limits import Limits
 from jointfree.errors import ConfigError, KinematicsError
+from jointfree.numba_kernels import as_i64
 from jointfree.vision.features import Measurement
 
 
@@ -90,8 +88,7 @@ class LegLaw(Law):
         # the camera frame is needed by the model before Law.__init__ computes the desired features
         extrinsics = CameraExtrinsics.from_setup(camera) if camera is not None else CameraExtrinsics()
         self.cam_model = CameraLegModel(robot, extrinsics.cam_T_base, self.legs)
-        self._kernels = kernels()
-        self._axes_i64 = np.asarray(robot.twist_axes, dtype=np.int64)
+        self._axes_i64 = as_i64(robot.twist_axes)
         camera = extrinsics
         self.estimator_iterations = int(estimator_iterations)
         self._initial_guess = np.array(
@@ -107,17 +104,9 @@ class LegLaw(Law):
             )
         s_d, J_d = self.model_features(self.base_T_target)
         self._refuse_if_uncontrollable(self._interaction(J_d, s_d), self.describe_features())
-        # compile (or load from numba's cache) the estimate's step now, not on the first cycle
+        # compile (or load from numba's cache) both paths of the estimate's step now, not in a cycle
         s_flat, J_flat = self.model_flat(self.base_T_target)
-        self._kernels.gn_move(
-            np.ascontiguousarray(self.base_T_target),
-            J_flat,
-            s_flat,
-            self._axes_i64,
-            0.1,
-            _CHOLESKY_COND_MAX,
-            _DIRECT_SOLVE_EIG_RATIO,
-        )
+        warm_gn_move(self.base_T_target, J_flat, s_flat, self._axes_i64)
 
     # -- model side -----------------------------------------------------------------------------
     def describe_features(self) -> str:
@@ -184,7 +173,6 @@ class LegLaw(Law):
         max_iter = 50 if cold else 10
         min_iter = 1 if cold else max(1, self.estimator_iterations)
         target = s_meas if rows is None else s_meas[rows]
-        k = self._kernels
         axes = self._axes_i64
         for it in range(max_iter):
             s, J = model(T)
@@ -194,13 +182,9 @@ class LegLaw(Law):
             else:
                 r = target - s[rows]
                 Jr = np.ascontiguousarray(J[rows])
-            # T·exp(J⁺r), the step damped to 0.1 (keeps a cold start from jumping to another assembly
-            # mode) — it is ≤ 1e-4 whenever the loop stops on a step it takes, so never damped then
-            status, T_next, norm = k.gn_move(T, Jr, r, axes, 0.1, _CHOLESKY_COND_MAX, _DIRECT_SOLVE_EIG_RATIO)
-            if status != k.OK:  # near rank deficiency: the pseudo-inverse's eigen path
-                step = gn_step(Jr, r)
-                norm = math.sqrt(float(np.dot(step, step)))
-                T_next = move(T, step * (0.1 / norm) if norm > 0.1 else step, axes)
+            # T·exp(J⁺r), the step damped (fastpath._ESTIMATE_MAX_STEP) — it is ≤ 1e-4 whenever the
+            # loop stops on a step it takes, so never damped then
+            T_next, norm = gn_move(T, Jr, r, axes)
             if norm < 1e-10 or (not cold and it + 1 >= min_iter and norm < 1e-4):
                 if norm >= 1e-10:
                     T = T_next
@@ -327,6 +311,9 @@ class LegDirectionLaw(LegLaw):
     def estimator_features(
         self, m: Measurement, s: np.ndarray, valid: np.ndarray | None
     ) -> tuple[Any, np.ndarray, np.ndarray | None]:
+        # this frame's lines of edges-only measurements (measured_flat), taken and cleared: the law
+        # keeps no reference to a past Measurement
+        cached, self._edge_lines = self._edge_lines, None
         has_lines = (m.directions is not None and m.moments is not None) or m.edges is not None
         if self.pose_from == "directions" or (self.pose_from == "auto" and not has_lines):
             return super().estimator_features(m, s, valid)
@@ -334,7 +321,6 @@ class LegDirectionLaw(LegLaw):
             raise StepFailure(STOP_TRACKING, "pose_from='lines' but the measurement has no moments or edges")
         # the legs whose two edges are valid: known from the directions' validity (legs, 1); the
         # lines of edges-only measurements: already computed by measured_flat for their directions
-        cached = self._edge_lines
         lines = cached[1:] if cached is not None and cached[0] is m else None
         s_lines, valid_lines = _measured_lines(self, m, None if valid is None else valid[:, 0], lines)
         return self._line_features, s_lines, valid_lines
