@@ -1,16 +1,23 @@
 """The renderer's compiled kernels (issue 11) draw the same frames as the numpy code they replace.
 
-* Against the numpy paths kept for this test (``Renderer._reference_kernels``: the leg pixels — limb
-  coverage, end ramps, shading, the z-buffered composite — and the row spans, the code the renderer ran
-  before the kernels): identical float32 radiance and identical uint8 frames, bit for bit, with the
-  banded and the dense limb coverage, an occluding card, a gain other than 1, lens distortion.
+* Against the numpy paths kept for this test (``Renderer._reference_kernels``: the legs' set-up in
+  Python, their pixels — limb coverage, end ramps, shading, the z-buffered composite — and row spans in
+  numpy, the plate's banded outline coverage and composite, the code the renderer ran before the
+  kernels): the float32 radiance to 1e-6 relative and the uint8 frames to 1 DN on at most 1e-5 of the
+  pixels, with the banded and the dense limb coverage, an occluding card, a gain other than 1, lens
+  distortion. (The compiled leg set-up does numpy's 3-vector products and small matmuls and Python's
+  ``math.hypot`` in plain float64, which may differ in the last bit; measured here: identical frames,
+  bit for bit, over every sequence below.)
 * Against the frames the renderer drew before the kernels existed: statistics of those frames
-  (computed once with that code, on this sequence, and written below) — the exact sums of the seeded
-  uint8 frames and of a position-weighted copy of them, and the sums of the float32 radiance.
+  (computed once with that code, on this sequence, and written below) — the sums of the float32
+  radiance; and the exact sums of the seeded uint8 frames and of a position-weighted copy of them, from
+  the current code (the sensor noise is now exposed only around what was drawn: see
+  ``test_exposure_only_where_drawn``).
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -68,22 +75,83 @@ def test_kernels_draw_the_numpy_paths_frames_bit_for_bit(
     want_u8, want_rad = _sequence(robot, _renderer(robot, setup, RenderOptions(), reference=True), n)
     for k in range(n):
         assert float(np.abs(got_rad[k] - got_rad[0]).max()) > 50.0 or k == 0  # the robot moved
-        np.testing.assert_array_equal(got_rad[k], want_rad[k])
-        np.testing.assert_array_equal(got_u8[k], want_u8[k])
+        np.testing.assert_allclose(got_rad[k], want_rad[k], rtol=1e-6, atol=0)
+        diff = np.abs(got_u8[k].astype(np.int16) - want_u8[k].astype(np.int16))
+        assert int(diff.max()) <= 1
+        assert int(np.count_nonzero(diff)) <= 1e-5 * diff.size
 
 
-# Statistics of the first 4 frames of _sequence drawn by the renderer before its kernels (numpy only):
-# sum of the uint8 frame, sum of the uint8 frame weighted by (flat pixel index mod 251), sum of the
-# radiance in float64.
+@pytest.mark.parametrize("name", ["gough_stewart", "par4"])
+def test_compiled_legs_and_plate_over_many_poses(name: str) -> None:
+    """The compiled leg set-up and plate coverage against the Python/numpy paths over 40 poses (legs
+    clipped by the frustum, crossing, near the image border): radiance to 1e-6 relative."""
+    robot, setup = _setup(name, "default")
+    fast = _renderer(robot, setup, RenderOptions(), reference=False)
+    ref = _renderer(robot, setup, RenderOptions(), reference=True)
+    poses = robot.sample_poses(np.random.default_rng(11), 40)
+    exact = 0
+    for T in poses:
+        seg = robot.leg_segments(T)
+        got, want = fast.render_radiance(T, seg), ref.render_radiance(T, seg)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=0)
+        exact += int(np.array_equal(got, want))
+    assert exact >= 1  # not a vacuous tolerance: most frames are equal bit for bit
+
+
+def test_exposure_only_where_drawn() -> None:
+    """The sensor noise is exposed only where the blurred frame can differ from the background: there
+    the frame is exactly cv2.addWeighted(radiance, 1, noise field, σ) with the frame's noise shift (the
+    exposure before this change, over the whole drawn box); everywhere else it is the chosen
+    pre-exposed background frame."""
+    robot, setup = _setup("gough_stewart", "default")
+    r = _renderer(robot, setup, RenderOptions(), reference=False)
+    s = float(r.options.sensor_noise_dn)
+    for k, T in enumerate([robot.home_T, *robot.sample_poses(np.random.default_rng(3), 5)]):
+        seg = robot.leg_segments(T)
+        rng = np.random.default_rng(100 + k)
+        replay = np.random.default_rng(100 + k)
+        frame = r.render(T, seg, rng)
+        # The draws render makes: the background frame, then the noise field and its shift.
+        bank = r._exposed_background(int(replay.integers(camera_render._EXPOSED_BANK)))
+        f = int(replay.integers(camera_render._NOISE_BANK))
+        oy, ox = (int(v) for v in replay.integers(0, camera_render._NOISE_PAD, 2))
+        H, W = r.shape
+        rad = r.render_radiance(T, seg)
+        field = cv2.addWeighted(rad, 1.0, r._noise_bank[f, oy : oy + H, ox : ox + W], s, 0.0, dtype=cv2.CV_8U)
+        # Every pixel the scene changed (blur included); elsewhere the blur of the drawn box differs
+        # from the static background's full-frame blur by float rounding only (OpenCV's loops on a
+        # sub-image: ≤ 1 ulp).
+        drawn = np.abs(rad - r._background) > 1e-4
+        assert int(drawn.sum()) > 20000
+        np.testing.assert_array_equal(frame[drawn], field[drawn])
+        # Elsewhere: either exposed with the field (the drawn pixels' neighbourhood) or the bank frame.
+        rest = ~drawn
+        assert bool(np.all((frame[rest] == field[rest]) | (frame[rest] == bank[rest])))
+        # ... and mostly the bank frame: the old union box is not exposed as a whole.
+        _, box = r._draw(T, seg, None)
+        assert box is not None
+        r0, r1, c0, c1 = box
+        in_box = np.zeros((H, W), bool)
+        in_box[r0:r1, c0:c1] = True
+        exposed_rest = rest & (frame != bank)
+        assert int(exposed_rest.sum()) < 0.5 * int((in_box & rest).sum())
+        assert not bool(np.any(exposed_rest & ~in_box))
+
+
+# Statistics of the first 4 frames of _sequence: sum of the uint8 frame, sum of the uint8 frame
+# weighted by (flat pixel index mod 251) — from the current code: they changed (on the undistorted
+# cameras) when the sensor noise came to be exposed around what was drawn only, not over the whole
+# union box (different noise draws in the box's background parts; test_exposure_only_where_drawn) —
+# and the sum of the radiance in float64, drawn by the renderer before its kernels (numpy only).
 BEFORE = {
     ("gough_stewart", "default"): (
-        [50705008, 50608261, 51557699, 50432695],
-        [6337434724, 6322980042, 6443629582, 6304541325],
+        [50705034, 50607954, 51557203, 50432774],
+        [6337446358, 6322927088, 6443528221, 6304482343],
         [50706196.92207754, 50608048.665320754, 51556264.87823522, 50432549.08314359],
     ),
     ("par4", "default"): (
-        [45439505, 45593920, 45031276, 44826458],
-        [5679623230, 5698906970, 5625754446, 5604345621],
+        [45439266, 45593559, 45030749, 44826575],
+        [5679622984, 5698925388, 5625752252, 5604368903],
         [45440355.40293729, 45593027.513512015, 45030118.71372831, 44825966.36644018],
     ),
     ("gough_stewart", "industrial_1024"): (

@@ -32,28 +32,36 @@ front hides the one behind (paper 001 §8).
   front of a leg).
 * Lens: a Gaussian point-spread function (``optics_blur_px``, default 0.7 px). The scene is drawn on the
   unblurred background into a persistent buffer (reset only where the last frame drew) and blurred over
-  the drawn box only; the rest of the frame is the background blurred once — together exactly the
-  full-frame blur of the scene.
+  the drawn box only; the rest of the frame is the background blurred once — together the
+  full-frame blur of the scene (but for the last bit: OpenCV rounds a sub-image differently, ≤ 1 ulp).
 * Sensor: exposure gain, Gaussian read noise (drawn from a seeded bank of noise fields shifted at random
   — a full-frame normal draw per frame would cost more than the whole render), rounding to uint8, in one
-  ``cv2.addWeighted``. :meth:`Renderer.render` exposes the drawn box only; outside it the frame is one
-  of a bank of pre-exposed background frames (see there).
+  ``cv2.addWeighted``. :meth:`Renderer.render` exposes only where the blurred frame can differ from the
+  background — the drawn pixels grown by the lens's reach, per object and image row
+  (:func:`_expose_drawn`, ``cv2.addWeighted``'s arithmetic); elsewhere the frame is one of a bank of
+  pre-exposed background frames (see there): the same noise distribution everywhere.
 * Frame to frame: the same scene as the last frame (a robot at rest, bit for bit) is not drawn again;
   only its sensor noise is new. The drawing buffer and the z-buffer are reset only where the last frame
   wrote (a leg's grid rows, the plate's and the cards' boxes).
 * Compiled kernels (numba, ``cache=True``, compiled or loaded once per process when the first renderer
-  is built): a leg's pixels (:func:`_leg_pixels`: limb coverage, end ramps, shading, z-buffered
-  composite), its row spans (:func:`_span_rows`), the plate's composite (:func:`_plate_pixels`) and the
-  buffers' reset (:func:`_reset_rows`). Each does the float operations of the numpy code it replaced in
-  the same order: the frames are the same bit for bit (``hil_tests/test_render_kernels.py``, against
-  that numpy code kept as the reference path, ``Renderer._reference_kernels``, and against statistics
-  of frames drawn before the kernels).
+  is built): a whole leg on an undistorted camera (:func:`_draw_leg_compiled`: its set-up, then its row
+  spans, :func:`_span_rows`, and its pixels, :func:`_leg_pixels`: limb coverage, end ramps, shading,
+  z-buffered composite), the plate's outline coverage and composite (:func:`_plate_draw`; the
+  composite alone, :func:`_plate_pixels`, after the dense coverage of an outline with a sharp corner),
+  the exposure (:func:`_expose_drawn`) and the buffers' reset (:func:`_reset_rows`). Each does the
+  float operations of the numpy code it replaced in the same order — but for the legs' float64 set-up,
+  where numpy's small products (BLAS) and Python's ``math.hypot`` may round the last bit differently:
+  ``hil_tests/test_render_kernels.py`` checks the radiance to 1e-6 relative and the uint8 frames to
+  1 DN on ≤ 1e-5 of the pixels against that numpy code kept as the reference path
+  (``Renderer._reference_kernels``) — measured: the same frames bit for bit — and against statistics
+  of frames drawn before the kernels.
 
 Cost (CPU, 1024×768, default options, ``jointfree.sim_backends.render_bench``; a 2-core VM shared with
 other work): see that module. Before the kernels, numpy's per-call cost (≈ 100 calls per leg) dominated:
-7.8–9 ms a hexapod frame; with them ≈ 2.5–3 ms, of which the legs' per-object set-up in Python ≈ 0.6 ms,
-the plate ≈ 0.7 ms (outline rasterization, print warp), the lens blur and the exposure of the drawn box
-≈ 0.6 ms; the 1–1.5 ms budget of issue 11 is not reached.
+7.8–9 ms a hexapod frame; with the pixel kernels ≈ 2.5–3 ms; with the whole legs, the plate outline and
+the exposure compiled ≈ 1.5–1.9 ms (the par4 ≈ 1.1–1.3 ms): the legs ≈ 0.45 ms (their pixels
+≈ 5 ns each), the plate ≈ 0.45 ms (print warp and set-up in Python ≈ 0.3), the lens blur of the drawn
+box ≈ 0.25 ms, the exposure ≈ 0.2 ms, the buffers' reset ≈ 0.15 ms.
 """
 
 from __future__ import annotations
@@ -77,6 +85,8 @@ _COS_30 = math.cos(math.radians(30.0))
 # least this (else over the whole span; see Renderer._draw_leg_undistorted).
 _BAND_MIN_SLOPE = 0.35
 _EXPOSED_BANK = 16  # pre-exposed background frames (see Renderer.render)
+# No leg grid drawn: (row starts, rows per grid, width per grid), see Renderer._restore.
+_NO_GRIDS = (np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64))
 
 
 @dataclass(frozen=True)
@@ -315,14 +325,15 @@ def _leg_pixels(
     """
     zero, one, half = np.float32(0.0), np.float32(1.0), np.float32(0.5)
     kb_r = band_lines.shape[0] - kb_l
-    cov_row = np.empty(K, np.float32)
-    iz_row = np.empty(K, np.float32)
-    shade_row = np.empty(K, np.float32)
+    # Row buffers padded to whole 8-lane vectors (see pass 1).
+    cov_row = np.zeros(K + 8, np.float32)  # finite past the spans too
+    iz_row = np.empty(K + 8, np.float32)
+    shade_row = np.empty(K + 8, np.float32)
     s0, s1, s2, s3, s4 = q_slope[0], q_slope[1], q_slope[2], q_slope[3], q_slope[4]
     w_l, h_l, s_mul, s_add = shading[0], shading[1], shading[2], shading[3]
     for j in range(row_start.shape[0]):
         cnt = count[j]
-        base = row_start[j]
+        base = np.uint64(row_start[j])  # unsigned: no negative-index check (vectorized)
         # The limb coverage of the row first (the band factors in the numpy path's order: left, right).
         if kb_l > 0:
             # Banded: coverage 0 past the span (k ≥ count), where the composite changes nothing.
@@ -344,8 +355,11 @@ def _leg_pixels(
                 c = _box_coverage_1(s5 * kf + b5, limb_ab[0], limb_ab[1])
                 cov_row[k] = c * _box_coverage_1(s6 * kf + b6, limb_ab[2], limb_ab[3])
         b0, b1, b2, b3, b4 = q_base[0, j], q_base[1, j], q_base[2, j], q_base[3, j], q_base[4, j]
-        # Pass 1, arithmetic only (no stores into the buffers: the compiler vectorizes it).
-        for k in range(k_end):
+        # Pass 1, arithmetic only (no stores into the buffers: the compiler vectorizes it), over whole
+        # 8-lane vectors: spans of a few tens of pixels otherwise spend most of it in the scalar
+        # remainder loop; the values past k_end are never read (the same per-pixel operations, so the
+        # same values where they are).
+        for k in range((k_end + 7) // 8 * 8):
             kf = np.float32(k)
             cov = cov_row[k] * min(max(s0 * kf + b0, zero), one)  # the two end ramps
             cov_row[k] = cov * min(max(s1 * kf + b1, zero), one)
@@ -356,7 +370,7 @@ def _leg_pixels(
             shade_row[k] = min(max(ndl, zero), one) * s_mul + s_add
         # Pass 2: the z-buffered over-composite along the image row.
         for k in range(k_end):
-            p = base + k
+            p = base + np.uint64(k)
             cov, iz, old = cov_row[k], iz_row[k], color[p]
             if first_in_box:
                 cov = cov if iz > zero else cov * zero
@@ -468,12 +482,12 @@ def _plate_pixels(
     zero, half = np.float32(0.0), np.float32(0.5)
     for i in range(th):
         row = c + b * np.float32(v0 + i)
-        base = (v0 + i) * W + u0
+        base = np.uint64((v0 + i) * W + u0)  # unsigned: see _leg_pixels
         for j in range(tw):
             cv = cov[i, j]
             if cv == zero:
                 continue
-            p = base + j
+            p = base + np.uint64(j)
             iz = a * np.float32(u0 + j) + row
             cv = cv if iz > inv_depth[p] else cv * zero  # in front only
             old = color[p]
@@ -482,20 +496,483 @@ def _plate_pixels(
                 inv_depth[p] = iz
 
 
-def _reset_rows(
-    buf: np.ndarray, background: np.ndarray, inv_depth: np.ndarray, row_start: np.ndarray, K: int
+def _plate_lines_1(V: np.ndarray, px: np.ndarray, kinv: np.ndarray) -> tuple[np.ndarray, bool]:
+    """:meth:`Renderer._plate_lines` for the compiled plate kernel (``kinv``: k00, k01, k02, k11,
+    k12), the same float64 operations (numpy's mean over the vertices: a running sum, then a
+    division; the 3-vector dot product only decides a sign)."""
+    m = V.shape[0]
+    cx, cy, cz = 0.0, 0.0, 0.0
+    for i in range(m):
+        cx += V[i, 0]
+        cy += V[i, 1]
+        cz += V[i, 2]
+    cx, cy, cz = cx / m, cy / m, cz / m
+    lines = np.empty((m, 3))
+    for i in range(m):
+        i1 = (i + 1) % m
+        a0, a1, a2 = V[i, 0], V[i, 1], V[i, 2]
+        b0, b1, b2 = V[i1, 0], V[i1, 1], V[i1, 2]
+        n0, n1, n2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+        if n0 * cx + n1 * cy + n2 * cz > 0:
+            n0, n1, n2 = -n0, -n1, -n2  # inside on the negative side
+        la, lb, lc = _plane_line_1(n0, n1, n2, kinv)
+        lines[i, 0], lines[i, 1], lines[i, 2] = la, lb, lc + 0.5
+    sharp = False
+    for i in range(m):
+        ip, i1 = (i - 1) % m, (i + 1) % m
+        ax, ay = px[ip, 0] - px[i, 0], px[ip, 1] - px[i, 1]
+        bx, by = px[i1, 0] - px[i, 0], px[i1, 1] - px[i, 1]
+        la, lb = math.hypot(ax, ay), math.hypot(bx, by)
+        if min(la, lb) < 1.0 or (ax * bx + ay * by) > _COS_30 * la * lb:
+            sharp = True  # a corner narrower than 30°, or a degenerate edge
+    return lines, sharp
+
+
+def _plate_draw(
+    color: np.ndarray,
+    inv_depth: np.ndarray,
+    W: int,
+    u0: int,
+    v0: int,
+    V: np.ndarray,
+    px: np.ndarray,
+    kinv: np.ndarray,
+    albedo: np.ndarray,
+    light: float,
+    iz_abc: np.ndarray,
+) -> bool:
+    """The plate's outline coverage and its z-buffered composite on its box, compiled (numba): per
+    box row, the outline's coverage clip(min over the edges of (signed distance + ½), 0, 1) in the
+    float32 operations of :meth:`Renderer._plate_coverage`'s band (distance = a·x + b·y + off, box
+    coordinates, float32), over the row's pixels within 1 px of the outline grown by ½ px (coverage 0
+    elsewhere: some edge's distance is below −½), then :func:`_plate_pixels`'s composite. For outlines
+    without corners narrower than 30° (the band path's condition: there the band and the fill give
+    this value everywhere; else it returns False at once, drawing nothing). The edge lines from the
+    outline as :meth:`Renderer._plate_lines` makes them (:func:`_plate_lines_1`).
+
+    Args:
+        color, inv_depth: (H·W,) float32, the drawing buffer (DN) and the z-buffer (1/m), updated.
+        W: image width. u0, v0: the box's first pixel. V: (m, 3) float64 the outline, camera frame, m;
+            px: (m, 2) float64 its image. kinv: (5,) float64 k00, k01, k02, k11, k12 of K⁻¹.
+        albedo: (th, tw) float32 the warped print, DN (its shape is the box's). light: the shading
+            factor (a float32 value). iz_abc: (3,) float32 a, b, c of 1/z = a·u + (c + b·v), image pixels.
+
+    Returns:
+        Whether the plate was drawn (False: a sharp corner, the caller takes the dense path).
+    """
+    lines_img, sharp = _plate_lines_1(V, px, kinv)
+    if sharp:
+        return False
+    # The lines in the box's coordinates (signed distance + ½ at box pixel (x, y) = a·x + b·y + off),
+    # as Renderer._plate_line_offsets.
+    lines = np.empty_like(lines_img)
+    for e in range(lines.shape[0]):
+        lines[e, 0], lines[e, 1] = lines_img[e, 0], lines_img[e, 1]
+        lines[e, 2] = lines_img[e, 2] + lines_img[e, 0] * u0 + lines_img[e, 1] * v0
+    th, tw = albedo.shape
+    m = lines.shape[0]
+    la = np.empty(m, np.float32)
+    lb = np.empty(m, np.float32)
+    lo_ = np.empty(m, np.float32)
+    for e in range(m):
+        la[e], lb[e], lo_[e] = np.float32(lines[e, 0]), np.float32(lines[e, 1]), np.float32(lines[e, 2])
+    a, b, c = iz_abc[0], iz_abc[1], iz_abc[2]
+    zero, one, half = np.float32(0.0), np.float32(1.0), np.float32(0.5)
+    cov = np.empty(tw, np.float32)
+    for i in range(th):
+        # The row's pixels where every edge's distance + ½ > −1.5 (outside: coverage 0), and those
+        # where every one is > 2.5 (coverage 1 whatever the float32 rounding), float64, by ≥ 1 px
+        # conservative either way.
+        lo, hi, lo_in, hi_in = 0.0, tw - 1.0, 0.0, tw - 1.0
+        yi = np.float64(i)
+        for e in range(m):
+            ea, f = lines[e, 0], lines[e, 1] * yi + lines[e, 2]
+            if ea > 1e-12:
+                lo = max(lo, -(f + 1.5) / ea)
+                lo_in = max(lo_in, (2.5 - f) / ea)
+            elif ea < -1e-12:
+                hi = min(hi, -(f + 1.5) / ea)
+                hi_in = min(hi_in, (2.5 - f) / ea)
+            else:
+                if f + 1.5 < 0:
+                    hi = -1.0
+                if f < 2.5:
+                    hi_in = -1.0
+        j0, j1 = np.int64(max(math.floor(lo) - 1, 0)), np.int64(min(math.ceil(hi) + 1, tw - 1))
+        if j1 < j0:
+            continue
+        k0, k1 = max(np.int64(math.ceil(lo_in) + 1), j0), min(np.int64(math.floor(hi_in) - 1), j1)
+        if k1 < k0:
+            k0, k1 = j1 + 1, j1  # no interior: every pixel evaluated
+        for j in range(j0, j1 + 1):
+            cov[j] = np.float32(np.inf)
+        for e in range(m):
+            # a·x + b·y as numpy's float32 matmul gives it (OpenBLAS: fma(b, y, a·x), one rounding of
+            # a float32 product, then an exact product added in one rounding — exact in float64, the
+            # float64 sum rounds to the same float32 but in cases of vanishing probability), then + off.
+            ae, be_y, oe = la[e], np.float64(lb[e]) * np.float64(i), lo_[e]
+            for j in range(j0, k0):
+                d = np.float32(np.float64(ae * np.float32(j)) + be_y) + oe
+                cov[j] = min(cov[j], d)
+            for j in range(k1 + 1, j1 + 1):
+                d = np.float32(np.float64(ae * np.float32(j)) + be_y) + oe
+                cov[j] = min(cov[j], d)
+        row = c + b * np.float32(v0 + i)
+        base = np.uint64((v0 + i) * W + u0)  # unsigned: see _leg_pixels
+        for j in range(j0, j1 + 1):
+            cv = min(max(cov[j], zero), one)
+            if cv == zero:
+                continue
+            p = base + np.uint64(j)
+            iz = a * np.float32(u0 + j) + row
+            cv = cv if iz > inv_depth[p] else cv * zero  # in front only
+            old = color[p]
+            color[p] = old + np.float32(np.float64(albedo[i, j]) * light - np.float64(old)) * cv
+            if cv >= half:
+                inv_depth[p] = iz
+    return True
+
+
+def _expose_drawn(
+    out: np.ndarray,
+    src: np.ndarray,
+    sr: int,
+    sc: int,
+    box: np.ndarray,
+    noise: np.ndarray,
+    oy: int,
+    ox: int,
+    sigma_dn: float,
+    row_start: np.ndarray,
+    grid_len: np.ndarray,
+    grid_K: np.ndarray,
+    boxes: np.ndarray,
+    reach: int,
 ) -> None:
-    """Undo a leg's grid (compiled, numba): the drawing buffer ``buf`` back to ``background`` and the
+    """Expose what was drawn, compiled (numba): where the blurred frame can differ from the static
+    background — every drawn pixel's neighbourhood of ``reach`` px (≥ the lens kernel's radius), per
+    object and image row the hull of its grown spans, within the drawn ``box`` — the pixel is
+    saturate(rint(radiance + σ·noise)) in float32, what ``cv2.addWeighted(part, 1.0, noise, σ, 0,
+    dtype=CV_8U)`` computes (its float32 path: the product and the sum each rounded to float32,
+    ``hil_tests/test_render_kernels.py`` checks it bit for bit); ``out`` keeps its values elsewhere
+    (the exposed background).
+
+    Args:
+        out: (H, W) uint8 the frame, updated. src: (h, w) float32 the blurred radiance, its pixel (0, 0)
+            at image pixel (sr, sc); it covers ``box``. box: (4,) int64 r0, r1, c0, c1 half-open.
+        noise: (H + pad, W + pad) float32 a field of the noise bank, image pixel (r, c) at
+            (oy + r, ox + c). sigma_dn: σ of the read noise, DN.
+        row_start, grid_len, grid_K: the legs' grids, as :func:`_reset_rows` takes them. boxes: (m, 4)
+            int64 the other drawn boxes (r0, r1, c0, c1 half-open).
+    """
+    H, W = out.shape
+    r0, r1, c0, c1 = box[0], box[1], box[2], box[3]
+    n_grids = grid_len.shape[0]
+    n_obj = n_grids + boxes.shape[0]
+    lo = np.full((n_obj, H), W, np.int64)
+    hi = np.full((n_obj, H), -1, np.int64)
+    j = 0
+    for o in range(n_grids):
+        K = grid_K[o]
+        for _ in range(grid_len[o]):
+            v, u0 = row_start[j] // W, row_start[j] % W
+            j += 1
+            for r in range(max(v - reach, r0), min(v + reach + 1, r1)):
+                lo[o, r] = min(lo[o, r], u0 - reach)
+                hi[o, r] = max(hi[o, r], u0 + K - 1 + reach)
+    for b in range(boxes.shape[0]):
+        o = n_grids + b
+        for r in range(max(boxes[b, 0] - reach, r0), min(boxes[b, 1] + reach, r1)):
+            lo[o, r] = min(lo[o, r], boxes[b, 2] - reach)
+            hi[o, r] = max(hi[o, r], boxes[b, 3] - 1 + reach)
+    s32 = np.float32(sigma_dn)
+    one = np.float32(1.0)
+    a_ = np.empty(n_obj, np.int64)
+    b_ = np.empty(n_obj, np.int64)
+    for r in range(r0, r1):
+        # The row's intervals, clipped to the box, sorted by start (insertion: a handful), merged.
+        m = 0
+        for o in range(n_obj):
+            a, b = max(lo[o, r], c0), min(hi[o, r], c1 - 1)
+            if b < a:
+                continue
+            i = m
+            while i > 0 and a_[i - 1] > a:
+                a_[i], b_[i] = a_[i - 1], b_[i - 1]
+                i -= 1
+            a_[i], b_[i] = a, b
+            m += 1
+        i = 0
+        while i < m:
+            a, b = a_[i], b_[i]
+            while i + 1 < m and a_[i + 1] <= b + 1:
+                i += 1
+                b = max(b, b_[i])
+            i += 1
+            rs, ny = np.uint64(r - sr), np.uint64(oy + r)
+            for c in range(a, b + 1):
+                x = src[rs, np.uint64(c - sc)] * one + noise[ny, np.uint64(ox + c)] * s32
+                x = np.rint(x)
+                out[np.uint64(r), np.uint64(c)] = np.uint8(min(max(x, np.float32(0.0)), np.float32(255.0)))
+
+
+def _reset_rows(
+    buf: np.ndarray,
+    background: np.ndarray,
+    inv_depth: np.ndarray,
+    row_start: np.ndarray,
+    grid_len: np.ndarray,
+    grid_K: np.ndarray,
+) -> None:
+    """Undo the legs' grids (compiled, numba): the drawing buffer ``buf`` back to ``background`` and the
     z-buffer ``inv_depth`` back to 0 (all (H·W,) float32) at pixels ``row_start[j]`` … ``row_start[j] +
-    K − 1`` of every grid row j, the only pixels :func:`_leg_pixels` writes."""
-    for j in range(row_start.shape[0]):
-        base = row_start[j]
-        for k in range(K):
-            buf[base + k] = background[base + k]
-            inv_depth[base + k] = 0.0
+    K − 1`` of every grid row j, the only pixels :func:`_leg_pixels` writes. ``row_start`` (n,) intp:
+    the grids' rows one after the other, ``grid_len`` (g,) int64 rows and ``grid_K`` (g,) int64 width
+    of each grid."""
+    j = 0
+    for g in range(grid_len.shape[0]):
+        K = grid_K[g]
+        for _ in range(grid_len[g]):
+            base = np.uint64(row_start[j])  # unsigned: see _leg_pixels
+            for k in range(K):
+                p = base + np.uint64(k)
+                buf[p] = background[p]
+                inv_depth[p] = 0.0
+            j += 1
+
+
+def _plane_line_1(n0: float, n1: float, n2: float, kinv: np.ndarray) -> tuple[float, float, float]:
+    """:meth:`Renderer._plane_line_px` for the compiled leg kernel (``kinv``: k00, k01, k02, k11, k12)."""
+    A = n0 * kinv[0]
+    B = n0 * kinv[1] + n1 * kinv[3]
+    C = n0 * kinv[2] + n1 * kinv[4] + n2
+    g = math.hypot(A, B) + 1e-300
+    return -A / g, -B / g, -C / g
+
+
+def _draw_leg_compiled(
+    color: np.ndarray,
+    inv_depth: np.ndarray,
+    P0: np.ndarray,
+    P1: np.ndarray,
+    prm: np.ndarray,
+    prev_boxes: np.ndarray,
+) -> tuple[int, np.ndarray, int, int, int, int, int]:
+    """A leg on an undistorted camera, compiled (numba): the per-leg set-up of :meth:`Renderer._draw_leg`
+    and :meth:`Renderer._draw_leg_undistorted` (frustum clip, limb normals, limb and end lines, rows,
+    bands, affine quantities, shading) in the same float64 operations and order, then
+    :func:`_span_rows` and :func:`_leg_pixels`. Where the Python path used numpy on 3-vectors or small
+    matrices (``@``: BLAS, possibly fused multiply-adds) and ``math.hypot`` (Python's own), the results
+    may differ in the last bit of a float64 — after the rounding to float32 of the per-pixel
+    quantities, almost never (``hil_tests/test_render_kernels.py`` bounds the effect on the frames).
+
+    Args:
+        color, inv_depth: (H·W,) float32 drawing buffer (DN) and z-buffer (1/m), updated.
+        P0, P1: (3,) float64 the leg's axis end points, camera frame, m.
+        prm: (20,) float64 R (m); the frustum x0, x1, y0, y1; K⁻¹'s k00, k01, k02, k11, k12; K's
+            f_y, c_y; H, W; the light (3,); ambient; leg albedo (DN); the band's minimum slope.
+        prev_boxes: (m, 4) int64 the boxes (r0, r1, c0, c1, inclusive) drawn before in this frame.
+
+    Returns:
+        (status, row_start (n,) intp, K, r0, r1, c0, c1): status 0 nothing drawn, 1 drawn (the grid
+        ``row_start``/K and the box), 2 an end hugs the near plane (the caller draws the general path).
+    """
+    R = prm[0]
+    kinv = prm[5:10]
+    H, W = np.int64(prm[12]), np.int64(prm[13])
+    nothing = np.zeros(0, np.intp)
+    # -- Renderer._clip_to_frustum (pad R)
+    x0, x1, y0, y1 = prm[1], prm[2], prm[3], prm[4]
+    p0x, p0y, p0z = P0[0], P0[1], P0[2]
+    ddx, ddy, ddz = P1[0] - P0[0], P1[1] - P0[1], P1[2] - P0[2]
+    t_lo, t_hi = 0.0, 1.0
+    planes = np.array(
+        [
+            [1.0, 0.0, -x0, R],
+            [-1.0, 0.0, x1, R],
+            [0.0, 1.0, -y0, R],
+            [0.0, -1.0, y1, R],
+            [0.0, 0.0, 1.0, -0.02],
+        ]
+    )
+    for i in range(5):
+        qx, qy, qz, off = planes[i, 0], planes[i, 1], planes[i, 2], planes[i, 3]
+        f0 = qx * p0x + qy * p0y + qz * p0z + off
+        fd = qx * ddx + qy * ddy + qz * ddz
+        if abs(fd) < 1e-15:
+            if f0 < 0:
+                return 0, nothing, 0, 0, 0, 0, 0
+            continue
+        t = -f0 / fd
+        if fd > 0:
+            t_lo = max(t_lo, t)
+        else:
+            t_hi = min(t_hi, t)
+        if t_hi <= t_lo:
+            return 0, nothing, 0, 0, 0, 0, 0
+    ax, ay, az = p0x + t_lo * ddx, p0y + t_lo * ddy, p0z + t_lo * ddz
+    bx, by, bz = p0x + t_hi * ddx, p0y + t_hi * ddy, p0z + t_hi * ddz
+    # -- Renderer._draw_leg
+    dx, dy, dz = bx - ax, by - ay, bz - az
+    L = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if L < 1e-9:
+        return 0, nothing, 0, 0, 0, 0, 0
+    ux, uy, uz = dx / L, dy / L, dz / L
+    hx, hy, hz = ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux
+    hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+    if hn <= R * 1.0001:
+        return 0, nothing, 0, 0, 0, 0, 0
+    hux, huy, huz = hx / hn, hy / hn, hz / hn
+    # _limb_pair
+    sin_t = R / hn
+    cos_l = math.sqrt(1.0 - sin_t * sin_t)
+    wx, wy, wz = uy * huz - uz * huy, uz * hux - ux * huz, ux * huy - uy * hux
+    l1 = _plane_line_1(-cos_l * hux - sin_t * wx, -cos_l * huy - sin_t * wy, -cos_l * huz - sin_t * wz, kinv)
+    l2 = _plane_line_1(cos_l * hux - sin_t * wx, cos_l * huy - sin_t * wy, cos_l * huz - sin_t * wz, kinv)
+    # -- Renderer._draw_leg_undistorted
+    grow = 1.0
+    C = np.empty((4, 3))
+    C[0, 0], C[0, 1], C[0, 2] = l1[0], l1[1], l1[2] + grow
+    C[1, 0], C[1, 1], C[1, 2] = l2[0], l2[1], l2[2] + grow
+    ends = np.empty((2, 3))
+    n_ends = 0
+    for which in range(2):
+        if which == 0:
+            pax, pay, paz, pbx, pby, pbz = ax, ay, az, bx, by, bz
+        else:
+            pax, pay, paz, pbx, pby, pbz = bx, by, bz, ax, ay, az
+        pn = math.sqrt(pax * pax + pay * pay + paz * paz)
+        qx, qy, qz = pax / pn, pay / pn, paz / pn
+        up = ux * qx + uy * qy + uz * qz
+        nc0, nc1, nc2 = up * qx - ux, up * qy - uy, up * qz - uz
+        if math.sqrt(nc0 * nc0 + nc1 * nc1 + nc2 * nc2) < 1e-9:
+            continue  # seen end-on
+        if nc0 * pbx + nc1 * pby + nc2 * pbz > 0:
+            nc0, nc1, nc2 = -nc0, -nc1, -nc2
+        e = _plane_line_1(nc0, nc1, nc2, kinv)
+        ends[n_ends, 0], ends[n_ends, 1], ends[n_ends, 2] = e[0], e[1], e[2]
+        C[2 + n_ends, 0], C[2 + n_ends, 1], C[2 + n_ends, 2] = e[0], e[1], e[2] + grow
+        n_ends += 1
+    if abs(ux) < 0.9:
+        ex, ey, ez = 0.0, uz, -uy
+    else:
+        ex, ey, ez = -uz, 0.0, ux
+    en = math.sqrt(ex * ex + ey * ey + ez * ez)
+    ex, ey, ez = ex / en, ey / en, ez / en
+    fy, fz = uz * ex - ux * ez, ux * ey - uy * ex
+    fyv, cyv = prm[10], prm[11]
+    v_lo, v_hi = np.inf, -np.inf
+    for which in range(2):
+        py_, pz_ = (ay, az) if which == 0 else (by, bz)
+        for corner in range(4):
+            sa = R if corner < 2 else -R
+            sb = R if corner % 2 == 0 else -R
+            cz = pz_ + sa * ez + sb * fz
+            if cz <= 1e-3:
+                return 2, nothing, 0, 0, 0, 0, 0
+            v = fyv * (py_ + sa * ey + sb * fy) / cz + cyv
+            v_lo, v_hi = min(v_lo, v), max(v_hi, v)
+    # -- Renderer._span_grid
+    v0 = max(np.int64(math.ceil(v_lo - grow)), np.int64(0))
+    v1 = min(np.int64(math.floor(v_hi + grow)), H - np.int64(1))
+    if v1 < v0:
+        return 0, nothing, 0, 0, 0, 0, 0
+    ok, row_start, v_rows, u_first, count, Kg, clipped, r0, r1, c0, c1 = _span_rows_jit(
+        C[: 2 + n_ends], v0, v1, W
+    )
+    if not ok:
+        return 0, nothing, 0, 0, 0, 0, 0
+    ng = row_start.shape[0]
+    if l1[0] > 0:
+        left, right = l1, l2
+    else:
+        left, right = l2, l1
+    kb_l = np.int64(math.ceil(1.71 / max(left[0], 1e-6)))
+    kb_r = np.int64(math.ceil(1.71 / max(-right[0], 1e-6)))
+    slope = prm[19]
+    banded = (not clipped) and left[0] >= slope and right[0] <= -slope and Kg > max(kb_l, kb_r)
+    # w = u × h̲ (D/‖D‖), as _cross3
+    w0, w1, w2 = uy * huz - uz * huy, uz * hux - ux * huz, ux * huy - uy * hux
+    cos_t = math.sqrt(max(1.0 - (R / hn) ** 2, 0.0))
+    nq = 5 if banded else 7
+    qa = np.empty((nq, 3))
+    for i in range(2):
+        if i < n_ends:
+            qa[i, 0], qa[i, 1], qa[i, 2] = ends[i, 0], ends[i, 1], ends[i, 2] + 0.5
+        else:
+            qa[i, 0], qa[i, 1], qa[i, 2] = 0.0, 0.0, 10.0  # a missing end (seen end-on): no ramp
+    scale = 1.0 / (w0 * ax + w1 * ay + w2 * az)  # 1/z of the plane through the axis facing the camera
+    qa[2, 0] = scale * w0 * kinv[0]
+    qa[2, 1] = scale * (w0 * kinv[1] + w1 * kinv[3])
+    qa[2, 2] = scale * (w0 * kinv[2] + w1 * kinv[4] + w2)
+    for c in range(3):
+        qa[3, c] = cos_t * (l2[c] - l1[c])
+        qa[4, c] = l1[c] + l2[c]
+    if not banded:
+        for c in range(3):
+            qa[5, c] = l1[c]
+            qa[6, c] = l2[c]
+    q_slope = np.empty(nq, np.float32)
+    q_base = np.empty((nq, ng), np.float32)
+    for i in range(nq):
+        q_slope[i] = np.float32(qa[i, 0])
+        for j in range(ng):
+            q_base[i, j] = np.float32(qa[i, 0] * u_first[j] + qa[i, 1] * v_rows[j] + qa[i, 2])
+    if banded:
+        nb = kb_l + kb_r
+        band_base = np.empty((ng, nb), np.float32)
+        lines32 = np.empty((nb, 3), np.float32)
+        for m in range(nb):
+            ln = left if m < kb_l else right
+            lines32[m, 0], lines32[m, 1], lines32[m, 2] = (
+                np.float32(ln[0]),
+                np.float32(ln[1]),
+                np.float32(ln[2]),
+            )
+            for j in range(ng):
+                band_base[j, m] = np.float32(ln[0] * u_first[j] + ln[1] * v_rows[j] + ln[2])
+        kb = kb_l
+    else:
+        band_base = np.zeros((0, 3), np.float32)
+        lines32 = np.zeros((0, 3), np.float32)
+        kb = np.int64(0)
+    first = True
+    for i in range(prev_boxes.shape[0]):
+        a_, b_, c_, d_ = prev_boxes[i, 0], prev_boxes[i, 1], prev_boxes[i, 2], prev_boxes[i, 3]
+        if a_ <= r1 and r0 <= b_ and c_ <= c1 and c0 <= d_:
+            first = False
+    lx, ly, lz, amb, albedo = prm[14], prm[15], prm[16], prm[17], prm[18]
+    shading = np.empty(4, np.float32)
+    shading[0] = np.float32(-w0 * lx + -w1 * ly + -w2 * lz)
+    shading[1] = np.float32(-hux * lx + -huy * ly + -huz * lz)
+    shading[2] = np.float32(albedo * (1.0 - amb))
+    shading[3] = np.float32(albedo * amb)
+    limb_ab = np.empty(4, np.float32)
+    limb_ab[0], limb_ab[1] = np.float32(abs(l1[0])), np.float32(abs(l1[1]))
+    limb_ab[2], limb_ab[3] = np.float32(abs(l2[0])), np.float32(abs(l2[1]))
+    _leg_pixels_jit(
+        color,
+        inv_depth,
+        row_start,
+        count,
+        Kg,
+        q_slope,
+        q_base,
+        kb,
+        band_base,
+        lines32,
+        limb_ab,
+        shading,
+        first,
+    )
+    return 1, row_start, Kg, r0, r1, c0, c1
 
 
 _KERNELS: dict[str, Any] = {}
+# The compiled :func:`_span_rows` and :func:`_leg_pixels` as :func:`_draw_leg_compiled` calls them (set by
+# _kernel before it compiles that kernel).
+_span_rows_jit: Any = None
+_leg_pixels_jit: Any = None
 _WARM = False
 
 
@@ -528,7 +1005,48 @@ def _warm_kernels() -> None:
     _kernel("plate")(
         color, np.zeros(4, f32), 2, 0, 0, np.ones((2, 2), f32), np.ones((2, 2), f32), 1.0, np.ones(3, f32)
     )
-    _kernel("reset")(color, np.zeros(4, f32), np.zeros(4, f32), np.zeros(1, np.intp), 2)
+    _kernel("reset")(
+        color, np.zeros(4, f32), np.zeros(4, f32), np.zeros(1, np.intp), np.ones(1, np.int64), np.full(1, 2)
+    )
+    square = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [1.0, 1.0, 1.0], [0.0, 1.0, 1.0]])
+    kinv = np.array([1.0, 0.0, 0.0, 1.0, 0.0])
+    _kernel("plate_draw")(
+        color,
+        np.zeros(4, f32),
+        2,
+        0,
+        0,
+        square,
+        square[:, :2] * 4.0,
+        kinv,
+        np.ones((2, 2), f32),
+        1.0,
+        np.ones(3, f32),
+    )
+    i64 = np.int64
+    _kernel("expose")(
+        np.zeros((2, 2), np.uint8),
+        np.zeros((2, 2), f32),
+        0,
+        0,
+        np.array([0, 2, 0, 2], i64),
+        np.zeros((3, 3), f32),
+        0,
+        0,
+        1.0,
+        np.zeros(1, np.intp),
+        np.ones(1, i64),
+        np.full(1, 2),
+        np.array([[0, 1, 0, 1]], i64),
+        1,
+    )
+    prm = np.zeros(20)
+    prm[0], prm[2], prm[4], prm[5], prm[8], prm[12], prm[13] = 0.01, 1.0, 1.0, 1.0, 1.0, 2.0, 2.0
+    _kernel("draw_leg")(color, np.zeros(4, f32), np.zeros(3), np.ones(3), prm, np.zeros((0, 4), np.int64))
+    # OpenCV's first perspective warp in a process costs ≈ 5 ms (its set-up): here, not in a first frame.
+    cv2.warpPerspective(
+        np.ones((8, 8), f32), np.eye(3), (4, 4), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    )
     _WARM = True
 
 
@@ -547,8 +1065,25 @@ def _kernel(name: str) -> Any:
             _box_coverage_1 = numba.njit(cache=True, inline="always", error_model="numpy")(_box_coverage_1)
         # error_model="numpy": no ZeroDivisionError check per division (every divisor here is bounded
         # away from 0), so the loops stay branch-free.
+        global _plane_line_1, _span_rows_jit, _leg_pixels_jit, _plate_lines_1
+        if not isinstance(_plane_line_1, numba.core.registry.CPUDispatcher):
+            _plane_line_1 = numba.njit(cache=True, inline="always", error_model="numpy")(_plane_line_1)
+        if not isinstance(_plate_lines_1, numba.core.registry.CPUDispatcher):
+            _plate_lines_1 = numba.njit(cache=True, error_model="numpy")(_plate_lines_1)
+        if name == "draw_leg":
+            # It calls these: compiled first (numba resolves a callee's global at compile time).
+            _span_rows_jit = _kernel("span")
+            _leg_pixels_jit = _kernel("leg")
         fn = numba.njit(cache=True, error_model="numpy")(
-            {"leg": _leg_pixels, "span": _span_rows, "plate": _plate_pixels, "reset": _reset_rows}[name]
+            {
+                "leg": _leg_pixels,
+                "span": _span_rows,
+                "plate": _plate_pixels,
+                "reset": _reset_rows,
+                "draw_leg": _draw_leg_compiled,
+                "plate_draw": _plate_draw,
+                "expose": _expose_drawn,
+            }[name]
         )
         _KERNELS[name] = fn
     return fn
@@ -640,7 +1175,7 @@ class Renderer:
         # Leg grids (row starts, width) drawn in the last frame: the only pixels of the drawing buffer
         # and of the z-buffer a leg changed (reset there alone: its box can be 10× larger); by index of
         # the leg's box in _touched while a frame is drawn.
-        self._dirty_rows: list[tuple[np.ndarray, int]] = []
+        self._dirty_grids: tuple[np.ndarray, np.ndarray, np.ndarray] = _NO_GRIDS
         self._grids: dict[int, tuple[np.ndarray, int]] = {}
         self._exposed_bg: list[np.ndarray | None] = [None] * _EXPOSED_BANK
         self._exposed_bg_shift = [
@@ -656,9 +1191,15 @@ class Renderer:
             ]
             | None
         ) = None
-        self._lens_cache: tuple[tuple[int, int, int, int], np.ndarray] | None = None
+        self._lens_cache: tuple[tuple[int, int, int, int], tuple[np.ndarray, np.ndarray, int, int]] | None = (
+            None
+        )
         # The numpy reference paths instead of the compiled kernels (the equivalence tests only).
         self._reference_kernels = False
+        sigma = self.options.optics_blur_px
+        # How far the lens blur reaches past a drawn pixel, grown (see _draw_scene), px.
+        self._reach = int(np.ceil(4.0 * sigma)) + 1 if sigma > 0 else 0
+        self._leg_prm: np.ndarray | None = None  # the parameters of the compiled leg kernel, made once
         _warm_kernels()
         pat = setup.pattern
         hx, hy = pat.half_extent_m()
@@ -673,6 +1214,13 @@ class Renderer:
         self._canvas: Renderer | None = None
         if self.model.has_distortion:
             self._make_canvas(seed)
+        if self._canvas is None:
+            self._radiance = self._background_raw.copy()  # the drawing buffer, now (see _restore)
+        if self.options.sensor_noise_dn > 0:
+            # The exposed-background bank now (a static table, as the noise bank: ≈ 0.7 ms a frame, which
+            # a short run would otherwise pay in its first frames).
+            for j in range(_EXPOSED_BANK):
+                self._exposed_background(j)
 
     # -- static parts ---------------------------------------------------------------------------
     def _make_background(self, rng: np.random.Generator) -> np.ndarray:
@@ -970,6 +1518,38 @@ class Renderer:
         leg_pixels(*args)
         return True
 
+    def _draw_leg_fast(
+        self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, inv_depth: np.ndarray
+    ) -> None:
+        """:meth:`_draw_leg` on an undistorted camera in one compiled call (:func:`_draw_leg_compiled`: its
+        set-up, the spans and the pixels), the general path only where an end hugs the near plane."""
+        if self._leg_prm is None:
+            o = self.options
+            self._leg_prm = np.array(
+                [
+                    self.radius_m,
+                    *self._frustum,
+                    *self._k_inv,
+                    self.model.K[1, 1],
+                    self.model.K[1, 2],
+                    *self.shape,
+                    *self._light,
+                    o.ambient,
+                    o.leg_albedo_dn,
+                    0.0,
+                ]
+            )
+        self._leg_prm[19] = _BAND_MIN_SLOPE  # read per call: the tests change it
+        prev = np.array(self._touched, dtype=np.int64).reshape(-1, 4)
+        status, row_start, K, r0, r1, c0, c1 = _kernel("draw_leg")(
+            color, inv_depth, P0, P1, self._leg_prm, prev
+        )
+        if status == 1:
+            self._touched.append((r0, r1, c0, c1))
+            self._grids[len(self._touched) - 1] = (row_start, K)  # the pixels drawn (see _restore)
+        elif status == 2:
+            self._draw_leg(P0, P1, color, inv_depth)
+
     def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
         R = self.radius_m
         clipped = self._clip_to_frustum(P0, P1, R)
@@ -1210,6 +1790,13 @@ class Renderer:
         a, b, c = self._affine_px(N, 1.0 / NO)
         ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
         zt = inv_depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
+        if not self._reference_kernels:
+            # The edge lines, the coverage and the composite in one compiled pass (no band, no fill:
+            # see _plate_draw); a sharp corner takes the dense path below.
+            iz_abc = np.array([a, b, c], dtype=np.float32)
+            kinv = np.array(self._k_inv)
+            if _kernel("plate_draw")(color, inv_depth, W, u0, v0, V, px, kinv, albedo, light, iz_abc):
+                return
         cov = self._plate_coverage(V, px, u0, v0, th, tw)
         if not self._reference_kernels:
             iz_abc = np.array([a, b, c], dtype=np.float32)
@@ -1237,24 +1824,7 @@ class Renderer:
         (cv2.polylines); inside it the coverage is 1 (cv2.fillConvexPoly), outside 0. Exact where every
         corner of the image outline is wider than 2·asin(1 / (2·band)) (24° for the 2.5 px band; the
         narrower case evaluates the whole box)."""
-        m = len(V)
-        centre = V.mean(axis=0)
-        lines = np.empty((m, 3))
-        for i in range(m):
-            ne = _cross3(V[i], V[(i + 1) % m])
-            if float(ne @ centre) > 0:
-                ne = -ne  # inside on the negative side
-            lines[i] = self._plane_line_px(ne)
-        lines[:, 2] += 0.5
-        # The image outline's corners (plain floats: a handful of vertices).
-        pl = px.tolist()
-        sharp = False
-        for i in range(m):
-            (x0, y0), (x1, y1), (x2, y2) = pl[i - 1], pl[i], pl[(i + 1) % m]
-            ax, ay, bx, by = x0 - x1, y0 - y1, x2 - x1, y2 - y1
-            la, lb = math.hypot(ax, ay), math.hypot(bx, by)
-            if min(la, lb) < 1.0 or (ax * bx + ay * by) > _COS_30 * la * lb:
-                sharp = True  # a corner narrower than 30°, or a degenerate edge
+        lines, sharp = self._plate_lines(V, px)
         if sharp:
             # A sharp or degenerate corner: the dense evaluation over the box.
             cu = np.arange(u0, u0 + tw, dtype=np.float32)
@@ -1274,11 +1844,42 @@ class Renderer:
             q = nz.reshape(-1, 2)
             # Signed distances to every edge line + ½, (m, n), the box offset folded into the constants
             # (the minimum over the outer axis: numpy reduces a short inner axis 10× slower).
-            off = lines[:, 2] + lines[:, 0] * u0 + lines[:, 1] * v0
+            off = self._plate_line_offsets(lines, u0, v0)
             de = lines[:, :2].astype(np.float32) @ q.T.astype(np.float32)
             de += off.astype(np.float32)[:, None]
             cov.reshape(-1)[q[:, 1] * tw + q[:, 0]] = _clamp(de.min(axis=0), 0.0, 1.0)
         return cov
+
+    @staticmethod
+    def _plate_line_offsets(lines: np.ndarray, u0: int, v0: int) -> np.ndarray:
+        """(m,) float64 the constants of the edge lines ``lines`` (m, 3) in the coordinates of the box
+        at image pixel (u0, v0)."""
+        return np.asarray(lines[:, 2] + lines[:, 0] * u0 + lines[:, 1] * v0)
+
+    def _plate_lines(self, V: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The plate outline's edge lines (m, 3) float64, a·u + b·v + c = signed distance + ½ (> 0
+        inside, image pixels), from ``V`` (m, 3) the outline in the camera frame and ``px`` (m, 2) its
+        image; and whether a corner of the image outline is narrower than 30° (or an edge shorter
+        than 1 px)."""
+        m = len(V)
+        centre = V.mean(axis=0)
+        lines = np.empty((m, 3))
+        for i in range(m):
+            ne = _cross3(V[i], V[(i + 1) % m])
+            if float(ne @ centre) > 0:
+                ne = -ne  # inside on the negative side
+            lines[i] = self._plane_line_px(ne)
+        lines[:, 2] += 0.5
+        # The image outline's corners (plain floats: a handful of vertices).
+        pl = px.tolist()
+        sharp = False
+        for i in range(m):
+            (x0, y0), (x1, y1), (x2, y2) = pl[i - 1], pl[i], pl[(i + 1) % m]
+            ax, ay, bx, by = x0 - x1, y0 - y1, x2 - x1, y2 - y1
+            la, lb = math.hypot(ax, ay), math.hypot(bx, by)
+            if min(la, lb) < 1.0 or (ax * bx + ay * by) > _COS_30 * la * lb:
+                sharp = True  # a corner narrower than 30°, or a degenerate edge
+        return lines, sharp
 
     def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
         Rm, O = cam_T_pattern[:3, :3], cam_T_pattern[:3, 3]
@@ -1363,6 +1964,7 @@ class Renderer:
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_REPLICATE,
         )
+        canvas._radiance = canvas._background_raw.copy()  # its drawing buffer on its new background
         self._canvas = canvas
 
     def _remapped_box(
@@ -1404,13 +2006,11 @@ class Renderer:
             buf[r0:r1, c0:c1] = self._background_raw[r0:r1, c0:c1]
             if depth:
                 d2[r0:r1, c0:c1] = 0.0
-        if self._dirty_rows:
-            reset = _kernel("reset")
+        if len(self._dirty_grids[1]):
             flat_buf, flat_bg = buf.reshape(-1), self._background_raw.reshape(-1)
-            for row_start, K in self._dirty_rows:
-                reset(flat_buf, flat_bg, self._inv_depth, row_start, K)
+            _kernel("reset")(flat_buf, flat_bg, self._inv_depth, *self._dirty_grids)
         self._dirty = []
-        self._dirty_rows = []
+        self._dirty_grids = _NO_GRIDS
         return buf
 
     def _lens(self, buf: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
@@ -1418,23 +2018,32 @@ class Renderer:
         c1 − c0) float32, read-only: blurred from the box grown by the kernel's radius, so that it
         equals the full-frame blur of the buffer there (OpenCV's border rule applies at the image's
         edges only, as for the static background). Kept until the buffer is redrawn."""
+        return self._lens_src(buf, box)[0]
+
+    def _lens_src(
+        self, buf: np.ndarray, box: tuple[int, int, int, int]
+    ) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """:meth:`_lens` → (the blurred box, the C-contiguous array it is a view of, the image row and
+        column of that array's first pixel)."""
         if self._lens_cache is not None and self._lens_cache[0] == box:
             return self._lens_cache[1]
-        part = self._blur_box(buf, box)
-        self._lens_cache = (box, part)
-        return part
+        blurred = self._blur_box(buf, box)
+        self._lens_cache = (box, blurred)
+        return blurred
 
-    def _blur_box(self, buf: np.ndarray, box: tuple[int, int, int, int]) -> np.ndarray:
+    def _blur_box(
+        self, buf: np.ndarray, box: tuple[int, int, int, int]
+    ) -> tuple[np.ndarray, np.ndarray, int, int]:
         r0, r1, c0, c1 = box
         sigma = self.options.optics_blur_px
         if sigma <= 0:
-            return buf[r0:r1, c0:c1]
+            return buf[r0:r1, c0:c1], buf, 0, 0
         H, W = self.shape
         ks = _psf_ksize(sigma)
         g = ks // 2
         g0, g1, h0, h1 = max(r0 - g, 0), min(r1 + g, H), max(c0 - g, 0), min(c1 + g, W)
         blurred = cv2.GaussianBlur(buf[g0:g1, h0:h1], (ks, ks), sigma)
-        return blurred[r0 - g0 : r1 - g0, c0 - h0 : c1 - h0]
+        return blurred[r0 - g0 : r1 - g0, c0 - h0 : c1 - h0], blurred, g0, h0
 
     def _draw(
         self,
@@ -1505,9 +2114,12 @@ class Renderer:
             ((z0 + z1) / 2.0, i) for i, (z0, z1) in enumerate(seg[:, :, 2].tolist())
         ]
         items.append((float(cam_T_pattern[2, 3]), -1))
+        fast_legs = not self._reference_kernels and not self.model.has_distortion
         for _, i in sorted(items, reverse=True):
             if i < 0:
                 self._draw_plate(cam_T_pattern, color, inv_depth)
+            elif fast_legs:
+                self._draw_leg_fast(seg[i, 0], seg[i, 1], color, inv_depth)
             else:
                 self._draw_leg(seg[i, 0], seg[i, 1], color, inv_depth)
         for i, frac in (occluded_legs or {}).items():
@@ -1518,7 +2130,13 @@ class Renderer:
             for i, (r0, r1, c0, c1) in enumerate(self._touched)
             if i not in self._grids
         ]
-        self._dirty_rows = list(self._grids.values())
+        if self._grids:
+            grids = list(self._grids.values())
+            self._dirty_grids = (
+                np.concatenate([rs for rs, _ in grids]),
+                np.array([len(rs) for rs, _ in grids], dtype=np.int64),
+                np.array([K for _, K in grids], dtype=np.int64),
+            )
         if not self._touched:
             return img, None
         t = np.array(self._touched)
@@ -1547,8 +2165,8 @@ class Renderer:
 
     def _exposed_background(self, j: int) -> np.ndarray:
         """Background frame ``j`` of the exposed-background bank, (H, W) uint8: the static (blurred)
-        background with read noise from the noise bank at a fixed shift, exposed at gain 1, made on first
-        use. See :meth:`render`."""
+        background with read noise from the noise bank at a fixed shift, exposed at gain 1, made when the
+        renderer is built. See :meth:`render`."""
         e = self._exposed_bg[j]
         if e is None:
             H, W = self.shape
@@ -1589,11 +2207,12 @@ class Renderer:
         occluded_legs: dict[int, float] | None = None,
     ) -> np.ndarray:
         """One grey uint8 frame (H, W): :meth:`render_radiance` then :meth:`expose`, without their
-        full-frame float passes. Outside the box drawn this frame the radiance is the static background,
-        so there the exposed frame at gain 1 is one of ``_EXPOSED_BANK`` pre-exposed background frames
-        (chosen at random: the background's read noise cycles through that many independent fields,
-        each a proper draw); inside the box it is exposed with noise from the noise bank at a random
-        shift, as :meth:`expose` does. Other gains take the general path."""
+        full-frame float passes. Away from what was drawn this frame (farther than the lens's reach) the
+        radiance is the static background, so there the exposed frame at gain 1 is one of
+        ``_EXPOSED_BANK`` pre-exposed background frames (chosen at random: the background's read noise
+        cycles through that many independent fields, each a proper draw); near what was drawn it is
+        exposed with noise from the noise bank at a random shift, as :meth:`expose` does
+        (:func:`_expose_drawn`). Other gains take the general path."""
         buf, box = self._draw(base_T_platform, segments_base, occluded_legs)
         s = self.options.sensor_noise_dn
         if gain != 1.0:
@@ -1606,12 +2225,26 @@ class Renderer:
             out = self._exposed_plain.copy()
         if box is not None:
             r0, r1, c0, c1 = box
-            part = self._lens(buf, box)
+            part, src, sr, sc = self._lens_src(buf, box)
             if s > 0:
+                # Only where the blurred frame can differ from the background (the drawn pixels grown
+                # by the lens's reach); elsewhere the bank's exposed background stays.
                 k = int(rng.integers(_NOISE_BANK))
                 oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
-                noise = self._noise_bank[k, oy + r0 : oy + r1, ox + c0 : ox + c1]
-                out[r0:r1, c0:c1] = cv2.addWeighted(part, 1.0, noise, float(s), 0.0, dtype=cv2.CV_8U)
+                _kernel("expose")(
+                    out,
+                    src,
+                    sr,
+                    sc,
+                    np.array(box, dtype=np.int64),
+                    self._noise_bank[k],
+                    oy,
+                    ox,
+                    float(s),
+                    *self._dirty_grids,
+                    np.array(self._dirty, dtype=np.int64).reshape(-1, 4),
+                    self._reach,
+                )
             else:
                 out[r0:r1, c0:c1] = cv2.convertScaleAbs(np.maximum(part, 0.0))
         return out
