@@ -19,6 +19,7 @@ Noise models of the geometric camera:
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -298,6 +299,16 @@ class KinematicPlant:
         self.lo = as_f64(robot_true.joint_limits[:, 0].copy())
         self.hi = as_f64(robot_true.joint_limits[:, 1].copy())
         self._redundant = robot_true.n_legs > robot_true.dof
+        self._warm_kernels()
+
+    def _warm_kernels(self) -> None:
+        """Compile (or load from numba's cache) the FK and effect-step kernels now, on copies of the
+        state: their first call would otherwise land in the first frame (≈27 ms from the cache, seconds
+        cold) — inside a timed or lock-stepped run."""
+        self.robot.fkm(self.q, self.T)  # at the start pose: converges at once; the result is not kept
+        if self.effects is not None and not self._redundant:
+            zero = np.zeros(self.robot.n_legs)
+            copy.deepcopy(self.effects).advance_with_stops(zero, 1, self.q.copy(), self.lo, self.hi)
 
     def advance(self, qdot_cmd: np.ndarray, duration_s: float) -> None:
         """Hold ``qdot_cmd`` (n,) for ``duration_s``, then update the true pose."""
