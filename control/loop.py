@@ -23,6 +23,7 @@ shows the robot at rest.
 from __future__ import annotations
 
 import contextlib
+import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -409,19 +410,41 @@ class ServoLoop:
             return None
 
     # -- the run ----------------------------------------------------------------------------------
+    def _internal_error(self, exc: Exception) -> None:
+        """Any other exception out of a cycle (a bug in the vision, the law, the loop; an error nobody
+        turned into a stop reason): the supervisor trips with reason ``internal-error`` and a message
+        naming the exception and where it was raised, and the run ends like any other stop — drives
+        halted (zero velocity), the CAN traffic logged, the traceback kept in the run's events. The
+        drives are never left on their last command until their heartbeat times out, and the CLI
+        reports the reason in one line (never a traceback)."""
+        tb = traceback.extract_tb(exc.__traceback__)
+        where = f" (at {tb[-1].filename.rsplit('/', 1)[-1]}:{tb[-1].lineno} in {tb[-1].name})" if tb else ""
+        message = f"{type(exc).__name__}: {exc}{where}"
+        self.sup.trip("internal-error", message, self.clock.now())
+        self.result.events.append(
+            "internal error: "
+            + "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)).strip()
+        )
+
     def run(self) -> RunResult:
-        """Run until converged (if asked), a stop, or the duration. Always ends with the drives halted."""
+        """Run until converged (if asked), a stop, or the duration. Always ends with the drives halted:
+        an unexpected exception in a cycle is a stop too (``internal-error``, :meth:`_internal_error`);
+        only KeyboardInterrupt is re-raised (after the stop)."""
         res = self.result
         t0 = self.clock.now()
         res.start_time_s = t0
         t_end = t0 + self.opt.duration_s
         self.sup.start(t0)
+        failed = False
         try:
             while self.sup.stop is None:
                 self._cycle(t_end)
         except KeyboardInterrupt:
             self._send_stop(self.sup.trip("user", "interrupted", self.clock.now()))
             raise
+        except Exception as exc:
+            failed = True
+            self._internal_error(exc)
         finally:
             stop = self.sup.stop
             if stop is not None:
@@ -437,7 +460,13 @@ class ServoLoop:
             )
             if res.converged:
                 res.time_to_converge_s = self._conv.inside_since - t0
-        self._tail()
+        try:
+            self._tail()
+        except Exception as exc:
+            if not failed:
+                raise
+            # The part that failed (e.g. the world) may fail again after the stop: the stop was sent.
+            res.events.append(f"tail after the internal error not run: {type(exc).__name__}: {exc}")
         if self.opt.disable_at_end and self.sup.stop.kind != "quick_stop":
             try:
                 self.bank.disable()

@@ -807,8 +807,12 @@ class RenderedLegVision:
     """
 
     def __init__(self, robot: ParallelRobot, setup: Any, law_ref: list[Any], initial_T: np.ndarray) -> None:
-        from jointfree.vision.edge_tracker import EdgeTracker, LegEdgeTracker
+        from jointfree.vision.edge_tracker import EdgeTracker, LegEdgeTracker, warm_kernels
 
+        # Every compiled kernel of the tracker, now: in the first control cycle a compilation (~14 s
+        # with a cold numba cache, 0.1 s with a warm one) would starve the enabled drives. The
+        # runners build this vision before they enable the drives.
+        warm_kernels(setup.model, robot.n_legs)
         self.robot = robot
         self.setup = setup
         self.law_ref = law_ref
@@ -1260,42 +1264,10 @@ def run_sim(
             setup=setup,
             **overrides,
         )
-        ctrl_bus = FaultableVirtualBus(channel)
-        ctrl_clock = ControllerClock(clock)
-        bank = CanopenBank(world.axes, ctrl_clock, bus=ctrl_bus)
-        barrier = NotifierBarrier(bank.network, tap.bus)
-        bank.configure()
-        bank.enable()
-        # From here on the bank never waits for a drive's answer (commands, halt and quick stop only
-        # send; the run ends without a blocking disable, LoopOptions.disable_at_end=False below): the
-        # world's synchronous pump at each step handles every frame, and the background pump thread
-        # would only burn CPU polling — and, run beside the steps, make can.log depend on thread
-        # scheduling. A bank call that waits for answers would now wait for a world that does not
-        # move (the virtual clock stands still until the loop steps it): such calls are refused.
-        world.simbus.stop_thread()
-        if world.simbus.thread_alive:
-            from jointfree.errors import BusError
-
-            raise BusError(
-                "the simulator's pump thread did not stop: the lock-step run would not be reproducible"
-            )
-        _refuse_blocking_calls(bank)
-        if session_dir is not None:
-            session = SessionWriter(Path(session_dir), resolved, can_channel="can0")
+        # The controller's side before the drives are enabled: the first frame, the law and the vision
+        # (whose numba kernels compile or load here, seconds with a cold cache) — nothing that may
+        # compile must run once the drives wait for commands.
         vision_faults = FaultyVision(_geometric_measure)
-        lockstep = LockstepWorld(
-            world,
-            camera,
-            barrier,
-            lambda f: _apply_world_fault(f, world, ctrl_bus),
-            cfg.inject,
-            tap=tap,
-            controller_clock=ctrl_clock,
-        )
-        if session is not None:
-            for msg in lockstep.drain():  # the configuration and enable traffic, at t = 0
-                session.log_can(msg)
-            session.flush_can()
         # Faults of the camera and of vision act on frames captured at or after their time.
         for f in cfg.inject:
             if f.kind == "camera-stall":
@@ -1330,6 +1302,41 @@ def run_sim(
         if cfg.camera == "rendered":
             measure_fn = rendered_vision(cfg.law, model, setup, law_ref, initial_T)
         vision_faults.measure = measure_fn
+        ctrl_bus = FaultableVirtualBus(channel)
+        ctrl_clock = ControllerClock(clock)
+        bank = CanopenBank(world.axes, ctrl_clock, bus=ctrl_bus)
+        barrier = NotifierBarrier(bank.network, tap.bus)
+        bank.configure()
+        bank.enable()
+        # From here on the bank never waits for a drive's answer (commands, halt and quick stop only
+        # send; the run ends without a blocking disable, LoopOptions.disable_at_end=False below): the
+        # world's synchronous pump at each step handles every frame, and the background pump thread
+        # would only burn CPU polling — and, run beside the steps, make can.log depend on thread
+        # scheduling. A bank call that waits for answers would now wait for a world that does not
+        # move (the virtual clock stands still until the loop steps it): such calls are refused.
+        world.simbus.stop_thread()
+        if world.simbus.thread_alive:
+            from jointfree.errors import BusError
+
+            raise BusError(
+                "the simulator's pump thread did not stop: the lock-step run would not be reproducible"
+            )
+        _refuse_blocking_calls(bank)
+        if session_dir is not None:
+            session = SessionWriter(Path(session_dir), resolved, can_channel="can0")
+        lockstep = LockstepWorld(
+            world,
+            camera,
+            barrier,
+            lambda f: _apply_world_fault(f, world, ctrl_bus),
+            cfg.inject,
+            tap=tap,
+            controller_clock=ctrl_clock,
+        )
+        if session is not None:
+            for msg in lockstep.drain():  # the configuration and enable traffic, at t = 0
+                session.log_can(msg)
+            session.flush_can()
         lockstep.step(period)
         options = LoopOptions(
             period_s=period,
@@ -1666,6 +1673,14 @@ def run_servo(
                 fourcc=cam.get("fourcc"),
                 exposure=cam.get("exposure"),
             )
+        # The vision before the bank: its numba kernels compile (or load) here, seconds with a cold
+        # cache — never once the drives are enabled and waiting for commands.
+        if setup.law_name == "pose":
+            measure = _rendered_pattern_measure(cs)
+        else:
+            law_ref = [law]
+            measure = RenderedLegVision(robot, cs, law_ref, robot.home_T)
+        pose_of = pose_estimator(robot, cs)
         bank = CanopenBank(setup.axes, clock, **setup.bank_kwargs, **setup.can_kwargs)
         tap = BankCanTap(bank.network, clock)
         if session_dir is not None:
@@ -1674,11 +1689,6 @@ def run_servo(
             )
         bank.configure()
         bank.enable(reset_faults=reset_faults)
-        if setup.law_name == "pose":
-            measure = _rendered_pattern_measure(cs)
-        else:
-            law_ref = [law]
-            measure = RenderedLegVision(robot, cs, law_ref, robot.home_T)
         conv = setup.converge
         options = LoopOptions(
             period_s=period,
@@ -1698,7 +1708,7 @@ def run_servo(
             law=law,
             bank=bank,
             supervisor=Supervisor(limits),
-            pose_of=pose_estimator(robot, cs),
+            pose_of=pose_of,
             target_T=setup.target_T,
             options=options,
             session=session,

@@ -16,6 +16,7 @@ supervisor's ``cond_slow``/``cond_stop`` (1e4/1e5 by default) is a backstop behi
 Reasons are short machine-readable words (they are the ``stop_reason`` of the summary and the CLI):
 ``camera-stall``, ``tracking-lost``, ``nan-features``, ``nan-command``, ``drive-fault``, ``emcy``,
 ``heartbeat-loss``, ``bus-off``, ``joint-limit``, ``workspace``, ``singularity``, ``law-stop``,
+``internal-error`` (an unexpected exception in a cycle: halted, its type, text and place recorded),
 ``converged`` (not a fault: the law reached its target and the loop halts), ``duration`` (not a fault).
 """
 

@@ -303,8 +303,15 @@ class _AxisRuntime:
     last_controlword: int = 0
     rpdo_cob_id: int = 0
     # (raw units per joint SI unit, lowest raw, highest raw) of the axis's (frozen) scaling, once:
-    # its properties are recomputed on every access, and set_velocities runs every frame.
-    raw_scale: tuple[float, int, int] = (0.0, 0, 0)
+    # its properties are recomputed on every access, and set_velocities runs every frame. Always
+    # derived from ``axis`` (never given): a default such as (0, 0, 0) would turn every command into
+    # a raw 0 that passes the range check.
+    raw_scale: tuple[float, int, int] = field(init=False)
+
+    def __post_init__(self) -> None:
+        scaling = self.axis.scaling
+        lo, hi = scaling.raw_range
+        self.raw_scale = (float(scaling.raw_per_joint_si), int(lo), int(hi))
 
 
 class CanopenBank:
@@ -369,10 +376,7 @@ class CanopenBank:
             od = load_object_dictionary(a.drive.eds, a.node_id)
             check_velocity_dictionary(od, a.node_id, str(a.drive.eds))
             node = BaseNode402(a.node_id, od)
-            lo, hi = a.scaling.raw_range
-            self._axes.append(
-                _AxisRuntime(axis=a, node=node, raw_scale=(a.scaling.raw_per_joint_si, int(lo), int(hi)))
-            )
+            self._axes.append(_AxisRuntime(axis=a, node=node))
 
         try:
             self.bus = bus if bus is not None else can.Bus(**can_kwargs)
@@ -613,7 +617,11 @@ class CanopenBank:
         # callback has just run for its cache (this runs in the notifier thread for every drive on
         # every SYNC: measured 16 → 6 µs per TPDO, both callbacks).
         data = pdo.data
-        if data is None or len(data) < _TPDO1.size:  # a short TPDO: keep the last good status, count nothing
+        # A short TPDO1 does not normally get here: BaseNode402's own callback, registered before this
+        # one (setup_pdos), decodes it first and raises, and canopen's listener logs that error and
+        # skips the frame's remaining callbacks. This guard is for a node without that callback: keep
+        # the last good status, count nothing.
+        if data is None or len(data) < _TPDO1.size:
             log.warning("%s: undecodable TPDO1 %r", rt.axis.label, None if data is None else bytes(data))
             return
         sw = _TPDO1.unpack_from(data)[0]

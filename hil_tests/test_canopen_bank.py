@@ -354,3 +354,75 @@ def test_csv_only_where_0x6502_lists_it_and_ramps_are_written() -> None:
         finally:
             bank.close()
             drive.close()
+
+
+# -- the per-axis cached scale of set_velocities (CanopenBank._raw_velocity) ------------------------
+_SCALINGS = (
+    AxisScaling(sign=1, gear_ratio=10.0, lead_m=0.005, unit="rpm"),
+    AxisScaling(sign=-1, gear_ratio=26.0, lead_m=0.004, unit="0.1rpm", raw_range=(-(2**15), 2**15 - 1)),
+    AxisScaling(sign=1, gear_ratio=100.0, unit="counts/s", counts_per_rev=4096, raw_range=(-5000, 7000)),
+)
+
+
+def _edge_velocities(s: AxisScaling) -> list[float]:
+    """Joint velocities at the raw range's ends and at rounding edges (x.5, just either side)."""
+    lo, hi = s.raw_range
+    out: list[float] = []
+    for raw in (lo, hi, 0, 1, -1, 12345 % hi):
+        for frac in (0.0, 0.5, -0.5, 0.49999, -0.49999, 0.50001, -0.50001, 1.0, -1.0):
+            v = (raw + frac) / s.raw_per_joint_si
+            out += [v, float(np.nextafter(v, np.inf)), float(np.nextafter(v, -np.inf))]
+    return [*out, 0.0, -0.0, np.nan, np.inf, -np.inf, 1e300]
+
+
+@pytest.mark.parametrize("scaling", _SCALINGS, ids=["rpm", "0.1rpm-int16-negative", "counts-asymmetric"])
+def test_cached_raw_velocity_is_joint_to_drive_at_the_range_ends_and_rounding_edges(
+    scaling: AxisScaling,
+) -> None:
+    from jointfree.drivers.canopen_bank import _AxisRuntime
+
+    dt = Cia402DriveType(name="t", eds=Path("unused.eds"), scaling=scaling)
+    # The cached scale is derived from the axis (it cannot be left at a default that maps to 0).
+    rt = _AxisRuntime(axis=CanAxis(node_id=3, drive=dt, scaling=scaling), node=None)  # type: ignore[arg-type]
+    assert rt.raw_scale == (scaling.raw_per_joint_si, *scaling.raw_range)
+    accepted = refused = 0
+    for v in _edge_velocities(scaling):
+        try:
+            expected = scaling.joint_to_drive(v)
+        except DriveFault as exc:
+            with pytest.raises(DriveFault) as got:
+                CanopenBank._raw_velocity(rt, v)
+            assert str(got.value) == str(exc)  # the same refusal, naming value and range
+            refused += 1
+        else:
+            got_raw = CanopenBank._raw_velocity(rt, v)
+            assert got_raw == expected and type(got_raw) is int, v
+            accepted += 1
+    assert accepted > 0 and refused > 0
+
+
+def test_a_non_first_axis_out_of_range_is_refused_before_anything_is_sent(rig) -> None:  # type: ignore[no-untyped-def]
+    bank, drives, _ = rig("ros2_canopen_cia402_slave.eds", n=3)
+    bank.enable()
+    scaling = bank._axes[1].axis.scaling
+    lo, hi = scaling.raw_range
+    v_hi = scaling.drive_to_joint(hi)
+    assert scaling.joint_to_drive(v_hi) == hi  # the exact end of the range is a valid command
+    v_over = scaling.drive_to_joint(hi + 1)
+    time.sleep(0.05)
+    before = [len(d.velocities) for d in drives]
+    with pytest.raises(DriveFault, match=rf"outside the drive's range \[{lo}, {hi}\]"):
+        bank.set_velocities(np.array([0.001, v_over, 0.0]))
+    with pytest.raises(DriveFault, match="outside the drive's range"):
+        bank.set_velocities(np.array([0.001, 0.0, scaling.drive_to_joint(lo - 1)]))  # the last axis, below
+    time.sleep(0.05)
+    # No RPDO reached any drive (the first axis's valid command neither), and no SYNC applied one.
+    assert all(d.pending is None for d in drives)
+    assert [len(d.velocities) for d in drives] == before
+    # The end of the range itself goes out, raw, to the right drive.
+    bank.set_velocities(np.array([0.0, v_hi, 0.0]))
+    deadline = time.monotonic() + 2.0
+    while len(drives[1].velocities) == before[1] and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert drives[1].velocities[-1] == hi and drives[0].velocities[-1] == 0
+    bank.disable()

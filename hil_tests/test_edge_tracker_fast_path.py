@@ -6,13 +6,18 @@ again by LSD and hidden by the plate) and on a synthetic image with a per-edge s
 edges to 1e-9 in normalized coordinates, the same valid/lost flags and reasons, inlier masks, learned
 polarities and blur choices as the numpy path (``EdgeTracker.use_kernels = False``, which distorted
 cameras still use); and, piece by piece, the visibility masks, the measurability test, the limb-pair
-check, the model edges and the Measurement's leg lines against the numpy code they replaced."""
+check, the model edges and the Measurement's leg lines against the numpy code they replaced (the
+visibility references live here). Also: building the loop's vision compiles (or loads) every kernel
+and tracking then compiles none, read-only inputs compile no second variant, model edges behind the
+camera have no extent, and a non-finite float image is refused."""
 
 from __future__ import annotations
 
 import types
+from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 
@@ -62,13 +67,129 @@ def frames(hexapod: Any) -> list[tuple[np.ndarray, Any]]:
     return out
 
 
+# -- numpy references of the visibility kernel (edge_kernels.visible), as before issue 11 ----------------
+
+
+def site_points(normals: Any, extents_xy: Any, K: int) -> np.ndarray:
+    """(Reference, numpy: the layout of the visibility kernel.) Where :meth:`EdgeTracker.track` puts its K sites: the extents (m, 2, 2) slid onto the lines
+    (m, 3), normalized coordinates → (m, K, 2)."""
+    n = np.asarray(normals, dtype=float).reshape(-1, 3)
+    ends = np.asarray(extents_xy, dtype=float).reshape(-1, 2, 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nn = n / np.linalg.norm(n[:, :2], axis=1, keepdims=True)
+    d = np.einsum("mek,mk->me", ends, nn[:, :2]) + nn[:, None, 2]
+    return et._sites_on(ends - d[..., None] * nn[:, None, :2], K)
+
+
+@dataclass(frozen=True)
+class _SiteGeometry:
+    """What the occlusion tests need of n legs' 2·K sites per leg (limb 1's K sites, then limb 2's).
+
+    Attributes:
+        edges: (n, 2, 3) limb normals (camera frame) the sites lie on.
+        segments: (n, 2, 3) leg axis segments, camera frame, m.
+        xy: (n, 2K, 2) the sites, normalized coordinates (:func:`site_points`).
+        z_m: (n, 2K) depth of each site's own leg there, m (interpolated along the axis, trim included).
+        margin: how far outside an occluder's outline a site still counts as hidden, normalized
+            units (the step window and a bit: the search reads that far across the edge).
+    """
+
+    edges: np.ndarray
+    segments: np.ndarray
+    xy: np.ndarray
+    z_m: np.ndarray
+    margin: float
+
+
+def _site_geometry(
+    camera: CameraModel,
+    edges: np.ndarray,
+    extents: np.ndarray,
+    segments: np.ndarray,
+    trim: float,
+    K: int,
+) -> _SiteGeometry:
+    """The sites of ``edges`` (n, 2, 3) over ``extents`` (n, 2, 2, 2), with their legs' depths from
+    ``segments`` (n, 2, 3)."""
+    n = edges.shape[0]
+    xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
+    # Where along its own leg axis (0 … 1, trim included) each site of the leg's two edges sits.
+    t_site = np.tile(trim + (1.0 - 2.0 * trim) * ((np.arange(K) + 0.5) / K), 2)
+    z0, dz = segments[:, 0, 2:3], segments[:, 1, 2:3] - segments[:, 0, 2:3]
+    return _SiteGeometry(edges, segments, xy, z0 + t_site[None, :] * dz, (et._WIN + 2) / camera.pixel_scale)
+
+
+def _legs_hide(g: _SiteGeometry) -> np.ndarray:
+    """(n·2, K) sites not hidden behind a nearer leg (paper 001 §8: a leg in front hides the one
+    behind). A site is hidden when it lies inside another leg's predicted silhouette grown by the
+    margin, within that leg's length, and that leg is nearer there."""
+    n = g.edges.shape[0]
+    seg = g.segments
+    with np.errstate(invalid="ignore", divide="ignore"):
+        L = g.edges / np.linalg.norm(g.edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
+        a = seg[:, 0, :2] / seg[:, 0, 2:3]  # axis ends, normalized (n, 2)
+        b = seg[:, 1, :2] / seg[:, 1, 2:3]
+    ab = b - a
+    ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    z0, dz = seg[:, 0, 2], seg[:, 1, 2] - seg[:, 0, 2]
+    # All pairs at once, one product: site s of leg i against leg j's two limbs and its axis,
+    # laid out (i·s, [limb 1 | limb 2 | axis] × j).
+    W = np.concatenate([L[:, 0, :2], L[:, 1, :2], ab / ab2[:, None]], axis=0).T  # (2, 3n)
+    off = np.concatenate([L[:, 0, 2], L[:, 1, 2], -np.sum(a * ab, axis=1) / ab2])  # (3n,)
+    q = (g.xy.reshape(-1, 2) @ W + off).reshape(n, -1, 3, n)
+    s1, s2, t = q[:, :, 0], q[:, :, 1], q[:, :, 2]  # (i, s, j)
+    inside = (s1 < g.margin) & (s2 < g.margin) & (t > -0.05) & (t < 1.05)
+    z_j = z0 + np.clip(t, 0.0, 1.0) * dz
+    nearer = inside & (z_j < g.z_m[:, :, None])
+    nearer[np.arange(n), :, np.arange(n)] = False  # a leg does not hide itself
+    return ~nearer.any(axis=2).reshape(n * 2, -1)
+
+
+def _polygons_hide(g: _SiteGeometry, polygons: Any) -> np.ndarray:
+    """(n·2, K) sites that fall inside one of the planar convex ``polygons`` (camera frame; grown by
+    the margin) where the polygon is nearer than the leg."""
+    n = g.edges.shape[0]
+    flat = g.xy.reshape(-1, 2)
+    z_leg = g.z_m.reshape(-1)
+    hidden = np.zeros(len(flat), bool)
+    for poly in polygons:
+        V = np.asarray(poly, dtype=float).reshape(-1, 3)
+        if len(V) < 3 or not (V[:, 2] > 1e-6).all():
+            continue
+        v2 = V[:, :2] / V[:, 2:3]
+        hull = cv2.convexHull(v2.astype(np.float32)).reshape(-1, 2).astype(float)
+        if len(hull) < 3:
+            continue
+        # Inside the hull grown by the margin: on the inner side of every edge. cv2.convexHull
+        # returns the vertices in order; the sign of the area tells which way round.
+        e = np.roll(hull, -1, axis=0) - hull
+        area2 = float(np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1]))
+        nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * (1.0 if area2 > 0 else -1.0)  # outward normals
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        inside = ((flat @ nrm.T - np.sum(nrm * hull, axis=1)) < g.margin).all(axis=1)
+        # Depth of the polygon's plane along each site's ray (x, y, 1).
+        e1, e2 = V[1] - V[0], V[2] - V[0]
+        pn = np.array(
+            [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]]
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z_poly = (pn @ V[0]) / (flat @ pn[:2] + pn[2])
+        hidden |= inside & (z_poly > 0) & (z_poly < z_leg)
+    return hidden.reshape(n * 2, -1)
+
+
 def _compare_results(a: et.EdgeTrackResult, b: et.EdgeTrackResult, where: str) -> None:
     assert np.array_equal(a.valid, b.valid), where
     assert a.reason == b.reason, where
     assert np.array_equal(a.n_sites, b.n_sites) and np.array_equal(a.n_inliers, b.n_inliers), where
-    assert np.array_equal(a.inlier_mask, b.inlier_mask), where
+    # A lost edge's RANSAC may settle a near-tie (equal scores to rounding) either way: its inliers and
+    # its jump are compared only where the edge is valid (where they matter).
+    v = a.valid
+    assert np.array_equal(a.inlier_mask[v], b.inlier_mask[v]), where
     for name in ("normals", "residual_px", "jump_px", "inlier_ratio", "candidates_px"):
         x, y = getattr(a, name), getattr(b, name)
+        if name == "jump_px":
+            x, y = x[v], y[v]
         assert x.shape == y.shape, (where, name)
         assert np.array_equal(np.isnan(x), np.isnan(y)), (where, name)
         fin = np.isfinite(x)
@@ -200,8 +321,8 @@ def test_geometry_kernels_equal_their_numpy_versions(hexapod: Any) -> None:
         cTp = setup.cam_T_pattern(T)
         plate = vision.plate_pattern @ cTp[:3, :3].T + cTp[:3, 3]
         for trim in (0.0, 0.08):
-            g = et._site_geometry(cam, normals, ext, seg, trim, 32)
-            ref_legs, ref_behind = et._legs_hide(g), et._polygons_hide(g, [plate])
+            g = _site_geometry(cam, normals, ext, seg, trim, 32)
+            ref_legs, ref_behind = _legs_hide(g), _polygons_hide(g, [plate])
             legs, behind = et._hidden_kernel(cam, normals, ext, seg, trim, 32, [plate])
             assert np.array_equal(legs, ref_legs) and np.array_equal(behind, ref_behind)
             mask = et.visible_site_mask(cam, seg, normals, ext, trim=trim, occluders_cam=[plate])
@@ -277,3 +398,141 @@ def test_tracker_options_and_missing_predictions_equal_the_numpy_path(hexapod: A
         _compare_results(a, b, str(kwargs))
         assert not a.valid[3] and a.reason[3] == "no prediction" and not a.valid[7]
         assert a.valid.sum() >= 6
+
+
+# -- compiled before the loop, one variant each (warm_kernels, as_f64 at the call sites) -------------
+def _signatures() -> dict[str, int]:
+    return {name: len(et._kernel(name).signatures) for name in et.KERNEL_NAMES}
+
+
+def _read_only(a: Any) -> np.ndarray:
+    out = np.array(a)
+    out.setflags(write=False)
+    return out
+
+
+_FRESH_PROCESS = """
+import json, types
+from jointfree.control.runner import RenderedLegVision
+from jointfree.robots import load_robot
+from jointfree.vision import edge_tracker as et
+from jointfree.vision.camera_setup import load_camera_setup
+robot = load_robot("gough_stewart")
+setup = load_camera_setup(robot)
+before = {name: len(et._kernel(name).signatures) for name in et.KERNEL_NAMES}
+RenderedLegVision(robot, setup, [types.SimpleNamespace(_T_est=None)], robot.home_T)
+after = {name: len(et._kernel(name).signatures) for name in et.KERNEL_NAMES}
+print(json.dumps([before, after]))
+"""
+
+
+def test_the_loop_vision_compiles_every_kernel_when_built_and_none_while_tracking(
+    hexapod: Any, frames: list[tuple[np.ndarray, Any]]
+) -> None:
+    import json
+    import subprocess
+    import sys
+
+    # In a fresh process (no kernel used yet): building the vision compiles (or loads) every kernel.
+    out = subprocess.run(
+        [sys.executable, "-c", _FRESH_PROCESS], capture_output=True, text=True, check=True, timeout=600
+    )
+    before, after = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(after) == set(et.KERNEL_NAMES)
+    assert all(n == 0 for n in before.values()) and all(n >= 1 for n in after.values()), (before, after)
+    # Here: the vision's frames (the first re-acquires every edge with LSD; later ones track, lose,
+    # find) compile nothing more.
+    robot, setup = hexapod
+    law = types.SimpleNamespace(_T_est=None)
+    vision = RenderedLegVision(robot, setup, [law], frames[0][0])
+    built = _signatures()
+    assert all(n >= 1 for n in built.values()), built
+    valid = 0
+    for k, (T, frame) in enumerate(frames[:8]):
+        law._T_est = T if k % 3 else None
+        valid += int(vision(frame).edge_valid.sum())
+    assert valid > 0 and vision.tracker.lsd_runs > 0
+    assert _signatures() == built  # no kernel compiled inside a control cycle
+
+
+def test_read_only_inputs_compile_no_second_variant_and_give_the_same_results(
+    hexapod: Any, frames: list[tuple[np.ndarray, Any]]
+) -> None:
+    robot, setup = hexapod
+    cam = setup.model
+    T, frame = frames[5]
+    vision = RenderedLegVision(robot, setup, [], T)  # warms every kernel
+    _, _, seg = vision._model_edges(T)
+    cTp = setup.cam_T_pattern(T)
+    plate = vision.plate_pattern @ cTp[:3, :3].T + cTp[:3, 3]
+    n = robot.n_legs
+    R = np.full(n, robot.leg_radius_m)
+
+    def run(f: Any) -> list[Any]:
+        """Every public entry point of the kernels, on inputs passed through ``f``."""
+        edges, xy = et.model_limb_edges(f(seg), f(R))
+        valid = np.ones((n, 2), bool)
+        valid[1, 0] = False
+        pred = et.predict_edges(f(edges), f(valid), f(edges))
+        mask = et.visible_site_mask(cam, f(seg), f(pred), f(xy), occluders_cam=[f(plate)])
+        tracker = et.EdgeTracker(cam)
+        flat_pred, flat_ext = f(pred.reshape(-1, 3)), f(xy.reshape(-1, 2, 2))
+        inside = tracker.sites_in_image(flat_pred, flat_ext)
+        meas = et.measurable_edges(f(mask), tracker.params, f(inside))
+        res = tracker.track(
+            f(frame.image), flat_pred, flat_ext, site_mask=f(mask), limit_px=f(np.full(2 * n, 4.0))
+        )
+        legs = et.LegEdgeTracker(cam, f(R))
+        legs.check(res, f(pred), f(xy), f(valid))
+        lines = et.leg_lines(f(res.normals.reshape(n, 2, 3)), f(res.valid.reshape(n, 2)), f(R))
+        m = legs.track(f(frame.image), 0.0, f(seg))
+        return [edges, xy, pred, mask, inside, meas, res.normals, res.valid, *lines, m.edges, m.directions]
+
+    before = _signatures()
+    ref = run(np.array)
+    got = run(_read_only)
+    assert _signatures() == before  # read-only arrays met the kernels as writable copies
+    for a, b in zip(ref, got, strict=True):
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    assert ref[7].sum() >= 6  # the frame was really tracked
+
+
+def test_model_edges_behind_the_camera_have_no_extent_like_the_model_prediction(hexapod: Any) -> None:
+    _, setup = hexapod
+    seg = np.array([[[0.0, 0.0, 0.5], [0.0, 0.1, 0.5]], [[0.05, 0.0, 0.3], [0.05, 0.0, -0.2]]])
+    R = np.full(2, 0.01)
+    edges, xy = et.model_limb_edges(seg, R)
+    legs = et.LegEdgeTracker(setup.model, R, trim=0.0)
+    ref_edges, ref_xy = legs.predict_from_segments(seg)
+    assert np.allclose(edges, ref_edges, rtol=0.0, atol=1e-15)
+    assert np.array_equal(np.isnan(xy), np.isnan(ref_xy))
+    assert np.isfinite(xy[0]).all() and np.isnan(xy[1, :, 1]).all() and np.isfinite(xy[1, :, 0]).all()
+    assert np.allclose(xy[np.isfinite(xy)], ref_xy[np.isfinite(ref_xy)], rtol=0.0, atol=1e-15)
+
+
+def test_leg_tracker_features_are_the_loop_visions_leg_lines(hexapod: Any, frames: Any) -> None:
+    """LegEdgeTracker.track's Measurement uses leg_lines as RenderedLegVision does (finite, zeros for
+    legs with a lost edge)."""
+    robot, setup = hexapod
+    T, frame = frames[8]
+    cam_T_base = np.linalg.inv(setup.base_T_cam)
+    seg = robot.leg_segments(T) @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+    legs = et.LegEdgeTracker(setup.model, robot.leg_radius_m)
+    m = legs.track(frame.image, 0.0, seg)
+    assert legs.last_result is not None
+    n = robot.n_legs
+    edges, u, h = et.leg_lines(legs.last_result.normals.reshape(n, 2, 3), m.edge_valid, robot.leg_radius_m)
+    assert np.array_equal(m.edges, edges) and np.array_equal(m.directions, u) and np.array_equal(m.moments, h)
+    assert m.is_finite() and m.edge_valid.all(axis=1).sum() >= 3
+
+
+def test_non_finite_float_images_are_refused_with_a_clear_error(hexapod: Any, frames: Any) -> None:
+    from jointfree.errors import CameraError
+
+    robot, setup = hexapod
+    image = frames[0][1].image.astype(np.float32)
+    image[10, 20] = np.nan
+    tracker = et.EdgeTracker(setup.model)
+    normals, ext, _ = RenderedLegVision(robot, setup, [], frames[0][0])._model_edges(frames[0][0])
+    with pytest.raises(CameraError, match="non-finite"):
+        tracker.track(image, normals.reshape(-1, 3), ext.reshape(-1, 2, 2))

@@ -16,12 +16,17 @@ band tightened to 3 σ of their scatter.
 
 Cost: one ``cv2.remap`` samples every profile of every site; the rest of a frame (sites, search,
 step-model fit, RANSAC and refits, checks; the visibility of each site against the other legs and
-the plate; the leg-level checks) runs in a few small compiled kernels (numba, ``_kernel_*``), site by
-site in the arithmetic of the numpy implementation they replaced (float32 where it is float32, the
+the plate; the leg-level checks) runs in a few small compiled kernels (numba,
+:mod:`jointfree.vision.edge_kernels`), site by site in the arithmetic of the numpy implementation they replaced (float32 where it is float32, the
 same RANSAC draws): at 12 edges × 32 sites numpy's per-call overhead, not the arithmetic, was the
 cost. The numpy path is kept for what the kernels do not cover (a distorted camera, several
-candidates per site, the parabola sub-pixel fit); ``EdgeTracker.use_kernels = False`` forces it, and
-hil_tests/test_edge_tracker_fast_path.py checks that both give the same edges, flags and reasons.
+candidates per site, the parabola sub-pixel fit); ``EdgeTracker.use_kernels = False`` forces it for
+:meth:`EdgeTracker.track` and :meth:`EdgeTracker.sites_in_image` only (the visibility, model-edge,
+prediction, leg-line and limb-pair functions are always compiled; their numpy references live in the
+test), and hil_tests/test_edge_tracker_fast_path.py checks that both give the same edges, flags and
+reasons. Importing this module does not import numba (≈0.25 s CPU): the first kernel call does;
+:func:`warm_kernels` compiles (or loads from numba's cache) every kernel with the loop's types, to be
+called before the drives are enabled.
 No Python loop runs over sites or over tracked edges (only over the lost ones, to say why).
 
 A fit is only reported valid when it is well supported — enough inlier sites, a large enough inlier
@@ -59,12 +64,14 @@ import cv2
 import numpy as np
 
 from jointfree.errors import CameraError
+from jointfree.numba_kernels import as_f64, lazy_module
 from jointfree.vision.camera_model import CameraModel
 from jointfree.vision.features import Measurement
-from jointfree.vision.lines import limb_normals, limb_segments, lines_from_edges, plucker_from_points
+from jointfree.vision.lines import limb_normals, limb_segments, plucker_from_points
 
 # Three parallel profiles, px along the edge tangent: smoothing along the edge, as ViSP's 2-D masks do.
 _OFFS32 = np.array([-1.0, 0.0, 1.0], dtype=np.float32)
+assert len(_OFFS32) == 3, "edge_kernels.search sums exactly three profiles per site"
 
 
 @dataclass(frozen=True)
@@ -190,8 +197,8 @@ def measurable_edges(site_mask: Any, params: EdgeTrackerParams, in_image: Any = 
     # Sites are evenly spaced along the edge: their index is their position t along it (the span of
     # the visible sites inside the image over that of the sites inside the image; compiled).
     out: np.ndarray = _kernel("measurable")(
-        np.ascontiguousarray(vis),
-        np.ascontiguousarray(inside),
+        _as_bool(vis),
+        _as_bool(inside),
         int(params.min_inliers),
         float(params.min_extent_ratio),
     )
@@ -221,6 +228,9 @@ def _check_image(image: Any, camera: CameraModel) -> np.ndarray:
         )
     if img.dtype != np.uint8 and img.dtype != np.float32:
         img = img.astype(np.float32)
+    if img.dtype != np.uint8 and not np.isfinite(img).all():
+        # NaN/inf would turn into profile values that every check then has to survive; refuse it here.
+        raise CameraError("edge tracker: the image has non-finite (NaN or inf) pixel values")
     return img
 
 
@@ -256,782 +266,45 @@ def _step_model_bases(step_px: float) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate(blocks, axis=1))
 
 
-# --- compiled kernels of the default fast path (numba, compiled on first use) ---------------------
-# Each takes and returns plain float64/float32/bool/int64 arrays; shapes in the docstrings. They
-# compute what the numpy path (``_sites``, ``_search``/``_step_refine``, ``_fit``/``_judge``,
-# ``_legs_hide``/``_polygons_hide``) computes, in the same arithmetic (float32 where that path is
-# float32), site by site instead of as whole-array operations: at 12 edges × 32 sites numpy's
-# per-call overhead, not the arithmetic, was the cost. hil_tests/test_edge_tracker_fast_path.py
-# compares both paths.
-
-
-def _kernel_sites(
-    normals: np.ndarray,
-    ends_in: np.ndarray,
-    n_sites: int,
-    kmat: np.ndarray,
-    kinv: np.ndarray,
-    bounds: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:meth:`EdgeTracker._sites` for a camera without distortion, with extents.
-
-    normals (m, 3) predicted lines; ends_in (m, 2, 2) their normalized extents; kmat (3, 3) K;
-    kinv (3, 3) K⁻¹; bounds (3,) = (lo, x_hi, y_hi) px of the in-image test.
-    Returns xy (m, K, 2) normalized, px (m, K, 2) pixels, nrm (m, K, 2) and tan (m, K, 2) unit pixel
-    normal and tangent, ok (m, K) bool (whole search window inside the image)."""
-    m = normals.shape[0]
-    K = n_sites
-    xy = np.empty((m, K, 2))
-    px = np.empty((m, K, 2))
-    nrm = np.empty((m, K, 2))
-    tan = np.empty((m, K, 2))
-    ok = np.empty((m, K), np.bool_)
-    lo, x_hi, y_hi = bounds[0], bounds[1], bounds[2]
-    for i in range(m):
-        a, b, c = normals[i, 0], normals[i, 1], normals[i, 2]
-        s = np.sqrt(a * a + b * b)
-        na, nb, nc = a / s, b / s, c / s
-        # The extent slid onto the predicted line.
-        x0, y0 = ends_in[i, 0, 0], ends_in[i, 0, 1]
-        x1, y1 = ends_in[i, 1, 0], ends_in[i, 1, 1]
-        d0 = x0 * na + y0 * nb + nc
-        d1 = x1 * na + y1 * nb + nc
-        x0, y0 = x0 - d0 * na, y0 - d0 * nb
-        x1, y1 = x1 - d1 * na, y1 - d1 * nb
-        # Pixel normal of the straight image line l = K⁻ᵀ n, and its tangent.
-        l0 = a * kinv[0, 0] + b * kinv[1, 0] + c * kinv[2, 0]
-        l1 = a * kinv[0, 1] + b * kinv[1, 1] + c * kinv[2, 1]
-        ln = np.sqrt(l0 * l0 + l1 * l1)
-        l0, l1 = l0 / ln, l1 / ln
-        for k in range(K):
-            t = (k + 0.5) / K
-            x = x0 + t * (x1 - x0)
-            y = y0 + t * (y1 - y0)
-            xy[i, k, 0] = x
-            xy[i, k, 1] = y
-            u = kmat[0, 0] * x + kmat[0, 1] * y + kmat[0, 2]
-            v = kmat[1, 1] * y + kmat[1, 2]
-            px[i, k, 0] = u
-            px[i, k, 1] = v
-            nrm[i, k, 0] = l0
-            nrm[i, k, 1] = l1
-            tan[i, k, 0] = -l1
-            tan[i, k, 1] = l0
-            ok[i, k] = (
-                (u >= lo) and (v >= lo) and (u <= x_hi) and (v <= y_hi) and np.isfinite(u) and np.isfinite(v)
-            )
-    return xy, px, nrm, tan, ok
-
-
-def _kernel_maps(
-    px: np.ndarray, nrm: np.ndarray, tan: np.ndarray, ok: np.ndarray, steps32: np.ndarray, offs32: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``cv2.remap`` maps of :meth:`EdgeTracker._search`: px, nrm, tan (M, 2) float64 sites (a
-    site not ok samples at the origin), ok (M,), steps32 (S,), offs32 (P,) float32 →
-    map_x, map_y (S, P·M) float32 = site + step·normal + offset·tangent, in float32 as that path."""
-    M = px.shape[0]
-    S = steps32.shape[0]
-    P = offs32.shape[0]
-    mx = np.empty((S, P * M), np.float32)
-    my = np.empty((S, P * M), np.float32)
-    # Per site and profile: the float32 offset site + offset·tangent, then each row adds step·normal
-    # (the rows are written contiguously).
-    ox = np.empty(P * M, np.float32)
-    oy = np.empty(P * M, np.float32)
-    nx = np.empty(P * M, np.float32)
-    ny = np.empty(P * M, np.float32)
-    for i in range(M):
-        bx = np.float32(px[i, 0]) if ok[i] else np.float32(0.0)
-        by = np.float32(px[i, 1]) if ok[i] else np.float32(0.0)
-        tx, ty = np.float32(tan[i, 0]), np.float32(tan[i, 1])
-        for j in range(P):
-            ox[j * M + i] = bx + offs32[j] * tx
-            oy[j * M + i] = by + offs32[j] * ty
-            nx[j * M + i] = np.float32(nrm[i, 0])
-            ny[j * M + i] = np.float32(nrm[i, 1])
-    for s in range(S):
-        st = steps32[s]
-        for c in range(P * M):
-            mx[s, c] = st * nx[c] + ox[c]
-            my[s, c] = st * ny[c] + oy[c]
-    return mx, my
-
-
-def _kernel_search(
-    raw: np.ndarray,
-    pol: np.ndarray,
-    ok: np.ndarray,
-    lim32: np.ndarray,
-    steps32: np.ndarray,
-    n_search: int,
-    pad: int,
-    min_contrast: float,
-    smooth_across: bool,
-    step_px: float,
-    ut_blur: np.ndarray,
-    grid: np.ndarray,
-    chosen: np.ndarray,
-    force_choice: bool,
-    n_sites: int,
-    px: np.ndarray,
-    nrm: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
-    """:meth:`EdgeTracker._search` (one candidate per site) and :meth:`_step_refine` after the remap.
-
-    raw (S, 3·M) the sampled profiles (uint8 or float32); pol (M,) learned polarity per site; ok (M,)
-    sites searched; lim32 (m,) float32 per-edge search limit, px (inf: none); ut_blur (B, L, 4·G) the
-    step-model bases, per blur σ, window sample, (basis vector, offset δ); grid (G,) the offsets δ, px; chosen (m,) each edge's blur (−1: none yet);
-    force_choice: choose every edge's blur afresh; px, nrm (M, 2) the sites and their pixel normals.
-    Returns cand_px (M, 2) the candidate points (site + s·normal, s its position along the normal,
-    px); cand_ok (M,); sign (M,) float32 contrast sign; b_edge (m,) the
-    blurs; chose: whether the blurs were chosen (then b_edge is the new choice)."""
-    S = steps32.shape[0]
-    M = raw.shape[1] // 3
-    m = M // n_sites
-    n = n_search
-    lo = pad - 3
-    G = grid.shape[0]
-    n_blurs = ut_blur.shape[0]
-    L = ut_blur.shape[1]
-    W = L // 2
-    minc = np.float32(min_contrast)
-    gscale = np.float32(1.0 / ((24.0 if smooth_across else 6.0) * step_px))
-    prof = np.empty((S, M), np.float32)
-    for s in range(S):
-        for i in range(M):
-            v = np.float32(raw[s, i])
-            v += np.float32(raw[s, M + i])
-            v += np.float32(raw[s, 2 * M + i])
-            prof[s, i] = v
-    n_g = S - 4
-    # Derivative and score rows for all sites at once (contiguous rows: the loops vectorize).
-    gvals = np.empty((n_g, M), np.float32)
-    score = np.empty((n_g, M), np.float32)
-    polf = np.empty(M, np.float32)
-    for i in range(M):
-        polf[i] = np.float32(pol[i])
-    for k in range(n_g):
-        if smooth_across:
-            for i in range(M):
-                d2 = prof[k + 4, i] - prof[k, i]
-                gvals[k, i] = (np.float32(2.0) * (prof[k + 3, i] - prof[k + 1, i]) + d2) * gscale
-        else:
-            for i in range(M):
-                gvals[k, i] = (prof[k + 3, i] - prof[k + 1, i]) * gscale
-        for i in range(M):
-            g = gvals[k, i]
-            score[k, i] = abs(g) if polf[i] == 0 else g * polf[i]
-    # Local maxima above the threshold within ±search (and the per-edge limit): the first strongest
-    # of each site wins, as argmax over the rows.
-    best = np.full(M, -np.inf, np.float32)
-    idx = np.zeros(M, np.int64)
-    for r in range(2 * n + 1):
-        pos = abs(steps32[pad + r])
-        for i in range(M):
-            c = score[1 + lo + r, i]
-            peak = (
-                c >= score[lo + r, i]
-                and c > score[2 + lo + r, i]
-                and c >= minc
-                and pos <= lim32[i // n_sites]
-            )
-            if peak and c > best[i]:
-                best[i] = c
-                idx[i] = r
-    j0 = np.empty(M, np.int64)
-    cand_ok = np.empty(M, np.bool_)
-    sign = np.empty(M, np.float32)
-    for i in range(M):
-        cand_ok[i] = best[i] > -np.inf and ok[i]
-        gi = idx[i] + 1 + lo
-        j0[i] = gi + 2
-        g = gvals[gi, i]
-        sign[i] = np.float32(1.0) if g > 0 else (np.float32(-1.0) if g < 0 else np.float32(0.0))
-    # Step model: windows, their energies, the residual curves.
-    win = np.empty((M, L))
-    energy = np.empty(M)
-    for i in range(M):
-        mean = 0.0
-        for q in range(L):
-            w = np.float64(prof[j0[i] + q - W, i])
-            win[i, q] = w
-            mean += w
-        mean /= L
-        e = 0.0
-        for q in range(L):
-            w = win[i, q] - mean
-            win[i, q] = w
-            e += w * w
-        energy[i] = e
-    has_ok = np.zeros(m, np.bool_)
-    for i in range(M):
-        if cand_ok[i]:
-            has_ok[i // n_sites] = True
-    choose = force_choice
-    for e in range(m):
-        if chosen[e] < 0 and has_ok[e]:
-            choose = True
-    b_edge = chosen.copy()
-    # Projections of a window on the 4 basis vectors of each offset δ (columns q4·G + δ of ut_blur[b]):
-    # independent accumulators, so that the loop pipelines.
-    acc = np.empty(4 * G)
-    if choose:
-        total = np.zeros((n_blurs, m))
-        for i in range(M):
-            if cand_ok[i]:
-                for b in range(n_blurs):
-                    acc[:] = 0.0
-                    for q in range(L):
-                        w = win[i, q]
-                        for c in range(4 * G):
-                            acc[c] += ut_blur[b, q, c] * w
-                    lo_r = np.inf
-                    for gg in range(G):
-                        p0, p1, p2, p3 = acc[gg], acc[G + gg], acc[2 * G + gg], acc[3 * G + gg]
-                        r = energy[i] - (((p0 * p0 + p1 * p1) + p2 * p2) + p3 * p3)
-                        if r < lo_r:
-                            lo_r = r
-                    total[b, i // n_sites] += lo_r
-        for e in range(m):
-            if has_ok[e]:
-                bb = 0
-                for b in range(1, n_blurs):
-                    if total[b, e] < total[bb, e]:
-                        bb = b
-                b_edge[e] = bb
-    curve = np.empty(G)
-    cand_px = np.empty((M, 2))
-    for i in range(M):
-        b = max(b_edge[i // n_sites], 0)
-        acc[:] = 0.0
-        for q in range(L):
-            w = win[i, q]
-            for c in range(4 * G):
-                acc[c] += ut_blur[b, q, c] * w
-        for gg in range(G):
-            p0, p1, p2, p3 = acc[gg], acc[G + gg], acc[2 * G + gg], acc[3 * G + gg]
-            curve[gg] = energy[i] - (((p0 * p0 + p1 * p1) + p2 * p2) + p3 * p3)
-        k = 0
-        for gg in range(1, G):
-            if curve[gg] < curve[k]:
-                k = gg
-        k = min(max(k, 1), G - 2)
-        r0, rm, rp = curve[k], curve[k - 1], curve[k + 1]
-        den = rm - 2.0 * r0 + rp
-        frac = 0.5 * (rm - rp) / den if den > 0 else 0.0
-        frac = min(max(frac, -0.5), 0.5)
-        s_pos = np.float64(steps32[j0[i]]) + (grid[k] + frac * (grid[1] - grid[0]))
-        cand_px[i, 0] = px[i, 0] + s_pos * nrm[i, 0]
-        cand_px[i, 1] = px[i, 1] + s_pos * nrm[i, 1]
-    return cand_px, cand_ok, sign, b_edge, choose
-
-
-def _kernel_fit_judge(
-    cand_px: np.ndarray,
-    cand_ok: np.ndarray,
-    pred: np.ndarray,
-    kinv: np.ndarray,
-    scale: float,
-    rand: np.ndarray,
-    xy_sites: np.ndarray,
-    ok_image: np.ndarray,
-    ok_visible: np.ndarray,
-    have: np.ndarray,
-    thr: float,
-    min_inlier_px: float,
-    limits: np.ndarray,
-    sign: np.ndarray,
-) -> tuple[np.ndarray, ...]:
-    """:meth:`EdgeTracker._fit` and the numbers of :meth:`_judge`, one candidate per site, camera
-    without distortion.
-
-    cand_px (m, K, 2) candidate points, px; cand_ok (m, K); pred (m, 3) the predicted lines;
-    kinv (3, 3) K⁻¹; scale px per normalized unit; rand (m, 2H) uniform draws for the RANSAC pairs;
-    xy_sites (m, K, 2) normalized sites; ok_image (m, K) sites inside the image; ok_visible (m, K)
-    those searched; have (m,) rows with a prediction; thr the inlier band, px; limits (5,) =
-    (min_inliers, min_inlier_ratio, min_extent_ratio, max_residual_px, max_jump_px); sign (m, K) the
-    candidates' contrast signs.
-    Returns normals (m, 3) (NaN rows when lost), valid (m,), n_sites (m,), n_in (m,), ratio (m,),
-    resid (m,) px, jump (m,) px, fitted (m,), extent_ratio (m,), inlier (m, K), polarity (m, K) the
-    sign of each inlier site of a valid edge (0 elsewhere)."""
-    m, K = cand_ok.shape
-    H = rand.shape[1] // 2
-    t = np.zeros((m, K))
-    d = np.zeros((m, K))
-    usable = np.zeros((m, K), np.bool_)
-    normals = np.empty((m, 3))
-    valid = np.zeros(m, np.bool_)
-    n_sites = np.zeros(m, np.int64)
-    n_in_out = np.zeros(m, np.int64)
-    ratio = np.zeros(m)
-    resid = np.zeros(m)
-    jump = np.zeros(m)
-    fitted = np.zeros(m, np.bool_)
-    extent_ratio = np.zeros(m)
-    inlier = np.zeros((m, K), np.bool_)
-    polarity = np.zeros((m, K))
-    order = np.empty(K, np.int64)
-    dist = np.empty(K)
-    srt = np.empty(K)
-    for i in range(m):
-        s_ab = np.sqrt(pred[i, 0] * pred[i, 0] + pred[i, 1] * pred[i, 1])
-        L0, L1, L2 = pred[i, 0] / s_ab, pred[i, 1] / s_ab, pred[i, 2] / s_ab
-        # Candidates in the predicted line's frame, px: t along it, d across it.
-        count = 0
-        for k in range(K):
-            if cand_ok[i, k]:
-                u, v = cand_px[i, k, 0], cand_px[i, k, 1]
-            else:
-                u, v = 0.0, 0.0
-            x = kinv[0, 0] * u + kinv[0, 1] * v + kinv[0, 2]
-            y = kinv[1, 1] * v + kinv[1, 2]
-            dd = (x * L0 + y * L1 + L2) * scale
-            tt = (y * L0 - x * L1) * scale
-            if cand_ok[i, k] and np.isfinite(dd) and np.isfinite(tt):
-                usable[i, k] = True
-                d[i, k] = dd
-                t[i, k] = tt
-                order[count] = k
-                count += 1
-        # RANSAC over point pairs (the same draws as the numpy path).
-        best_score = -np.inf
-        a = np.nan
-        b = np.nan
-        first = True
-        for h in range(H):
-            pa = min(int(rand[i, h] * count), max(count - 1, 0))
-            pb = min(int(rand[i, H + h] * count), max(count - 1, 0))
-            ia = order[pa] if count > 0 else 0
-            ib = order[pb] if count > 0 else 0
-            ta, tb, da, db = t[i, ia], t[i, ib], d[i, ia], d[i, ib]
-            beta = (db - da) / (tb - ta)  # a repeated site gives inf/NaN: that hypothesis never wins
-            alpha = da - beta * ta
-            support = 0
-            rsum = 0.0
-            for k in range(K):
-                r = abs(d[i, k] - alpha - beta * t[i, k])
-                if r < thr and usable[i, k]:
-                    support += 1
-                    rsum += r
-            sc = support - rsum / (thr * (K + 1))
-            if not np.isfinite(sc):
-                sc = -np.inf
-            if first or sc > best_score:
-                best_score = sc
-                a, b = alpha, beta
-                first = False
-        thr_e = thr
-        n_in = 0
-        for it in range(3):  # select inliers, least-squares refit
-            for k in range(K):
-                dist[k] = abs(d[i, k] - a - b * t[i, k]) if usable[i, k] else np.inf
-            if it == 1:
-                # Tighten to 3 σ of the inliers' scatter (σ from their median distance).
-                nn = 0
-                for k in range(K):
-                    if inlier[i, k]:
-                        srt[nn] = dist[k]
-                        nn += 1
-                if nn > 0:
-                    srt[:nn].sort()
-                    med = srt[(nn - 1) // 2]
-                else:
-                    med = np.inf
-                sigma = 1.4826 * (med if (nn > 0 and np.isfinite(med)) else thr)
-                thr_e = min(max(3.0 * sigma, min_inlier_px), thr)
-            sw = 0.0
-            st = 0.0
-            sd = 0.0
-            for k in range(K):
-                inl = dist[k] < thr_e
-                inlier[i, k] = inl
-                if inl:
-                    sw += 1.0
-                    st += t[i, k]
-                    sd += d[i, k]
-            sw1 = max(sw, 1.0)
-            tm = st / sw1
-            dm = sd / sw1
-            stt = 0.0
-            std = 0.0
-            for k in range(K):
-                if inlier[i, k]:
-                    tc = t[i, k] - tm
-                    stt += tc * tc
-                    std += tc * d[i, k]
-            b = std / stt if (sw >= 2 and stt > 0) else np.nan
-            a = dm - b * tm
-            n_in = int(sw)
-        # Judge: support, scatter, extent, jump; the fitted normal.
-        ns = 0
-        nv = 0
-        for k in range(K):
-            ns += ok_image[i, k]
-            nv += ok_visible[i, k]
-        n_sites[i] = ns
-        n_in_out[i] = n_in
-        ratio[i] = n_in / max(nv, 1)
-        fit = np.isfinite(b)
-        fitted[i] = fit
-        rr = 0.0
-        ti_lo, ti_hi = np.inf, -np.inf
-        ts_lo, ts_hi = np.inf, -np.inf
-        for k in range(K):
-            if inlier[i, k]:
-                r = d[i, k] - a - b * t[i, k]
-                rr += r * r
-                ti_lo = min(ti_lo, t[i, k])
-                ti_hi = max(ti_hi, t[i, k])
-            if ok_image[i, k]:
-                ts = (xy_sites[i, k, 1] * L0 - xy_sites[i, k, 0] * L1) * scale
-                ts_lo = min(ts_lo, ts)
-                ts_hi = max(ts_hi, ts)
-        resid[i] = np.sqrt(rr / max(n_in, 1))
-        span_in = ti_hi - ti_lo
-        span_s = ts_hi - ts_lo
-        extent_ratio[i] = span_in / span_s if (n_in >= 2 and span_s > 0) else 0.0
-        e0 = (xy_sites[i, 0, 1] * L0 - xy_sites[i, 0, 0] * L1) * scale
-        e1 = (xy_sites[i, K - 1, 1] * L0 - xy_sites[i, K - 1, 0] * L1) * scale
-        jump[i] = max(abs(a + b * e0), abs(a + b * e1)) if fit else np.inf
-        bb = b if fit else 0.0
-        aa = a if fit else 0.0
-        n0, n1, n2 = L0 + bb * L1, L1 - bb * L0, L2 - aa / scale
-        nn3 = np.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        ok_i = (
-            have[i]
-            and fit
-            and n_in >= limits[0]
-            and ratio[i] >= limits[1]
-            and extent_ratio[i] >= limits[2]
-            and resid[i] <= limits[3]
-            and jump[i] <= limits[4]
-        )
-        valid[i] = ok_i
-        if ok_i:
-            normals[i, 0], normals[i, 1], normals[i, 2] = n0 / nn3, n1 / nn3, n2 / nn3
-            for k in range(K):
-                if inlier[i, k]:
-                    polarity[i, k] = sign[i, k]
-        else:
-            normals[i, :] = np.nan
-    return normals, valid, n_sites, n_in_out, ratio, resid, jump, fitted, extent_ratio, inlier, polarity
-
-
-def _kernel_visible(
-    edges: np.ndarray,
-    ends_in: np.ndarray,
-    segments: np.ndarray,
-    n_sites: int,
-    trim: float,
-    margin: float,
-    hulls: np.ndarray,
-    hull_start: np.ndarray,
-    planes: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`visible_site_mask`: sites (as :func:`site_points`) not hidden by a nearer leg
-    (:func:`_legs_hide`) nor by a polygon (:func:`_polygons_hide`).
-
-    edges (n, 2, 3) limb normals; ends_in (n, 2, 2, 2) their normalized extents; segments (n, 2, 3) axis
-    segments, camera frame, m; margin normalized units; hulls (h, 2) the polygons' convex hulls in
-    normalized coordinates, one after the other, polygon k from hull_start[k] to hull_start[k + 1];
-    planes (p, 4) each polygon's plane (normal pn, pn·V₀). Returns (n·2, K) bool twice: not hidden by a
-    nearer leg (as :func:`_legs_hide`), hidden by a polygon (as :func:`_polygons_hide`)."""
-    n = edges.shape[0]
-    K = n_sites
-    legs_ok = np.ones((2 * n, K), np.bool_)
-    behind = np.zeros((2 * n, K), np.bool_)
-    # Per leg: its limbs with (a, b) unit, its axis ends (normalized) and depths.
-    Ln = np.empty((n, 2, 3))
-    ax = np.empty((n, 2))
-    abv = np.empty((n, 2))
-    ab2 = np.empty(n)
-    for j in range(n):
-        for e in range(2):
-            s = np.sqrt(edges[j, e, 0] ** 2 + edges[j, e, 1] ** 2)
-            for c in range(3):
-                Ln[j, e, c] = edges[j, e, c] / s
-        ax[j, 0] = segments[j, 0, 0] / segments[j, 0, 2]
-        ax[j, 1] = segments[j, 0, 1] / segments[j, 0, 2]
-        bx = segments[j, 1, 0] / segments[j, 1, 2]
-        by = segments[j, 1, 1] / segments[j, 1, 2]
-        abv[j, 0] = bx - ax[j, 0]
-        abv[j, 1] = by - ax[j, 1]
-        ab2[j] = max(abv[j, 0] ** 2 + abv[j, 1] ** 2, 1e-12)
-    n_poly = planes.shape[0]
-    # Outward unit normals and offsets of every hull edge.
-    n_h = hulls.shape[0]
-    hn = np.empty((n_h, 2))
-    hc = np.empty(n_h)
-    for k in range(n_poly):
-        a0, a1 = hull_start[k], hull_start[k + 1]
-        area2 = 0.0
-        for v in range(a0, a1):
-            w = v + 1 if v + 1 < a1 else a0
-            area2 += hulls[v, 0] * hulls[w, 1] - hulls[w, 0] * hulls[v, 1]
-        sgn = 1.0 if area2 > 0 else -1.0
-        for v in range(a0, a1):
-            w = v + 1 if v + 1 < a1 else a0
-            ex, ey = hulls[w, 0] - hulls[v, 0], hulls[w, 1] - hulls[v, 1]
-            nx, ny = ey * sgn, -ex * sgn
-            s = np.sqrt(nx * nx + ny * ny)
-            hn[v, 0], hn[v, 1] = nx / s, ny / s
-            hc[v] = hn[v, 0] * hulls[v, 0] + hn[v, 1] * hulls[v, 1]
-    for i in range(n):
-        z0 = segments[i, 0, 2]
-        dz = segments[i, 1, 2] - z0
-        for e in range(2):
-            a, b, c = edges[i, e, 0], edges[i, e, 1], edges[i, e, 2]
-            s = np.sqrt(a * a + b * b)
-            na, nb, nc = a / s, b / s, c / s
-            x0, y0 = ends_in[i, e, 0, 0], ends_in[i, e, 0, 1]
-            x1, y1 = ends_in[i, e, 1, 0], ends_in[i, e, 1, 1]
-            d0 = x0 * na + y0 * nb + nc
-            d1 = x1 * na + y1 * nb + nc
-            x0, y0 = x0 - d0 * na, y0 - d0 * nb
-            x1, y1 = x1 - d1 * na, y1 - d1 * nb
-            for k in range(K):
-                tk = (k + 0.5) / K
-                x = x0 + tk * (x1 - x0)
-                y = y0 + tk * (y1 - y0)
-                # Depth of the site's own leg there (interpolated along the axis, trim included).
-                z_site = z0 + (trim + (1.0 - 2.0 * trim) * tk) * dz
-                hidden = False
-                for j in range(n):
-                    if j == i:
-                        continue
-                    s1 = x * Ln[j, 0, 0] + y * Ln[j, 0, 1] + Ln[j, 0, 2]
-                    s2 = x * Ln[j, 1, 0] + y * Ln[j, 1, 1] + Ln[j, 1, 2]
-                    t = ((x - ax[j, 0]) * abv[j, 0] + (y - ax[j, 1]) * abv[j, 1]) / ab2[j]
-                    if s1 < margin and s2 < margin and t > -0.05 and t < 1.05:
-                        zj = segments[j, 0, 2] + min(max(t, 0.0), 1.0) * (
-                            segments[j, 1, 2] - segments[j, 0, 2]
-                        )
-                        if zj < z_site:
-                            hidden = True
-                            break
-                legs_ok[2 * i + e, k] = not hidden
-                for q in range(n_poly):
-                    inside = True
-                    for v in range(hull_start[q], hull_start[q + 1]):
-                        if hn[v, 0] * x + hn[v, 1] * y - hc[v] >= margin:
-                            inside = False
-                            break
-                    if inside:
-                        z_poly = planes[q, 3] / (x * planes[q, 0] + y * planes[q, 1] + planes[q, 2])
-                        if z_poly > 0 and z_poly < z_site:
-                            behind[2 * i + e, k] = True
-    return legs_ok, behind
-
-
-def _kernel_limb_pairs(
-    normals: np.ndarray, valid: np.ndarray, pred: np.ndarray, ext: np.ndarray, scale: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The numbers of :meth:`LegEdgeTracker._check_limb_pairs`: normals, pred (n, 2, 3) measured and
-    predicted limbs, valid (n, 2), ext (n, 2, 2, 2) normalized extents, scale px per normalized unit.
-    Returns seps, pseps (n, 2) px, the signed distance from the middle of each limb's extent (slid
-    onto the measured / predicted line) to the other limb, and bad (n,) the legs that fail (both limbs
-    valid, finite extents, and the limbs not on each other's inner side about the predicted width)."""
-    n = normals.shape[0]
-    seps = np.zeros((n, 2))
-    pseps = np.zeros((n, 2))
-    bad = np.zeros(n, np.bool_)
-    Lm = np.empty((2, 3))
-    Pm = np.empty((2, 3))
-    mid = np.empty((2, 2))
-    for i in range(n):
-        if not (valid[i, 0] and valid[i, 1]):
-            continue
-        if not np.all(np.isfinite(ext[i])):
-            continue
-        for j in range(2):
-            s = np.sqrt(normals[i, j, 0] ** 2 + normals[i, j, 1] ** 2)
-            sp = np.sqrt(pred[i, j, 0] ** 2 + pred[i, j, 1] ** 2)
-            for c in range(3):
-                Lm[j, c] = normals[i, j, c] / s
-                Pm[j, c] = pred[i, j, c] / sp
-            mid[j, 0] = (ext[i, j, 0, 0] + ext[i, j, 1, 0]) / 2.0
-            mid[j, 1] = (ext[i, j, 0, 1] + ext[i, j, 1, 1]) / 2.0
-        ok = True
-        for j in range(2):
-            k = 1 - j
-            dm = Lm[j, 0] * mid[j, 0] + Lm[j, 1] * mid[j, 1] + Lm[j, 2]
-            dp = Pm[j, 0] * mid[j, 0] + Pm[j, 1] * mid[j, 1] + Pm[j, 2]
-            mx, my = mid[j, 0] - dm * Lm[j, 0], mid[j, 1] - dm * Lm[j, 1]
-            px, py = mid[j, 0] - dp * Pm[j, 0], mid[j, 1] - dp * Pm[j, 1]
-            s_m = (Lm[k, 0] * mx + Lm[k, 1] * my + Lm[k, 2]) * scale
-            s_p = (Pm[k, 0] * px + Pm[k, 1] * py + Pm[k, 2]) * scale
-            seps[i, j] = s_m
-            pseps[i, j] = s_p
-            if not (s_m < 0 and abs(s_m) >= 0.5 * abs(s_p) - 2.0 and abs(s_m) <= 1.5 * abs(s_p) + 2.0):
-                ok = False
-        bad[i] = not ok
-    return seps, pseps, bad
-
-
-def _kernel_model_edges(seg_cam: np.ndarray, radius_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Limb normals and their normalized image extents of cylinders, as :func:`lines.limb_normals`
-    and :func:`lines.limb_segments` without trim: seg_cam (n, 2, 3) axis segments, camera frame, m;
-    radius_m (n,). Returns normals (n, 2, 3) (NaN for a leg containing the camera centre) and
-    xy (n, 2 edges, 2 ends, 2) = the limb segment ends divided by their depth."""
-    n = seg_cam.shape[0]
-    normals = np.empty((n, 2, 3))
-    xy = np.empty((n, 2, 2, 2))
-    for i in range(n):
-        a = seg_cam[i, 0]
-        b = seg_cam[i, 1]
-        u0, u1, u2 = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-        un = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-        u0, u1, u2 = u0 / un, u1 / un, u2 / un
-        # h = a × u (plucker_from_points), then limb_normals re-normalizes u (a no-op up to rounding).
-        h0, h1, h2 = a[1] * u2 - a[2] * u1, a[2] * u0 - a[0] * u2, a[0] * u1 - a[1] * u0
-        un2 = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
-        u0, u1, u2 = u0 / un2, u1 / un2, u2 / un2
-        d = np.sqrt(h0 * h0 + h1 * h1 + h2 * h2)
-        R = radius_m[i]
-        hn0, hn1, hn2 = h0 / d, h1 / d, h2 / d
-        sin_t = R / d
-        cos_t = np.sqrt(1.0 - sin_t**2)
-        w0, w1, w2 = u1 * hn2 - u2 * hn1, u2 * hn0 - u0 * hn2, u0 * hn1 - u1 * hn0
-        for j in range(2):
-            sg = -1.0 if j == 0 else 1.0
-            c = sg * cos_t
-            nv0 = c * hn0 - sin_t * w0
-            nv1 = c * hn1 - sin_t * w1
-            nv2 = c * hn2 - sin_t * w2
-            if not (d > R):
-                nv0 = nv1 = nv2 = np.nan
-            normals[i, j, 0], normals[i, j, 1], normals[i, j, 2] = nv0, nv1, nv2
-            for e in range(2):
-                p = seg_cam[i, e]
-                z = p[2] + R * nv2
-                xy[i, j, e, 0] = (p[0] + R * nv0) / z
-                xy[i, j, e, 1] = (p[1] + R * nv1) / z
-    return normals, xy
-
-
-def _kernel_measurable(
-    vis: np.ndarray, inside: np.ndarray, min_inliers: int, min_extent_ratio: float
-) -> np.ndarray:
-    """:func:`measurable_edges`: vis, inside (m, K) bool → (m,) bool."""
-    m, K = vis.shape
-    out = np.zeros(m, np.bool_)
-    for i in range(m):
-        nv = 0
-        v_lo, v_hi, s_lo, s_hi = K, -1, K, -1
-        for k in range(K):
-            if inside[i, k]:
-                s_lo = min(s_lo, k)
-                s_hi = max(s_hi, k)
-                if vis[i, k]:
-                    nv += 1
-                    v_lo = min(v_lo, k)
-                    v_hi = max(v_hi, k)
-        if s_hi < 0:
-            span = 0.0
-        elif v_hi < 0:
-            span = -np.inf
-        else:
-            span = (v_hi - v_lo) / (s_hi - s_lo)  # inf or NaN for a single site, as there
-        out[i] = nv >= min_inliers and span >= min_extent_ratio
-    return out
-
-
-def _kernel_predict(last: np.ndarray, last_valid: np.ndarray, model: np.ndarray) -> np.ndarray:
-    """Each edge's prediction: its last measurement (oriented like the model, :func:`lines.align_sign`)
-    where it was valid, else the model. last, model (n, 2, 3); last_valid (n, 2) → (n, 2, 3)."""
-    n = model.shape[0]
-    out = model.copy()
-    for i in range(n):
-        for j in range(2):
-            if last_valid[i, j]:
-                dot = (
-                    last[i, j, 0] * model[i, j, 0]
-                    + last[i, j, 1] * model[i, j, 1]
-                    + last[i, j, 2] * model[i, j, 2]
-                )
-                s = -1.0 if dot < 0 else 1.0  # a zero dot (or NaN) keeps the sign
-                for c in range(3):
-                    out[i, j, c] = last[i, j, c] * s
-    return out
-
-
-def _kernel_leg_lines(
-    normals: np.ndarray, valid: np.ndarray, radius_m: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The Measurement's features from the tracked edges: normals (n, 2, 3) (any values where not
-    valid), valid (n, 2), radius_m (n,). Returns edges (n, 2, 3), zero where not valid, and the axis
-    direction u and moment h (n, 3) of each leg with both edges (:func:`lines.lines_from_edges`, eqs
-    8, 12–13; NaN → 0 and ±inf → ±max as ``np.nan_to_num``), zero for the others."""
-    n = normals.shape[0]
-    edges = np.zeros((n, 2, 3))
-    u = np.zeros((n, 3))
-    h = np.zeros((n, 3))
-    big = np.finfo(np.float64).max
-    for i in range(n):
-        for j in range(2):
-            if valid[i, j]:
-                for c in range(3):
-                    edges[i, j, c] = normals[i, j, c]
-        if not (valid[i, 0] and valid[i, 1]):
-            continue
-        a = edges[i, 0]
-        b = edges[i, 1]
-        # u = n¹ × n² / ‖·‖ (eq 8).
-        c0, c1, c2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
-        cn = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        u0, u1, u2 = c0 / cn, c1 / cn, c2 / cn
-        # D = −R / sinθ · (n¹ + n²)/‖n¹ + n²‖ with cosθ = ‖n¹ − n²‖ / 2 (eq 13), on unit normals.
-        an = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-        bn = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
-        a0, a1, a2 = a[0] / an, a[1] / an, a[2] / an
-        b0, b1, b2 = b[0] / bn, b[1] / bn, b[2] / bn
-        d0, d1, d2 = a0 - b0, a1 - b1, a2 - b2
-        cos_t = min(max(np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / 2.0, 0.0), 1.0)
-        sin_t = np.sqrt(1.0 - cos_t**2)
-        s0, s1, s2 = a0 + b0, a1 + b1, a2 + b2
-        sn = np.sqrt(s0 * s0 + s1 * s1 + s2 * s2)
-        f = -(radius_m[i] / sin_t)
-        D0, D1, D2 = f * s0 / sn, f * s1 / sn, f * s2 / sn
-        # h = D × u (eq 12).
-        hv = (D1 * u2 - D2 * u1, D2 * u0 - D0 * u2, D0 * u1 - D1 * u0)
-        uv = (u0, u1, u2)
-        for c in range(3):
-            x, y = uv[c], hv[c]
-            u[i, c] = 0.0 if np.isnan(x) else min(max(x, -big), big)
-            h[i, c] = 0.0 if np.isnan(y) else min(max(y, -big), big)
-    return edges, u, h
-
-
-_KERNELS: dict[str, Any] = {}
+# The compiled kernels (:mod:`jointfree.vision.edge_kernels`), imported with numba on first use.
+_kernels = lazy_module("jointfree.vision.edge_kernels")
 
 
 def _kernel(name: str) -> Any:
-    """The compiled ``_kernel_<name>`` (numba, on first use: importing numba costs ~0.4 s, and
-    ``cache=True`` keeps the machine code across processes). ``error_model="numpy"``: a division by
-    zero gives inf/NaN as in the numpy path, which the checks then refuse."""
-    k = _KERNELS.get(name)
-    if k is None:
-        import numba
+    """The compiled kernel ``edge_kernels.<name>`` (numba's dispatcher: ``.signatures``,
+    ``.py_func``). Every argument is a C-contiguous writable array (:func:`as_f64`, :func:`_as_bool`)
+    or a Python scalar, so that each kernel has one signature per image dtype (:func:`warm_kernels`
+    compiles them, or loads them from numba's cache, before a loop)."""
+    return getattr(_kernels(), name)
 
-        k = _KERNELS[name] = numba.njit(cache=True, error_model="numpy")(globals()["_kernel_" + name])
-    return k
+
+KERNEL_NAMES = (
+    "sites",
+    "maps",
+    "search",
+    "fit_judge",
+    "visible",
+    "limb_pairs",
+    "model_edges",
+    "measurable",
+    "predict",
+    "leg_lines",
+)
+"""Every kernel of :mod:`jointfree.vision.edge_kernels` the tracker calls, for :func:`warm_kernels` and its
+tests (``ransac_line`` and ``refit_line`` are compiled into ``fit_judge``)."""
+
+
+def _as_bool(a: Any) -> np.ndarray:
+    """``a`` as a C-contiguous writable bool array (a read-only mask would compile another variant)."""
+    if type(a) is np.ndarray and a.dtype == np.bool_ and a.flags.carray:
+        return a
+    return np.require(a, np.bool_, ("C", "W"))
 
 
 def _sites_on(ends: np.ndarray, K: int) -> np.ndarray:
     """(m, 2, 2) segment ends → (m, K, 2) K evenly spaced sites (cell centres) along each."""
     t = (np.arange(K) + 0.5) / K
     return np.asarray(ends[:, None, 0] + t[None, :, None] * (ends[:, None, 1] - ends[:, None, 0]))
-
-
-def site_points(normals: Any, extents_xy: Any, K: int) -> np.ndarray:
-    """Where :meth:`EdgeTracker.track` puts its K sites: the extents (m, 2, 2) slid onto the lines
-    (m, 3), normalized coordinates → (m, K, 2)."""
-    n = np.asarray(normals, dtype=float).reshape(-1, 3)
-    ends = np.asarray(extents_xy, dtype=float).reshape(-1, 2, 2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        nn = n / np.linalg.norm(n[:, :2], axis=1, keepdims=True)
-    d = np.einsum("mek,mk->me", ends, nn[:, :2]) + nn[:, None, 2]
-    return _sites_on(ends - d[..., None] * nn[:, None, :2], K)
 
 
 class EdgeTracker:
@@ -1061,7 +334,11 @@ class EdgeTracker:
         # The compiled kernels (same results as the numpy path, which serves distorted cameras,
         # several candidates per site, the parabola sub-pixel fit, and tests comparing both).
         self.use_kernels = True
-        self._pixel_scale = camera.pixel_scale
+        self._pixel_scale = float(camera.pixel_scale)
+        # Writable copies of the (read-only) intrinsics for the kernels: a read-only array is another
+        # numba type, i.e. another compiled variant.
+        self._K = np.array(camera.K, dtype=np.float64)
+        self._K_inv = np.array(camera.K_inv, dtype=np.float64)
         self._limits_of: tuple[EdgeTrackerParams, np.ndarray] | None = None  # (params, their limits)
 
     def _set_steps(self, search_px: int) -> None:
@@ -1107,9 +384,14 @@ class EdgeTracker:
         cam, p = self.camera, self.params
         m, K = normals.shape[0], p.sites_per_edge
         if self._kernels_apply() and extents_xy is not None:
-            ends_in = np.ascontiguousarray(extents_xy, dtype=float).reshape(m, 2, 2)
+            ends_in = as_f64(extents_xy).reshape(m, 2, 2)
             out: tuple[np.ndarray, ...] = _kernel("sites")(
-                np.ascontiguousarray(normals, dtype=float), ends_in, K, cam.K, cam.K_inv, self._bounds
+                normals=as_f64(normals),
+                ends_in=ends_in,
+                n_sites=int(K),
+                kmat=self._K,
+                kinv=self._K_inv,
+                bounds=self._bounds,
             )
             return out
         if extents_xy is None:
@@ -1180,9 +462,9 @@ class EdgeTracker:
         """(m, K) bool: which of :meth:`track`'s sites for ``predicted`` (m, 3) and ``extents_xy``
         (m, 2, 2) (as passed to it) lie inside the image — False for rows without a prediction. For
         :func:`measurable_edges`."""
-        pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
+        pred = as_f64(predicted).reshape(-1, 3)
         m, K = pred.shape[0], self.params.sites_per_edge
-        ext = None if extents_xy is None else np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
+        ext = None if extents_xy is None else as_f64(extents_xy).reshape(m, 2, 2)
         have = np.isfinite(pred).all(axis=1)
         if ext is not None:
             have &= np.isfinite(ext).all(axis=(1, 2))
@@ -1449,11 +731,11 @@ class EdgeTracker:
         (False: known to be hidden, e.g. behind a nearer leg)."""
         img = _check_image(image, self.camera)
         self._frame += 1
-        pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
+        pred = as_f64(predicted).reshape(-1, 3)  # the kernels' layout (read-only inputs included)
         m = pred.shape[0]
         p = self.params
         K, C = p.sites_per_edge, p.candidates_per_site
-        ext = None if extents_xy is None else np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
+        ext = None if extents_xy is None else as_f64(extents_xy).reshape(m, 2, 2)
         have = np.isfinite(pred).all(axis=1)
         if ext is not None:
             have &= np.isfinite(ext).all(axis=(1, 2))
@@ -1643,34 +925,43 @@ class EdgeTracker:
         M = m * K
         okf = ok.reshape(M)
         mx, my = _kernel("maps")(
-            px.reshape(M, 2), nrm.reshape(M, 2), tan.reshape(M, 2), okf, self._steps32, _OFFS32
+            px=px.reshape(M, 2),
+            nrm=nrm.reshape(M, 2),
+            tan=tan.reshape(M, 2),
+            ok=_as_bool(okf),
+            steps32=self._steps32,
+            offs32=_OFFS32,
         )
         raw = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         lim32 = (
-            np.full(m, np.inf, np.float32) if lim is None else np.asarray(lim, dtype=np.float32).reshape(m)
+            np.full(m, np.inf, np.float32)
+            if lim is None
+            else np.require(np.reshape(lim, m), np.float32, ("C", "W"))  # lim may be a broadcast view
         )
         chosen = self._blur_edge
         fresh = chosen is None or chosen.shape != (m,)
         chosen_arr = np.full(m, -1, np.int64) if fresh else np.asarray(chosen, dtype=np.int64)
         assert self._polarity is not None
+        # Keywords: several neighbours share a type (arrays of the same shape, ints, floats) and a
+        # swap would compile and run silently.
         cand_px, cand_ok, sign, b_edge, chose = _kernel("search")(
-            raw,
-            np.ascontiguousarray(self._polarity, dtype=float).reshape(M),
-            okf,
-            lim32,
-            self._steps32,
-            self._n_search,
-            _PAD,
-            float(p.min_contrast),
-            bool(p.smooth_across),
-            float(p.step_px),
-            self._step_UT_kernel,
-            self._grid,
-            chosen_arr,
-            fresh or self._blur_age >= _BLUR_REFRESH,
-            K,
-            px.reshape(M, 2),
-            nrm.reshape(M, 2),
+            raw=raw,
+            pol=as_f64(self._polarity).reshape(M),
+            ok=okf,
+            lim32=lim32,
+            steps32=self._steps32,
+            n_search=int(self._n_search),
+            pad=_PAD,
+            min_contrast=float(p.min_contrast),
+            smooth_across=bool(p.smooth_across),
+            step_px=float(p.step_px),
+            ut_blur=self._step_UT_kernel,
+            grid=self._grid,
+            chosen=chosen_arr,
+            force_choice=bool(fresh or self._blur_age >= _BLUR_REFRESH),
+            n_sites=int(K),
+            px=px.reshape(M, 2),
+            nrm=nrm.reshape(M, 2),
         )
         if chose:
             self._blur_edge, self._blur_age = b_edge, 0
@@ -1678,20 +969,20 @@ class EdgeTracker:
             self._blur_age += 1
         rand = self._rng.random((m, 2 * p.ransac_hypotheses))
         out = _kernel("fit_judge")(
-            cand_px.reshape(m, K, 2),
-            cand_ok.reshape(m, K),
-            np.ascontiguousarray(pred_safe, dtype=float),
-            self.camera.K_inv,
-            self._pixel_scale,
-            rand,
-            xy_sites,
-            ok_image,
-            ok,
-            have,
-            float(p.inlier_px),
-            float(p.min_inlier_px),
-            self._judge_limits(),
-            sign.reshape(m, K),
+            cand_px=cand_px.reshape(m, K, 2),
+            cand_ok=cand_ok.reshape(m, K),
+            pred=as_f64(pred_safe),
+            kinv=self._K_inv,
+            scale=self._pixel_scale,
+            rand=rand,
+            xy_sites=xy_sites,
+            ok_image=_as_bool(ok_image),
+            ok_visible=_as_bool(ok),
+            have=_as_bool(have),
+            thr=float(p.inlier_px),
+            min_inlier_px=float(p.min_inlier_px),
+            limits=self._judge_limits(),
+            sign=sign.reshape(m, K),
         )
         normals, valid, n_sites, n_in, ratio, resid, jump, fitted, extent_ratio, inlier, polarity = out
         reasons = self._reasons(valid, have, n_sites, fitted, n_in, ratio, extent_ratio, resid, jump)
@@ -1780,10 +1071,10 @@ class EdgeTracker:
         an edge found on the silhouette of a nearer leg is still masked there.
         """
         img = _check_image(image, self.camera)
-        pred = np.asarray(predicted, dtype=float).reshape(-1, 3)
+        pred = as_f64(predicted).reshape(-1, 3)
         m = pred.shape[0]
         lost_mask = np.ones(m, bool) if lost is None else np.asarray(lost, dtype=bool).reshape(m)
-        ext_all = None if extents_xy is None else np.asarray(extents_xy, dtype=float).reshape(m, 2, 2)
+        ext_all = None if extents_xy is None else as_f64(extents_xy).reshape(m, 2, 2)
         # Back-off: an edge that LSD failed to re-acquire less than ``reacquire_every`` frames ago (e.g.
         # one that stays hidden) is only tracked from its prediction this time. LSD runs on a box
         # around the due edges' predicted extents, not on the whole frame.
@@ -1855,108 +1146,11 @@ class EdgeTracker:
         return res
 
 
-@dataclass(frozen=True)
-class _SiteGeometry:
-    """What the occlusion tests need of n legs' 2·K sites per leg (limb 1's K sites, then limb 2's).
-
-    Attributes:
-        edges: (n, 2, 3) limb normals (camera frame) the sites lie on.
-        segments: (n, 2, 3) leg axis segments, camera frame, m.
-        xy: (n, 2K, 2) the sites, normalized coordinates (:func:`site_points`).
-        z_m: (n, 2K) depth of each site's own leg there, m (interpolated along the axis, trim included).
-        margin: how far outside an occluder's outline a site still counts as hidden, normalized
-            units (the step window and a bit: the search reads that far across the edge).
-    """
-
-    edges: np.ndarray
-    segments: np.ndarray
-    xy: np.ndarray
-    z_m: np.ndarray
-    margin: float
-
-
-def _site_geometry(
-    camera: CameraModel,
-    edges: np.ndarray,
-    extents: np.ndarray,
-    segments: np.ndarray,
-    trim: float,
-    K: int,
-) -> _SiteGeometry:
-    """The sites of ``edges`` (n, 2, 3) over ``extents`` (n, 2, 2, 2), with their legs' depths from
-    ``segments`` (n, 2, 3)."""
-    n = edges.shape[0]
-    xy = site_points(edges.reshape(-1, 3), extents.reshape(-1, 2, 2), K).reshape(n, 2 * K, 2)
-    # Where along its own leg axis (0 … 1, trim included) each site of the leg's two edges sits.
-    t_site = np.tile(trim + (1.0 - 2.0 * trim) * ((np.arange(K) + 0.5) / K), 2)
-    z0, dz = segments[:, 0, 2:3], segments[:, 1, 2:3] - segments[:, 0, 2:3]
-    return _SiteGeometry(edges, segments, xy, z0 + t_site[None, :] * dz, (_WIN + 2) / camera.pixel_scale)
-
-
-def _legs_hide(g: _SiteGeometry) -> np.ndarray:
-    """(n·2, K) sites not hidden behind a nearer leg (paper 001 §8: a leg in front hides the one
-    behind). A site is hidden when it lies inside another leg's predicted silhouette grown by the
-    margin, within that leg's length, and that leg is nearer there."""
-    n = g.edges.shape[0]
-    seg = g.segments
-    with np.errstate(invalid="ignore", divide="ignore"):
-        L = g.edges / np.linalg.norm(g.edges[..., :2], axis=-1, keepdims=True)  # (n, 2, 3)
-        a = seg[:, 0, :2] / seg[:, 0, 2:3]  # axis ends, normalized (n, 2)
-        b = seg[:, 1, :2] / seg[:, 1, 2:3]
-    ab = b - a
-    ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-    z0, dz = seg[:, 0, 2], seg[:, 1, 2] - seg[:, 0, 2]
-    # All pairs at once, one product: site s of leg i against leg j's two limbs and its axis,
-    # laid out (i·s, [limb 1 | limb 2 | axis] × j).
-    W = np.concatenate([L[:, 0, :2], L[:, 1, :2], ab / ab2[:, None]], axis=0).T  # (2, 3n)
-    off = np.concatenate([L[:, 0, 2], L[:, 1, 2], -np.sum(a * ab, axis=1) / ab2])  # (3n,)
-    q = (g.xy.reshape(-1, 2) @ W + off).reshape(n, -1, 3, n)
-    s1, s2, t = q[:, :, 0], q[:, :, 1], q[:, :, 2]  # (i, s, j)
-    inside = (s1 < g.margin) & (s2 < g.margin) & (t > -0.05) & (t < 1.05)
-    z_j = z0 + np.clip(t, 0.0, 1.0) * dz
-    nearer = inside & (z_j < g.z_m[:, :, None])
-    nearer[np.arange(n), :, np.arange(n)] = False  # a leg does not hide itself
-    return ~nearer.any(axis=2).reshape(n * 2, -1)
-
-
-def _polygons_hide(g: _SiteGeometry, polygons: Any) -> np.ndarray:
-    """(n·2, K) sites that fall inside one of the planar convex ``polygons`` (camera frame; grown by
-    the margin) where the polygon is nearer than the leg."""
-    n = g.edges.shape[0]
-    flat = g.xy.reshape(-1, 2)
-    z_leg = g.z_m.reshape(-1)
-    hidden = np.zeros(len(flat), bool)
-    for poly in polygons:
-        V = np.asarray(poly, dtype=float).reshape(-1, 3)
-        if len(V) < 3 or not (V[:, 2] > 1e-6).all():
-            continue
-        v2 = V[:, :2] / V[:, 2:3]
-        hull = cv2.convexHull(v2.astype(np.float32)).reshape(-1, 2).astype(float)
-        if len(hull) < 3:
-            continue
-        # Inside the hull grown by the margin: on the inner side of every edge. cv2.convexHull
-        # returns the vertices in order; the sign of the area tells which way round.
-        e = np.roll(hull, -1, axis=0) - hull
-        area2 = float(np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1]))
-        nrm = np.stack([e[:, 1], -e[:, 0]], axis=1) * (1.0 if area2 > 0 else -1.0)  # outward normals
-        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-        inside = ((flat @ nrm.T - np.sum(nrm * hull, axis=1)) < g.margin).all(axis=1)
-        # Depth of the polygon's plane along each site's ray (x, y, 1).
-        e1, e2 = V[1] - V[0], V[2] - V[0]
-        pn = np.array(
-            [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]]
-        )
-        with np.errstate(invalid="ignore", divide="ignore"):
-            z_poly = (pn @ V[0]) / (flat @ pn[:2] + pn[2])
-        hidden |= inside & (z_poly > 0) & (z_poly < z_leg)
-    return hidden.reshape(n * 2, -1)
-
-
 def _polygon_arrays(polygons: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The planar convex ``polygons`` ((k, 3) vertices each, camera frame) as :func:`_kernel_visible`
+    """The planar convex ``polygons`` ((k, 3) vertices each, camera frame) as :func:`edge_kernels.visible`
     takes them: hulls (h, 2) in normalized coordinates (``cv2.convexHull``, in order), hull_start
     (p + 1,), planes (p, 4) = (pn, pn·V₀). Polygons not wholly in front of the camera, or degenerate,
-    are left out (as :func:`_polygons_hide` does)."""
+    are left out."""
     hulls: list[np.ndarray] = []
     planes: list[list[float]] = []
     starts = [0]
@@ -1988,14 +1182,14 @@ def _hidden_kernel(
     K: int,
     polygons: Any,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(n·2, K) not hidden by a nearer leg, (n·2, K) hidden by one of ``polygons``: :func:`_legs_hide`
-    and :func:`_polygons_hide` of :func:`_site_geometry`, compiled (:func:`_kernel_visible`)."""
+    """(n·2, K) not hidden by a nearer leg, (n·2, K) hidden by one of ``polygons``, for the sites of
+    ``edges`` over ``extents`` with their legs' depths from ``segments`` (:func:`edge_kernels.visible`)."""
     n = edges.shape[0]
     hulls, starts, planes = _polygon_arrays(polygons)
     out: tuple[np.ndarray, np.ndarray] = _kernel("visible")(
-        np.ascontiguousarray(edges, dtype=float).reshape(n, 2, 3),
-        np.ascontiguousarray(extents, dtype=float).reshape(n, 2, 2, 2),
-        np.ascontiguousarray(segments, dtype=float).reshape(n, 2, 3),
+        as_f64(edges).reshape(n, 2, 3),
+        as_f64(extents).reshape(n, 2, 2, 2),
+        as_f64(segments).reshape(n, 2, 3),
         int(K),
         float(trim),
         (_WIN + 2) / camera.pixel_scale,
@@ -2010,9 +1204,11 @@ def model_limb_edges(segments_cam: Any, radius_m: Any) -> tuple[np.ndarray, np.n
     """Model limb edges of cylinders from their axis segments (n, 2, 3) (camera frame, m) and radii
     (scalar or (n,)): the normals (n, 2, 3) of :func:`lines.limb_normals` and the normalized image
     extents (n, 2 edges, 2 ends, 2) of the untrimmed limb segments (:func:`lines.limb_segments`
-    divided by their depth), in one compiled pass (NaN for a leg that contains the camera centre)."""
-    seg = np.ascontiguousarray(segments_cam, dtype=float).reshape(-1, 2, 3)
-    R = np.ascontiguousarray(np.broadcast_to(np.asarray(radius_m, dtype=float), (seg.shape[0],)))
+    divided by their depth), in one compiled pass. NaN normals for a leg that contains the camera
+    centre; NaN extents for limb ends at or behind the camera (depth ≤ 1e-6 m), as
+    :meth:`LegEdgeTracker.predict_from_segments`."""
+    seg = as_f64(segments_cam).reshape(-1, 2, 3)
+    R = as_f64(np.broadcast_to(np.asarray(radius_m, dtype=float), (seg.shape[0],)))
     out: tuple[np.ndarray, np.ndarray] = _kernel("model_edges")(seg, R)
     return out
 
@@ -2021,9 +1217,9 @@ def predict_edges(last: Any, last_valid: Any, model: Any) -> np.ndarray:
     """The prediction of n legs' edges (n, 2, 3): the last measurement ``last`` where ``last_valid``
     (n, 2), oriented like the ``model`` edges (:func:`lines.align_sign`), the model elsewhere."""
     out: np.ndarray = _kernel("predict")(
-        np.ascontiguousarray(last, dtype=float),
-        np.ascontiguousarray(last_valid, dtype=bool),
-        np.ascontiguousarray(model, dtype=float),
+        as_f64(last),
+        _as_bool(last_valid),
+        as_f64(model),
     )
     return out
 
@@ -2032,11 +1228,9 @@ def leg_lines(normals: Any, valid: Any, radius_m: Any) -> tuple[np.ndarray, np.n
     """A Measurement's leg features from tracked edges (n, 2, 3) and their flags (n, 2): the edges
     with zeros where lost, and the axis direction u and moment h (n, 3) of each leg with both edges
     (:func:`lines.lines_from_edges`, non-finite values as ``np.nan_to_num``), zeros for the others."""
-    nv = np.ascontiguousarray(normals, dtype=float)
-    R = np.ascontiguousarray(np.broadcast_to(np.asarray(radius_m, dtype=float), (nv.shape[0],)))
-    out: tuple[np.ndarray, np.ndarray, np.ndarray] = _kernel("leg_lines")(
-        nv, np.ascontiguousarray(valid, dtype=bool), R
-    )
+    nv = as_f64(normals)
+    R = as_f64(np.broadcast_to(np.asarray(radius_m, dtype=float), (nv.shape[0],)))
+    out: tuple[np.ndarray, np.ndarray, np.ndarray] = _kernel("leg_lines")(nv, _as_bool(valid), R)
     return out
 
 
@@ -2205,13 +1399,13 @@ class LegEdgeTracker:
         something else) and both are declared lost: a leg is never reported from a wrong pair."""
         n = pred.shape[0]
         # The middle of each limb's extent slid onto the measured (resp. predicted) line j, then its
-        # signed distance to the other limb k = 1 − j, px (compiled: :func:`_kernel_limb_pairs`).
+        # signed distance to the other limb k = 1 − j, px (compiled: :func:`edge_kernels.limb_pairs`).
         seps, pseps, bad = _kernel("limb_pairs")(
-            np.ascontiguousarray(res.normals, dtype=float).reshape(n, 2, 3),
-            np.ascontiguousarray(res.valid, dtype=bool).reshape(n, 2),
-            np.ascontiguousarray(pred, dtype=float),
-            np.ascontiguousarray(ext, dtype=float),
-            self.camera.pixel_scale,
+            as_f64(res.normals).reshape(n, 2, 3),
+            _as_bool(res.valid).reshape(n, 2),
+            as_f64(pred),
+            as_f64(ext),
+            float(self.camera.pixel_scale),
         )
         for r in np.flatnonzero(bad):
             i = int(r)
@@ -2366,22 +1560,20 @@ class LegEdgeTracker:
         self._edges = np.where(valid[..., None], edges, self._edges)
         self._confirmed = valid.copy()
         both = np.asarray(valid.all(axis=1), dtype=bool)
-        u = np.full((n, 3), np.nan)
-        h = np.full((n, 3), np.nan)
-        if both.any():
-            R = np.broadcast_to(self.radius_m, (n,))[both]
-            u[both], h[both] = lines_from_edges(edges[both], R)
-            # Orientation: eq 8 gives u from n¹ × n²; keep it (the edges carry the model's orientation).
+        # The features as the loop's vision makes them (:func:`leg_lines`, lines.lines_from_edges of
+        # the legs with both edges; orientation: eq 8 gives u from n¹ × n², the edges carry the
+        # model's). Lost features hold zeros (the project's convention: a NaN must never reach a law)
+        # and are flagged invalid; a zero normal is not a unit vector, so it cannot pass for a
+        # measurement.
+        feat_edges, u, h = leg_lines(edges, valid, self.radius_m)
         q = res.quality("edge")
         q["legs_lost"] = float(np.count_nonzero(~both))
-        # Lost features hold zeros (the project's convention: a NaN must never reach a law) and are
-        # flagged invalid; a zero normal is not a unit vector, so it cannot pass for a measurement.
         return Measurement(
             timestamp_s=float(timestamp_s),
-            edges=np.where(valid[..., None], edges, 0.0),
+            edges=feat_edges,
             edge_valid=valid,
-            directions=np.where(both[:, None], u, 0.0),
-            moments=np.where(both[:, None], h, 0.0),
+            directions=u,
+            moments=h,
             quality=q,
         )
 
@@ -2421,3 +1613,39 @@ def extrapolate_normals(n_older: Any, n_last: Any) -> np.ndarray:
     bad = ~np.all(np.isfinite(out), axis=1) | ~np.all(np.isfinite(a), axis=1)
     out[bad] = b[bad]
     return out
+
+
+def warm_kernels(camera: CameraModel, n_legs: int) -> None:
+    """Compile (or load from numba's on-disk cache) every kernel of this module with the exact argument
+    types of the loop's vision (:class:`jointfree.control.runner.RenderedLegVision`): a uint8 image,
+    writable float64 arrays and bool masks (the call sites normalize their inputs with :func:`as_f64`
+    and :func:`_as_bool`), the tracker's writable copies of the camera's K and K⁻¹.
+
+    Call it before the drives are enabled: a kernel compiled inside the first control cycle costs
+    0.1 s with a warm cache and ~14 s with a cold one (a new machine, any edit of this file) — far
+    beyond a drive's heartbeat timeout. Runs each public entry point once on ``n_legs`` synthetic
+    legs (0.5 m in front of the camera) and a blank ``camera``-sized image; the results are discarded.
+    The tracking kernels (sites, maps, search, fit) are only warmed where :meth:`EdgeTracker.track`
+    uses them (a camera without distortion).
+    """
+    n = max(int(n_legs), 1)
+    radius_m = np.full(n, 0.005)
+    x_m = np.linspace(-0.05, 0.05, n)
+    seg_cam = np.zeros((n, 2, 3))
+    seg_cam[:, 0, 0] = seg_cam[:, 1, 0] = x_m
+    seg_cam[:, 0, 1], seg_cam[:, 1, 1] = -0.05, 0.05
+    seg_cam[:, :, 2] = 0.5
+    edges, extents = model_limb_edges(seg_cam, radius_m)
+    valid = np.ones((n, 2), bool)
+    pred = predict_edges(edges, valid, edges)
+    plate_cam = np.array([[-0.05, -0.05, 0.4], [0.05, -0.05, 0.4], [0.0, 0.05, 0.4]])
+    mask = visible_site_mask(camera, seg_cam, pred, extents, occluders_cam=[plate_cam])
+    legs = LegEdgeTracker(camera, radius_m)
+    tracker = legs.tracker
+    flat_pred, flat_ext = pred.reshape(-1, 3), extents.reshape(-1, 2, 2)
+    measurable_edges(mask, tracker.params, tracker.sites_in_image(flat_pred, flat_ext))
+    image = np.full((camera.height, camera.width), 128, np.uint8)
+    res = tracker.track(image, flat_pred, flat_ext, limit_px=3.0, site_mask=mask)
+    tracker.reset()  # the blank image taught it nothing
+    legs.check(res, pred, extents, valid)
+    leg_lines(res.normals.reshape(n, 2, 3), res.valid.reshape(n, 2), radius_m)
