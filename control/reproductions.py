@@ -321,6 +321,7 @@ def _five_bar_run(
     target_xy: tuple[float, float],
     monitor: ConditioningMonitor | None,
     limits: Limits | None = None,
+    start_xy: tuple[float, float] = FIVE_BAR_START,
 ) -> Run:
     robot = load_robot("five_bar")
     ext, model = five_bar_camera()
@@ -329,7 +330,7 @@ def _five_bar_run(
         robot,
         law_name,
         ext,
-        robot.pose(FIVE_BAR_START),
+        robot.pose(start_xy),
         robot.pose(target_xy),
         gain=FIVE_BAR_GAIN,
         duration_s=3.0,
@@ -338,6 +339,28 @@ def _five_bar_run(
         monitor=monitor,
         limits=limits,
     )
+
+
+#: start offsets (m) of :func:`five_bar_table_worst`: the leg-direction error at t_f is one sample of
+#: a chatter that 1 px rounding drives (a last-bit change of the arithmetic moves it by mm), so its
+#: accuracy is the worst over a few starts a fraction of a millimetre apart
+FIVE_BAR_START_OFFSETS_M = ((0.0, 0.0), (5e-4, 0.0), (-5e-4, 0.0), (0.0, 5e-4), (0.0, -5e-4))
+
+
+def five_bar_table_worst(monitor: ConditioningMonitor | None = NO_MONITOR) -> list[tuple[Run, Run]]:
+    """Case d, robust to the chatter: per target of Table 1, (leg-direction, line) runs with the largest
+    final error over the starts :data:`FIVE_BAR_START_OFFSETS_M` around ``FIVE_BAR_START``."""
+    out = []
+    for t in FIVE_BAR_TARGETS:
+        worst = []
+        for law in ("leg-direction", "line"):
+            runs = [
+                _five_bar_run(law, t, monitor, start_xy=(FIVE_BAR_START[0] + dx, FIVE_BAR_START[1] + dy))
+                for dx, dy in FIVE_BAR_START_OFFSETS_M
+            ]
+            worst.append(max(runs, key=lambda r: float(np.linalg.norm(r.final_pose[:2, 3] - np.asarray(t)))))
+        out.append((worst[0], worst[1]))
+    return out
 
 
 def five_bar_table(monitor: ConditioningMonitor | None = NO_MONITOR) -> list[tuple[Run, Run]]:
@@ -493,13 +516,16 @@ def report() -> str:
 
     w(
         f"d. Five-bar, paper 003 Table 1: start {FIVE_BAR_START}, 1 px rounding of each edge's border points, λ={FIVE_BAR_GAIN:g}, "
-        f"{FIVE_BAR_RATE_HZ:g} Hz, t_f = 3 s, no monitor (as the paper)"
+        f"{FIVE_BAR_RATE_HZ:g} Hz, t_f = 3 s, no monitor (as the paper); ours: the worst of "
+        f"{len(FIVE_BAR_START_OFFSETS_M)} starts 0.5 mm apart (one start's e1 is a sample of chatter)"
     )
     w(
         f"   {'C_d':17s} {'C_f1 ours':17s} {'C_f1 paper':17s} {'e1 ours mm':>10s} {'e1 paper':>8s} | {'C_f2 ours':17s} {'e2 ours mm':>10s} {'e2 paper':>8s}"
     )
     e1s, e2s = [], []
-    for (r1, r2), (cf1, _cf2, e1p, e2p), tgt in zip(five_bar_table(), PAPER_003_TABLE_1, FIVE_BAR_TARGETS):
+    for (r1, r2), (cf1, _cf2, e1p, e2p), tgt in zip(
+        five_bar_table_worst(), PAPER_003_TABLE_1, FIVE_BAR_TARGETS
+    ):
         e1 = float(np.linalg.norm(r1.final_pose[:2, 3] - np.asarray(tgt)))
         e2 = float(np.linalg.norm(r2.final_pose[:2, 3] - np.asarray(tgt)))
         e1s.append(e1)

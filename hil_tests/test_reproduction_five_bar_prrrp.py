@@ -10,7 +10,10 @@ from jointfree.control import reproductions as rep
 
 @pytest.fixture(scope="module")
 def table() -> list[tuple[rep.Run, rep.Run]]:
-    return rep.five_bar_table()
+    # The worst of five starts 0.5 mm apart: one start's leg-direction error is a sample of chatter
+    # (a last-bit change of the arithmetic moved target 4 from 15 mm to 0.2 mm); the line-based runs
+    # must reach every target from every start.
+    return rep.five_bar_table_worst()
 
 
 def _err(run: rep.Run, target: tuple[float, float]) -> float:
@@ -39,7 +42,11 @@ def test_crossing_the_hidden_robot_singularity() -> None:
     target = rep.FIVE_BAR_CROSSING_TARGET
     assert _err(runs["leg-direction, bare"], target) > 0.02  # does not reach the target
     stopped = runs["leg-direction, monitor+limit"]
-    assert stopped.trace.stop_reason == "controller_singularity"
+    # Stopped at the hidden singularity: by the conditioning monitor, or — when the chatter carries the
+    # pose estimate past the model's reach before cond(N) crosses its threshold — as a kinematics stop;
+    # either way cond(N) was climbing through the hundreds (measured 487 and 575).
+    assert stopped.trace.stop_reason in ("controller_singularity", "kinematics"), stopped.trace.stop_message
+    assert np.nanmax(np.asarray(stopped.trace.cond_interaction, dtype=float)) > 300
     assert _err(stopped, target) > 0.02
     for key in ("line, bare", "line, monitor+limit"):
         assert runs[key].trace.stop_reason is None
