@@ -235,24 +235,90 @@ def _refine_corners(img: np.ndarray, corners: Any, cols: int, rows: int) -> np.n
     return np.asarray(corners, dtype=float).reshape(-1, 2)
 
 
+def _bilinear(img: np.ndarray, pts: np.ndarray) -> np.ndarray | None:
+    """Grey levels of ``img`` (H, W) at sub-pixel points ``pts`` (..., 2) (x, y) px, bilinear; shape
+    ``pts.shape[:-1]``. None when a point is not finite or not inside the image (pixel centres)."""
+    h, w = img.shape
+    x, y = pts[..., 0], pts[..., 1]
+    if not (
+        np.all(np.isfinite(pts)) and x.min() >= 0 and y.min() >= 0 and x.max() <= w - 1 and y.max() <= h - 1
+    ):
+        return None
+    x0 = np.minimum(np.floor(x).astype(np.intp), w - 2)
+    y0 = np.minimum(np.floor(y).astype(np.intp), h - 2)
+    fx, fy = x - x0, y - y0
+    # Index first, then convert: only the few samples, not the whole image, become float.
+    top = img[y0, x0] * (1.0 - fx) + img[y0, x0 + 1] * fx
+    bottom = img[y0 + 1, x0] * (1.0 - fx) + img[y0 + 1, x0 + 1] * fx
+    return np.asarray(top * (1.0 - fy) + bottom * fy)
+
+
+@functools.lru_cache(maxsize=32)
+def _ring_tables(rows: int, cols: int) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """Index tables of :meth:`ChessboardTracker._ring_and_corners_agree` for ``rows`` × ``cols`` inner
+    corners, over the (rows+1)×(cols+1) printed squares listed row by row: the ring — (square,
+    neighbour before, neighbour after, parity ±1, side 0–3: top, bottom, left, right) for every ring
+    square but a side's two ends — and per corner (i, j) in corner order the parity (−1)^(i+j) of its
+    up-left square."""
+    w = cols + 1
+    sq, before, after, parity, side = [], [], [], [], []
+    lines = (
+        [(0, j) for j in range(w)],
+        [(rows, j) for j in range(w)],
+        [(i, 0) for i in range(rows + 1)],
+        [(i, cols) for i in range(rows + 1)],
+    )
+    for n, line in enumerate(lines):
+        for m in range(1, len(line) - 1):
+            (i, j), (ib, jb), (ia, ja) = line[m], line[m - 1], line[m + 1]
+            sq.append(i * w + j)
+            before.append(ib * w + jb)
+            after.append(ia * w + ja)
+            parity.append(1.0 if (i + j) % 2 == 0 else -1.0)
+            side.append(n)
+    ring = (np.array(sq), np.array(before), np.array(after), np.array(parity), np.array(side))
+    ci, cj = np.divmod(np.arange(rows * cols), cols)
+    return ring, np.where((ci + cj) % 2 == 0, 1.0, -1.0)
+
+
 class ChessboardTracker:
     """Chessboard detection along an image sequence, cheapest first:
 
     1. **refinement** (``refine``): the previous frame's corners moved on by their last frame-to-frame
-       motion (constant velocity) are refined by ``cornerSubPix`` on this frame directly — no detection
-       — and kept only if they still are the board: every corner moved less than ``max_step`` of the
-       corner spacing from its prediction (a corner that jumped to a neighbouring saddle moved about a
-       spacing), and the squares between them alternate dark and light as the board's do (at least
-       ``min_contrast_dn`` apart, on 90 % of the inner squares: not a texture, not a flat wall) with
-       the phase the board had in the last frame (a grid one square off along a row or a column has
-       the other phase);
+       motion (constant velocity, scaled by the ratio of the frame intervals when timestamps are given;
+       only while the corners were tracked — after a full-frame detection the prediction is the last
+       corners) are refined by ``cornerSubPix`` on this frame directly — no detection — and kept only
+       if they still are the board, every one of these holding:
+
+       * every corner moved less than ``max_step`` of the corner spacing from its prediction (a corner
+         that jumped to a neighbouring saddle moved about a spacing);
+       * the inner squares alternate dark and light (at least ``min_contrast_dn`` / 2 from their
+         neighbours' mean, on 90 % of them: not a texture, not a flat wall) with the phase the board
+         had in the last frame (a grid one square off along a row or a column has the other phase);
+       * the **ring** of printed squares just outside the corner grid (the board's outermost squares:
+         (cols+1)×(rows+1) squares are printed, the inner corners see (cols−1)×(rows−1) of them;
+         sampled a quarter square outside the grid) alternates with that phase on at least half of
+         each of its four sides. A grid shifted by a whole number of squares with the same phase
+         (diagonally, or two along a row) has one side of its ring on the white margin, not
+         alternating. (A print without whole outer squares beyond the inner corners is refused —
+         detected every frame, never refined wrongly);
+       * at **every corner** the four quadrants (sampled half-way to the four adjacent squares'
+         centres) alternate with that phase, the lighter pair at least ``min_contrast_dn`` / 2 above
+         the darker: a corner covered by something (a leg over the plate) has no saddle for
+         ``cornerSubPix`` to find, and its refined position would be a guess — the detection decides;
+       * every sample lies inside the image.
     2. **region of interest**: ``findChessboardCorners`` on a crop around the previous corners (on a 2×
        enlarged crop when the squares are small — a full detection, so a board found there is as
        checked as one found in the whole frame);
     3. **the whole image** (:func:`detect_chessboard`) when both fail.
 
-    The corner order is kept from frame to frame (the detector may list a board from either end).
-    Corners are refined with ``cornerSubPix`` on the full image, same window, every way.
+    The corner order is kept from frame to frame (the detector may list a board from either end): a
+    detection in the region of interest takes the order that moved least from the previous corners. A
+    detection in the whole image (3, the previous corners lost or refused) is not tracked: for a board
+    with ``cols + rows`` odd the squares' phase fixes its order absolutely (the reversed list has the
+    other phase) and a detection whose phase is not the print's (``first_square_black``) is reversed;
+    otherwise (or ``first_square_black=None``) the order nearer to the previous corners is taken. Corners are refined with
+    ``cornerSubPix`` on the full image, same window, every way.
 
     Args:
         cols, rows: inner corners (OpenCV ``patternSize``).
@@ -261,13 +327,21 @@ class ChessboardTracker:
         refine: try step 1 (False: detection in the region of interest every frame).
         max_step: step 1's bound on a corner's correction, as a fraction of the corner spacing.
         min_contrast_dn: step 1's least difference between neighbouring squares, grey levels.
+        first_square_black: the printed square diagonally outside corner 0 (the print's first square,
+            pattern-frame corner (−x, −y)) is black — as :class:`~jointfree.vision.camera_setup.PatternSpec`
+            and the renderer print it; None: unknown (the order then follows the previous frame only).
 
     Attributes:
         last: (cols·rows, 2) px, the previous frame's corners (None: none, the next frame is searched
             whole).
-        lost: the last frame's board was not found (by any of the three).
+        lost: the last frame's board was not found (by any of the three), or its pose was refused
+            (:func:`estimate_pose` resets the tracker then).
         roi_hits: frames found around the previous corners (step 1 or 2); refine_hits: by step 1.
     """
+
+    # A prediction is scaled by at most this ratio of frame intervals (a few dropped frames); beyond,
+    # the motion is too uncertain to extrapolate and the refinement's step check would refuse anyway.
+    _MAX_DT_RATIO = 4.0
 
     def __init__(
         self,
@@ -278,19 +352,28 @@ class ChessboardTracker:
         refine: bool = True,
         max_step: float = 0.3,
         min_contrast_dn: float = 20.0,
+        first_square_black: bool | None = True,
     ) -> None:
         self.cols, self.rows = int(cols), int(rows)
         self.grow = float(grow)
         self.refine = bool(refine)
         self.max_step = float(max_step)
         self.min_contrast_dn = float(min_contrast_dn)
+        # The print's phase in _squares' sign convention (+1: the squares of even i + j are the light
+        # ones), or 0 when it does not fix the corner order (cols + rows even) or is unknown.
+        odd = (self.cols + self.rows) % 2 == 1
+        self._print_phase = (
+            0.0 if first_square_black is None or not odd else (-1.0 if first_square_black else 1.0)
+        )
         self.last: np.ndarray | None = None
         self.lost = False
         self.roi_hits = 0
         self.refine_hits = 0
-        # The corners' last frame-to-frame motion (cols·rows, 2) px, and the corners it led to (the
-        # motion is used only while ``last`` is still those corners).
-        self._motion: tuple[np.ndarray, np.ndarray] | None = None
+        # The corners' last frame-to-frame motion (cols·rows, 2) px, the corners it led to (the motion
+        # is used only while ``last`` is still those corners) and the frame interval it took, s (None:
+        # no timestamps).
+        self._motion: tuple[np.ndarray, np.ndarray, float | None] | None = None
+        self._last_t: float | None = None
         # The phase of the squares' dark/light alternation in corner order (see _squares), of ``last``.
         self._phase = 0.0
 
@@ -298,37 +381,66 @@ class ChessboardTracker:
         """Forget the previous corners (the next frame is searched whole)."""
         self.last = None
         self._motion = None
+        self._last_t = None
         self._phase = 0.0
 
-    def detect(self, image: Any) -> np.ndarray | None:
-        """Inner corners (cols·rows, 2), px, or None when the board is not found."""
+    def detect(self, image: Any, timestamp_s: float | None = None) -> np.ndarray | None:
+        """Inner corners (cols·rows, 2), px, or None when the board is not found. ``timestamp_s``: the
+        frame's time, s (scales the constant-velocity prediction to the frame interval)."""
         img = _grey(image)
         prev = self.last
+        t = None if timestamp_s is None else float(timestamp_s)
         pts = None
-        refined = False
+        tracked = False  # found from the previous corners (step 1 or 2), so their motion means something
         if prev is not None:
-            pts = self._refine_prediction(img, prev) if self.refine else None
-            refined = pts is not None
-            if refined:
+            pts = self._refine_prediction(img, prev, t) if self.refine else None
+            if pts is not None:
                 self.refine_hits += 1
             else:
-                pts = self._detect_roi(img)
+                pts = self._detect_roi(img)  # in the order nearer to ``prev`` (tracked from it)
+                if pts is not None:
+                    self._phase, _ = self._squares(img, pts)
+            tracked = pts is not None
         if pts is None:
             pts = detect_chessboard(img, self.cols, self.rows)
+            if pts is not None:
+                pts = self._oriented(img, pts, prev)
+                self._phase, _ = self._squares(img, pts)  # a detection: the phase its corner order gives
         else:
             self.roi_hits += 1
-        if pts is not None and not refined:
-            self._phase, _ = self._squares(img, pts)  # a detection: the phase its corner order gives
-        self._motion = (pts - prev, pts) if pts is not None and prev is not None else None
+        dt = None if t is None or self._last_t is None else t - self._last_t
+        self._motion = (pts - prev, pts, dt) if tracked and pts is not None and prev is not None else None
         self.last = pts
+        self._last_t = t if pts is not None else None
         self.lost = pts is None
         return pts
 
-    def _refine_prediction(self, img: np.ndarray, prev: np.ndarray) -> np.ndarray | None:
+    def _oriented(self, img: np.ndarray, pts: np.ndarray, prev: np.ndarray | None) -> np.ndarray:
+        """A detection's corners in the print's order (see the class): reversed when their phase is the
+        print's opposite; without a print phase, the order nearer to ``prev``."""
+        if self._print_phase != 0.0:
+            phase, _ = self._squares(img, pts)
+            return pts[::-1].copy() if phase == -self._print_phase else pts
+        if prev is not None and np.sum((pts[::-1] - prev) ** 2) < np.sum((pts - prev) ** 2):
+            return pts[::-1].copy()
+        return pts
+
+    def _prediction(self, prev: np.ndarray, t: float | None) -> np.ndarray:
+        """Where the corners ``prev`` should be at ``t``: moved on by their last motion, scaled by the
+        ratio of this frame interval to that motion's (1 without timestamps)."""
+        if self._motion is None or self._motion[1] is not prev:
+            return prev
+        motion, _, dt_prev = self._motion
+        scale = 1.0
+        if t is not None and self._last_t is not None and dt_prev is not None and dt_prev > 0.0:
+            scale = float(np.clip((t - self._last_t) / dt_prev, 0.0, self._MAX_DT_RATIO))
+        return prev + scale * motion
+
+    def _refine_prediction(
+        self, img: np.ndarray, prev: np.ndarray, t: float | None = None
+    ) -> np.ndarray | None:
         """Step 1: cornerSubPix from the constant-velocity prediction, checked (see the class)."""
-        pred = prev
-        if self._motion is not None and self._motion[1] is prev:
-            pred = prev + self._motion[0]
+        pred = self._prediction(prev, t)
         h, w = img.shape
         spacing = _grid_spacing(pred, self.cols, self.rows)
         half = _subpix_half(spacing)
@@ -352,7 +464,66 @@ class ChessboardTracker:
         phase, good = self._squares(img, pts)
         if phase == 0.0 or phase != self._phase or good < 0.9:
             return None
+        if not self._ring_and_corners_agree(img, pts, phase):
+            return None
         return pts
+
+    def _ring_and_corners_agree(self, img: np.ndarray, pts: np.ndarray, phase: float) -> bool:
+        """The ring and per-corner checks of step 1 (see the class) for corners ``pts`` (cols·rows, 2)
+        px and the tracked ``phase`` (±1). False at any doubt (a sample off the image)."""
+        R, C = self.rows, self.cols
+        g = pts.reshape(R, C, 2)
+        # The corner grid extended by one corner on each side (linear extrapolation: exact for an
+        # affine view, ≪ a square off for the perspectives a board is tracked in).
+        e = np.empty((R + 2, C + 2, 2))
+        e[1:-1, 1:-1] = g
+        e[0, 1:-1] = 2.0 * g[0] - g[1]
+        e[-1, 1:-1] = 2.0 * g[-1] - g[-2]
+        e[:, 0] = 2.0 * e[:, 1] - e[:, 2]
+        e[:, -1] = 2.0 * e[:, -2] - e[:, -3]
+        # The centres of all (R+1)×(C+1) printed squares, row by row.
+        centres = 0.25 * (e[:-1, :-1] + e[1:, :-1] + e[:-1, 1:] + e[1:, 1:])
+        samples = np.empty(((R + 1) * (C + 1) + 4 * R * C, 2))
+        # The squares sampled first: the inner ones at their centres, the ring's half-way between
+        # their centre and the corner grid (a quarter square outside it): a print whose outermost
+        # squares are cut short (as OpenCV's sample board's last row) still shows them there, a grid
+        # a square or two off shows the margin. (The mean of a square's corners clamped to the grid
+        # is its centre inside, the nearest edge's midpoint or corner on the ring.)
+        gp = np.empty_like(e)  # the grid padded by repeating its border (np.pad's "edge", cheaper)
+        gp[1:-1, 1:-1] = g
+        gp[0, 1:-1] = g[0]
+        gp[-1, 1:-1] = g[-1]
+        gp[:, 0] = gp[:, 1]
+        gp[:, -1] = gp[:, -2]
+        squares = samples[: (R + 1) * (C + 1)].reshape(R + 1, C + 1, 2)
+        np.add(gp[:-1, :-1], gp[1:, :-1], out=squares)
+        squares += gp[:-1, 1:]
+        squares += gp[1:, 1:]
+        squares *= 0.25
+        squares += centres
+        squares *= 0.5
+        # Then per corner (i, j) its four quadrants, half-way to the centres of squares (i, j)
+        # (up-left), (i, j+1), (i+1, j) and (i+1, j+1).
+        quads = samples[(R + 1) * (C + 1) :].reshape(4, R, C, 2)
+        for n, (di, dj) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+            np.add(g, centres[di : di + R, dj : dj + C], out=quads[n])
+        quads *= 0.5
+        s = _bilinear(img, samples)
+        if s is None:
+            return False
+        ring, corner_light = _ring_tables(R, C)
+        thr = 0.5 * self.min_contrast_dn
+        # Ring: each square against the mean of its two ring neighbours, signed so that + agrees with
+        # the phase (square (i, j) is light when phase·(−1)^(i+j) > 0; the inner square (a, b) is
+        # square (a+1, b+1) here, same parity); at least half of each side must agree.
+        signed = (s[ring[0]] - 0.5 * (s[ring[1]] + s[ring[2]])) * (phase * ring[3])
+        agree = np.bincount(ring[4], weights=(signed > thr).astype(float), minlength=4)
+        if np.any(agree < 0.5 * np.bincount(ring[4], minlength=4)):
+            return False
+        # Corners: the lighter diagonal pair of quadrants above the darker by thr (k = +1: up-left and
+        # down-right are the light ones).
+        q = s[(R + 1) * (C + 1) :].reshape(4, R * C) * (phase * corner_light)
+        return bool(np.all(np.minimum(q[0], q[3]) - np.maximum(q[1], q[2]) > thr))
 
     def _squares(self, img: np.ndarray, pts: np.ndarray) -> tuple[float, float]:
         """How the inner squares between the corners ``pts`` (cols·rows, 2) alternate dark and light:
@@ -548,22 +719,33 @@ def estimate_pose(
     *,
     method: str = "ippe",
     tracker: ChessboardTracker | None = None,
+    timestamp_s: float | None = None,
 ) -> PatternPose:
     """Detect ``pattern`` in ``image`` and return its pose; :class:`TrackingLost` when it is not found.
 
     For :class:`AprilTags` with a ``layout``, every visible tag of the layout contributes its four
     corners (one pose of the whole board); without a layout, the largest visible tag is used.
-    ``tracker``: for a :class:`Chessboard` along a sequence, search around the previous corners first.
+    ``tracker``: for a :class:`Chessboard` along a sequence, search around the previous corners first;
+    when the corners it found give no pose (:class:`TrackingLost` from :func:`solve_pose`: too many
+    outliers, the board behind the camera) it is reset and marked lost — its next frame is searched
+    whole, never refined from refused corners. ``timestamp_s``: the frame's time, s, for the tracker.
     """
     _check_size(image, camera)
     if isinstance(pattern, Chessboard):
         if tracker is not None and (tracker.cols, tracker.rows) == (pattern.cols, pattern.rows):
-            pts = tracker.detect(image)
+            pts = tracker.detect(image, timestamp_s)
         else:
+            tracker = None
             pts = detect_chessboard(image, pattern.cols, pattern.rows)
         if pts is None:
             raise TrackingLost(f"chessboard {pattern.cols}×{pattern.rows} not found in the image")
-        return solve_pose(camera, pattern.object_points(), pts, method=method)
+        try:
+            return solve_pose(camera, pattern.object_points(), pts, method=method)
+        except TrackingLost:
+            if tracker is not None:
+                tracker.reset()
+                tracker.lost = True
+            raise
     if isinstance(pattern, CircleGrid):
         pts = detect_circle_grid(image, pattern)
         if pts is None:
@@ -626,7 +808,9 @@ def measure_pattern(image: Any, camera: CameraModel, pattern: Pattern, timestamp
     if isinstance(pattern, Chessboard):
         tracker = _sequence_tracker(camera, pattern, float(timestamp_s))
     try:
-        return estimate_pose(image, camera, pattern, tracker=tracker).to_measurement(timestamp_s)
+        return estimate_pose(
+            image, camera, pattern, tracker=tracker, timestamp_s=float(timestamp_s)
+        ).to_measurement(timestamp_s)
     except TrackingLost:
         return Measurement(timestamp_s=float(timestamp_s), quality={"pattern_lost": 1.0})
 
