@@ -4,19 +4,16 @@ moved along the line to the legs' centroid to a fraction of its distance (``--fa
 frame only the k legs nearest it (``--framed``), orientation kept.
 
 Usage: ``python3 benchmarks/leg_direction_vs_view.py [--poses N] [--factors 1,0.85,0.7] [--framed 3,2] [--json]``.
-The measurement is ``measure_view`` in hil_tests/test_edge_tracker_rendered.py (the tests use it too).
+The measurement is :func:`jointfree.vision.view_conditioning.measure_view` (hil_tests/test_edge_tracker_rendered.py
+uses it too).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "hil_tests"))
-
-from test_edge_tracker_rendered import measure_view
+from jointfree.vision.view_conditioning import measure_view
 
 
 def main() -> None:

@@ -25,8 +25,8 @@ The shaded-cylinder refinement (jointfree.vision.limb_profile.refine_legs: both 
 ambient shading between them and the background on either side fitted at once to every pixel of the
 leg, through the pixel's box filter and the lens PSF) removes the bias. Default appearance, 6 poses,
 legs refined / legs with both limbs, tracker → refined over the refined legs: hexapod 31/33, directions median 3.7 → 0.30 mrad, max 12.7 → 2.0
-mrad, edges median 0.066 → 0.004 px, max 0.18 → 0.021 px; Par4 23/23, directions median 21 → 1.2
-mrad, max 78 → 4.4 mrad, edges median 0.16 → 0.0045 px, max 0.24 → 0.10 px. What limits it: the 1 DN
+mrad, edges median 0.066 → 0.004 px, max 0.18 → 0.021 px; Par4 22/23 (one leg's clear stretch too short), directions median 21 → 1.0
+mrad, max 78 → 2.8 mrad, edges median 0.16 → 0.0045 px, max 0.24 → 0.017 px. What limits it: the 1 DN
 read noise and the textured background (its finest octave varies over 4 px, faster than the
 background model's knots): noise-free but textured, hexapod median 0.20 / max 1.1 mrad, Par4 0.94 /
 2.0 mrad; plain background without noise, hexapod 0.08 / 0.39 mrad (edges max 0.0044 px), Par4 0.19
@@ -48,7 +48,7 @@ hexapod 4 legs  1.01    34/35    4            0.30 / 1.13  0.0032 / 0.016   52 /
 hexapod 3 legs  0.98    28/32    2            0.33 / 1.86  0.0039 / 0.017   54 / 64
 hexapod 2 legs  0.94    33/33    5            0.28 / 1.67  0.0033 / 0.026   53 / 64
 hexapod 1 leg   0.94    21/22    2            0.37 / 1.29  0.0032 / 0.022   57 / 66
-Par4 ×1         1.91    23/23    3            1.22 / 4.43  0.0045 / 0.105   182 / 222
+Par4 ×1         1.91    22/23    3            1.03 / 2.81  0.0045 / 0.017   185 / 222
 Par4 ×0.85      1.63    23/24    3            0.56 / 1.69  0.0039 / 0.043   161 / 195
 Par4 ×0.7       1.34    18/18    2            0.56 / 2.50  0.0028 / 0.019   139 / 168
 Par4 4 legs     1.86    22/23    3            0.73 / 2.76  0.0034 / 0.025   177 / 214
@@ -70,7 +70,6 @@ default view; the ×0.7 hexapod view is kept as a measured guard.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -78,24 +77,19 @@ import pytest
 
 pytest.importorskip("jointfree.sim_backends.camera_render", reason="the renderer is not built yet")
 
-from jointfree.control.kinematics.base import ParallelRobot
 from jointfree.robots import load_robot
 from jointfree.sim_backends.camera_geometric import true_features
 from jointfree.sim_backends.camera_render import Renderer, RenderOptions
-from jointfree.vision.camera_model import CameraModel
-from jointfree.vision.camera_setup import CameraSetup, default_camera_setup
+from jointfree.vision.camera_setup import default_camera_setup
 from jointfree.vision.edge_tracker import LegEdgeTracker
 from jointfree.vision.limb_profile import LimbFitParams, refine_legs
 from jointfree.vision.lines import direction_from_edges, limb_segments
+from jointfree.vision.view_conditioning import closer_setup, framed_setup, measure_view, nearest_legs
+from jointfree.vision.view_conditioning import edge_errors_px as _edge_errors
+from jointfree.vision.view_conditioning import fully_in_view as _fully_in_view
+from jointfree.vision.view_conditioning import view_poses as _poses
 
 FLAT = RenderOptions(background="plain", ambient=1.0, sensor_noise_dn=0.0)
-
-
-def _edge_errors(cam, ends: np.ndarray, edges: np.ndarray, valid: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped-def]
-    """(n, 2) px: the largest distance of each valid edge line from the true limb segment's two
-    projected ends ``ends`` (n·2, 2, 2); NaN for an invalid edge."""
-    line = cam.normal_to_pixel_line(np.where(valid[..., None], edges, np.nan).reshape(-1, 3))
-    return np.abs(np.sum(ends * line[:, None, :2], -1) + line[:, None, 2]).max(axis=1).reshape(-1, 2)
 
 
 @lru_cache(maxsize=8)
@@ -192,7 +186,7 @@ def test_rendered_leg_edges_are_accurate_and_none_is_silently_wrong(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="tracker + shaded-cylinder refinement, default appearance: max 2.0 (hexapod) / 4.4 (Par4) mrad, "
+    reason="tracker + shaded-cylinder refinement, default appearance: max 2.0 (hexapod) / 2.8 (Par4) mrad, "
     "limited by the 1 DN read noise and the textured background (noise-free: max 1.1 / 2.0 mrad); no "
     "1024×768 view with >= 2 whole legs in it meets 1 mrad for the Par4 (module docstring's table)",
 )
@@ -214,8 +208,8 @@ def test_refined_leg_directions_and_edges_as_measured(
     """The shaded-cylinder refinement on the default appearance (textured background, Lambert shading,
     1 DN noise), 6 poses. Measured (legs refined / legs with both limbs tracked): hexapod 31/33,
     directions median 3.7 → 0.30 mrad, max 12.7 → 2.0 mrad, edges median 0.066 → 0.004 px, max 0.18
-    → 0.021 px; Par4 23/23, directions median 21 → 1.2 mrad, max 78 → 4.4 mrad, edges median 0.16 →
-    0.0045 px, max 0.24 → 0.10 px (one leg whose clear stretch is short, σ 0.013 px). The hexapod's
+    → 0.021 px; Par4 22/23, directions median 21 → 1.0 mrad, max 78 → 2.8 mrad, edges median 0.16 →
+    0.0045 px, max 0.24 → 0.017 px (the leg with a 50 px clear stretch is now refused as too short). The hexapod's
     legs not refined: half hidden by the plate or a neighbouring leg (a clear stretch under half the
     leg)."""
     frames = _run(name, None, refine=True)
@@ -349,149 +343,7 @@ def test_refinement_fits_the_psf_when_its_calibration_is_off() -> None:
     assert float(np.nanmax(dirs)) < 6e-3
 
 
-# -- the direction error as a function of the view ------------------------------------------------
-def closer_setup(setup: CameraSetup, target_base: np.ndarray, factor: float) -> CameraSetup:
-    """The eye-to-hand ``setup`` with its camera moved along the line to ``target_base`` (3,) (base
-    frame, m) to ``factor`` × its distance, orientation kept (the target stays where it was in the
-    image when it lies on the optical axis). factor 1: ``setup`` itself."""
-    assert setup.base_T_cam is not None
-    base_T_cam = np.array(setup.base_T_cam)
-    base_T_cam[:3, 3] = target_base + factor * (base_T_cam[:3, 3] - target_base)
-    return replace(setup, base_T_cam=base_T_cam, source=f"{setup.source}, {factor:g} × distance")
-
-
-def _fully_in_view(
-    cam: CameraModel, seg_cam: np.ndarray, radius_m: float, margin_px: float = 3.0
-) -> np.ndarray:
-    """(n,) bool: both limb segments of each leg (axis ends ``seg_cam`` (n, 2, 3), camera frame, m) in
-    front of the camera and inside the image by ``margin_px``."""
-    limbs = limb_segments(seg_cam[:, 0], seg_cam[:, 1], radius_m)  # (n, 2 limbs, 2 ends, 3)
-    front = (limbs[..., 2] > 1e-3).all(axis=(1, 2))
-    px = cam.project(np.where(front[:, None, None, None], limbs, 1.0).reshape(-1, 3)).reshape(-1, 4, 2)
-    inside = (
-        (px[..., 0] >= margin_px - 0.5)
-        & (px[..., 0] <= cam.width - 0.5 - margin_px)
-        & (px[..., 1] >= margin_px - 0.5)
-        & (px[..., 1] <= cam.height - 0.5 - margin_px)
-    ).all(axis=1)
-    return front & inside
-
-
-FILL = 0.9  # fraction of the half field of view the framed legs may fill (as the default view's)
-
-
-def _poses(robot: ParallelRobot, n_poses: int) -> list[np.ndarray]:
-    """The poses of :func:`_run`: home, then ``sample_poses(default_rng(1), ...)``; the first ``n_poses``."""
-    return [robot.home_T, *robot.sample_poses(np.random.default_rng(1), 5)][:n_poses]
-
-
-def framed_setup(
-    robot: ParallelRobot, legs: list[int], poses: list[np.ndarray], pad_m: float
-) -> tuple[CameraSetup, np.ndarray]:
-    """The default setup with its camera orientation kept but moved so that it frames only the legs
-    ``legs``: its optical axis through their centroid (base frame, over ``poses``), at the smallest
-    distance where both limbs of each of those legs, padded by ``pad_m``, lie within FILL of the half
-    field of view at every pose. Returns the setup and the centroid (3,)."""
-    default = default_camera_setup(robot)
-    assert default.base_T_cam is not None
-    R_cam = np.array(default.base_T_cam)[:3, :3]
-    seg = np.concatenate([robot.leg_segments(T)[legs] for T in poses])  # (k, 2, 3) base frame
-    pts = limb_segments(seg[:, 0], seg[:, 1], robot.leg_radius_m).reshape(-1, 3)
-    target = seg.reshape(-1, 3).mean(axis=0)
-    a = (pts - target) @ R_cam  # camera-axis coordinates relative to the target
-    m = default.model
-    tx = FILL * min(m.cx + 0.5, m.width - 0.5 - m.cx) / m.fx
-    ty = FILL * min(m.cy + 0.5, m.height - 0.5 - m.cy) / m.fy
-    d = float(np.max(np.maximum((np.abs(a[:, 0]) + pad_m) / tx, (np.abs(a[:, 1]) + pad_m) / ty) - a[:, 2]))
-    base_T_cam = np.array(default.base_T_cam)
-    base_T_cam[:3, 3] = target - d * R_cam[:, 2]
-    return replace(default, base_T_cam=base_T_cam, source=f"default, framing legs {legs}"), target
-
-
-def nearest_legs(robot: ParallelRobot, n: int) -> list[int]:
-    """The ``n`` legs whose home-pose midpoints are nearest the default camera (chosen by geometry only)."""
-    setup = default_camera_setup(robot)
-    assert setup.base_T_cam is not None
-    mid = robot.leg_segments(robot.home_T).mean(axis=1)
-    return sorted(np.argsort(np.linalg.norm(mid - setup.base_T_cam[:3, 3], axis=1))[:n].tolist())
-
-
-def measure_view(
-    name: str, n_framed: int | None = None, factor: float = 1.0, n_poses: int = 6
-) -> dict[str, float]:
-    """Tracker → refine_legs → eq 8 on the default appearance (1024×768, textured background, Lambert
-    shading, 1 DN noise) on the first ``n_poses`` poses of :func:`_run`, seen by the default camera
-    either moved along the line to the home legs' centroid to ``factor`` × its distance (``n_framed``
-    None), or framing only the ``n_framed`` legs nearest it (:func:`framed_setup`, orientation kept).
-
-    Returns counts (summed over the poses) and statistics over the refined legs whose two limbs are
-    fully in view: ``in_view`` legs fully in view, ``both`` of them with both limbs tracked,
-    ``refined`` of them refined; ``dir_median_mrad``/``dir_max_mrad``; ``edge_median_px``/
-    ``edge_max_px``; ``h_over_r_median``/``h_over_r_max``: ‖h‖/R of those legs (distance of the
-    camera centre from the leg axis over the radius, the factor eq 8 multiplies normal errors by);
-    ``distance_m``: camera to the target; ``min_legs_per_pose``: fewest such refined legs in a pose.
-    """
-    robot = load_robot(name)
-    poses = _poses(robot, n_poses)
-    if n_framed is None:
-        target = robot.leg_segments(robot.home_T).reshape(-1, 3).mean(axis=0)
-        setup = closer_setup(default_camera_setup(robot), target, factor)
-        legs = list(range(robot.n_legs))
-    else:
-        legs = nearest_legs(robot, n_framed)
-        setup, target = framed_setup(robot, legs, poses, 2.0 * robot.leg_radius_m)
-    cam = setup.model
-    R = robot.leg_radius_m
-    renderer = Renderer(setup, R, seed=0)
-    rng = np.random.default_rng(0)
-    dirs, edges, hr, per_pose = [], [], [], []
-    in_view = both_n = refined_n = 0
-    for T in poses:
-        seg = robot.leg_segments(T)
-        img = renderer.render(T, seg, rng)
-        truth = true_features(setup, R, seg, T)
-        cam_T_base = setup.cam_T_base(T)
-        seg_cam = seg @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
-        cam_T_pattern = setup.cam_T_pattern(T)
-        plate = np.column_stack([renderer.plate_outline, np.zeros(len(renderer.plate_outline))])
-        plate_cam = [plate @ cam_T_pattern[:3, :3].T + cam_T_pattern[:3, 3]]
-        meas = LegEdgeTracker(cam, R).track(img, 0.0, seg_cam, occluders_cam=plate_cam)
-        assert meas.edges is not None and meas.edge_valid is not None
-        ref = refine_legs(img, cam, meas.edges, meas.edge_valid, seg_cam, R, occluders_cam=plate_cam)
-        full = _fully_in_view(cam, seg_cam, R)
-        both = meas.edge_valid.all(axis=1) & full
-        ok = ref.refined & full
-        in_view += int(full.sum())
-        both_n += int(both.sum())
-        refined_n += int(ok.sum())
-        per_pose.append(int(ok.sum()))
-        u = direction_from_edges(ref.edges[ok])
-        dirs.append(np.arccos(np.clip(np.sum(u * truth.directions[0][ok], axis=1), -1.0, 1.0)))
-        ends = cam.project(limb_segments(seg_cam[:, 0], seg_cam[:, 1], R).reshape(-1, 3)).reshape(-1, 2, 2)
-        err = _edge_errors(cam, ends, ref.edges, np.repeat(ok[:, None], 2, axis=1))
-        edges.append(err[ok].ravel())
-        axis = seg_cam[ok, 1] - seg_cam[ok, 0]
-        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-        hr.append(np.linalg.norm(np.cross(seg_cam[ok, 0], axis), axis=1) / R)
-    d, e, h = np.concatenate(dirs), np.concatenate(edges), np.concatenate(hr)
-    nan = float("nan")
-    return {
-        "legs_framed": len(legs),
-        "factor": factor,
-        "distance_m": float(np.linalg.norm(np.asarray(setup.base_T_cam)[:3, 3] - target)),
-        "in_view": in_view,
-        "both": both_n,
-        "refined": refined_n,
-        "min_legs_per_pose": min(per_pose),
-        "dir_median_mrad": float(np.median(d)) * 1e3 if d.size else nan,
-        "dir_max_mrad": float(np.max(d)) * 1e3 if d.size else nan,
-        "edge_median_px": float(np.median(e)) if e.size else nan,
-        "edge_max_px": float(np.max(e)) if e.size else nan,
-        "h_over_r_median": float(np.median(h)) if h.size else nan,
-        "h_over_r_max": float(np.max(h)) if h.size else nan,
-    }
-
-
+# -- the direction error as a function of the view: jointfree.vision.view_conditioning --------------
 def test_closer_views_keep_the_legs_and_lower_the_hexapod_direction_error() -> None:
     """The view geometry behind the module docstring's table, and the hexapod at 0.7 of the default
     distance (camera 0.82 m from the home legs' centroid, default orientation, ‖h‖/R median 38 / max 46

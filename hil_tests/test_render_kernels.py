@@ -7,7 +7,12 @@
   pixels, with the banded and the dense limb coverage, an occluding card, a gain other than 1, lens
   distortion. (The compiled leg set-up does numpy's 3-vector products and small matmuls and Python's
   ``math.hypot`` in plain float64, which may differ in the last bit; measured here: identical frames,
-  bit for bit, over every sequence below.)
+  bit for bit, over every sequence below.) The reference renderer shares the exposure
+  (:func:`~jointfree.sim_backends.camera_render._expose_drawn`) and the buffers' reset
+  (``_reset_rows``) kernels with the compiled one: the uint8 equality does not test those two; they are
+  tested by ``test_exposure_only_where_drawn`` (the exposure, against ``cv2.addWeighted``) and by the
+  frame-to-frame sequences here and in test_render_fast_paths.py (a wrong reset leaves the last frame's
+  legs in the next).
 * Against the frames the renderer drew before the kernels existed: statistics of those frames
   (computed once with that code, on this sequence, and written below) — the sums of the float32
   radiance; and the exact sums of the seeded uint8 frames and of a position-weighted copy of them, from
@@ -16,6 +21,10 @@
 """
 
 from __future__ import annotations
+
+import os
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -98,12 +107,64 @@ def test_compiled_legs_and_plate_over_many_poses(name: str) -> None:
     assert exact >= 1  # not a vacuous tolerance: most frames are equal bit for bit
 
 
-def test_exposure_only_where_drawn() -> None:
+_NO_CACHE_SCRIPT = """
+import warnings
+
+import numba
+import numpy as np
+
+from jointfree.control.kinematics.base import inverse_pose
+from jointfree.numba_kernels import NumbaCacheWarning
+from jointfree.robots import load_robot
+from jointfree.sim_backends import camera_render
+from jointfree.sim_backends.camera_render import Renderer, RenderOptions, plate_outline_for
+from jointfree.vision.camera_setup import default_camera_setup
+
+# The environment really forbids caching: numba's own cache=True refuses a function of a real file.
+try:
+    numba.njit(cache=True)(camera_render._span_rows)
+except RuntimeError as exc:
+    assert "cannot cache" in str(exc), exc
+else:
+    raise AssertionError("numba could cache: the test environment does not forbid it")
+robot = load_robot("gough_stewart")
+setup = default_camera_setup(robot)
+seg = robot.leg_segments(robot.home_T)
+inv = inverse_pose(robot.home_T)
+outline = plate_outline_for(setup, seg[:, 1] @ inv[:3, :3].T + inv[:3, 3], 2.0 * robot.leg_radius_m)
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    r = Renderer(setup, robot.leg_radius_m, outline, RenderOptions(), seed=3)
+    frame = r.render(robot.home_T, seg, np.random.default_rng(7))
+ours = [w for w in caught if issubclass(w.category, NumbaCacheWarning)]
+assert len(ours) == 1, [str(w.message) for w in caught]
+assert len(camera_render._KERNELS) == 7, sorted(camera_render._KERNELS)
+assert not any(k.stats.cache_hits for k in camera_render._KERNELS.values())  # compiled, not loaded
+print(int(frame.astype(np.int64).sum()))
+"""
+
+
+def test_renderer_works_without_a_writable_numba_cache() -> None:
+    """A read-only install with no writable numba cache directory (numba refuses ``cache=True`` there:
+    RuntimeError at decoration): a Renderer is built and draws the same first frame as with the cache
+    (its sum in ``BEFORE``), compiling its kernels in the process, with one NumbaCacheWarning."""
+    env = dict(os.environ)
+    env["NUMBA_CACHE_LOCATOR_CLASSES"] = "UserProvidedCacheLocator"
+    env["NUMBA_CACHE_DIR"] = "/proc/jointfree-no-cache"  # never writable
+    done = subprocess.run(
+        [sys.executable, "-c", _NO_CACHE_SCRIPT], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert int(done.stdout.strip()) == BEFORE[("gough_stewart", "default")][0][0]
+
+
+@pytest.mark.parametrize("camera", ["default", "industrial_1024"])
+def test_exposure_only_where_drawn(camera: str) -> None:
     """The sensor noise is exposed only where the blurred frame can differ from the background: there
     the frame is exactly cv2.addWeighted(radiance, 1, noise field, σ) with the frame's noise shift (the
     exposure before this change, over the whole drawn box); everywhere else it is the chosen
-    pre-exposed background frame."""
-    robot, setup = _setup("gough_stewart", "default")
+    pre-exposed background frame. Also on the distorted camera (its frame: the canvas warped)."""
+    robot, setup = _setup("gough_stewart", camera)
     r = _renderer(robot, setup, RenderOptions(), reference=False)
     s = float(r.options.sensor_noise_dn)
     for k, T in enumerate([robot.home_T, *robot.sample_poses(np.random.default_rng(3), 5)]):
@@ -127,6 +188,10 @@ def test_exposure_only_where_drawn() -> None:
         # Elsewhere: either exposed with the field (the drawn pixels' neighbourhood) or the bank frame.
         rest = ~drawn
         assert bool(np.all((frame[rest] == field[rest]) | (frame[rest] == bank[rest])))
+        if camera != "default":
+            # The distorted camera's frame is its undistorted canvas warped: the warp's resampling
+            # changes nearly every pixel (measured: 778 unchanged in the drawn box), so nearly all are exposed.
+            continue
         # ... and mostly the bank frame: the old union box is not exposed as a whole.
         _, box = r._draw(T, seg, None)
         assert box is not None

@@ -39,7 +39,10 @@ front hides the one behind (paper 001 §8).
   ``cv2.addWeighted``. :meth:`Renderer.render` exposes only where the blurred frame can differ from the
   background — the drawn pixels grown by the lens's reach, per object and image row
   (:func:`_expose_drawn`, ``cv2.addWeighted``'s arithmetic); elsewhere the frame is one of a bank of
-  pre-exposed background frames (see there): the same noise distribution everywhere.
+  pre-exposed background frames (see there): the same noise distribution per frame everywhere, but
+  not independent from frame to frame in the background — it cycles through the 16 frames, so a
+  temporal mean over many frames keeps ≈ σ/4 of read noise there (σ/√16), not σ/√n: averaging frames
+  to beat the noise down works only near what was drawn.
 * Frame to frame: the same scene as the last frame (a robot at rest, bit for bit) is not drawn again;
   only its sensor noise is new. The drawing buffer and the z-buffer are reset only where the last frame
   wrote (a leg's grid rows, the plate's and the cards' boxes).
@@ -1051,40 +1054,53 @@ def _warm_kernels() -> None:
 
 
 def _kernel(name: str) -> Any:
-    """The compiled kernel ``name`` (``leg``: :func:`_leg_pixels`, ``span``: :func:`_span_rows`,
-    ``plate``: :func:`_plate_pixels`, ``reset``: :func:`_reset_rows`), compiled on first use (numba is
-    imported here: ~0.4 s, and only a rendered camera needs it; ``cache=True`` keeps the machine code
-    across processes)."""
+    """The compiled kernel ``name``, compiled (or loaded from numba's on-disk cache) on first use.
+
+    The 7 kernels: ``leg``: :func:`_leg_pixels`, ``span``: :func:`_span_rows`, ``plate``:
+    :func:`_plate_pixels`, ``reset``: :func:`_reset_rows`, ``draw_leg``: :func:`_draw_leg_compiled`,
+    ``plate_draw``: :func:`_plate_draw`, ``expose``: :func:`_expose_drawn`; and the helpers they inline
+    or call, :func:`_box_coverage_1`, :func:`_plane_line_1`, :func:`_plate_lines_1`. numba is imported
+    here (~0.4 s, only a rendered camera needs it); every one goes through
+    :func:`jointfree.numba_kernels.njit_cached` (``cache=True``, and without the cache — one
+    :class:`~jointfree.numba_kernels.NumbaCacheWarning` — when no cache directory is writable).
+
+    Input contract (why :func:`~jointfree.numba_kernels.as_f64` is not used here): the kernels take the
+    renderer's own buffers — float32 radiance, z-buffer, background, noise bank; int64/intp grids;
+    float64 leg parameters — each a renderer-owned, writable, C-contiguous array of exactly the dtype
+    :func:`_warm_kernels` compiles with, so no second variant (seconds of compile) is ever built
+    mid-run. A caller passing another dtype, a read-only view or a strided slice would break that.
+    """
     fn = _KERNELS.get(name)
     if fn is None:
         import numba
 
+        from jointfree.numba_kernels import njit_cached
+
         global _box_coverage_1
         if not isinstance(_box_coverage_1, numba.core.registry.CPUDispatcher):
             # The kernels call it: compiled too, and inlined (the kernels resolve it at compile time).
-            _box_coverage_1 = numba.njit(cache=True, inline="always", error_model="numpy")(_box_coverage_1)
+            _box_coverage_1 = njit_cached(inline="always", error_model="numpy")(_box_coverage_1)
         # error_model="numpy": no ZeroDivisionError check per division (every divisor here is bounded
         # away from 0), so the loops stay branch-free.
         global _plane_line_1, _span_rows_jit, _leg_pixels_jit, _plate_lines_1
         if not isinstance(_plane_line_1, numba.core.registry.CPUDispatcher):
-            _plane_line_1 = numba.njit(cache=True, inline="always", error_model="numpy")(_plane_line_1)
+            _plane_line_1 = njit_cached(inline="always", error_model="numpy")(_plane_line_1)
         if not isinstance(_plate_lines_1, numba.core.registry.CPUDispatcher):
-            _plate_lines_1 = numba.njit(cache=True, error_model="numpy")(_plate_lines_1)
+            _plate_lines_1 = njit_cached(error_model="numpy")(_plate_lines_1)
         if name == "draw_leg":
             # It calls these: compiled first (numba resolves a callee's global at compile time).
             _span_rows_jit = _kernel("span")
             _leg_pixels_jit = _kernel("leg")
-        fn = numba.njit(cache=True, error_model="numpy")(
-            {
-                "leg": _leg_pixels,
-                "span": _span_rows,
-                "plate": _plate_pixels,
-                "reset": _reset_rows,
-                "draw_leg": _draw_leg_compiled,
-                "plate_draw": _plate_draw,
-                "expose": _expose_drawn,
-            }[name]
-        )
+        kernels: dict[str, Any] = {
+            "leg": _leg_pixels,
+            "span": _span_rows,
+            "plate": _plate_pixels,
+            "reset": _reset_rows,
+            "draw_leg": _draw_leg_compiled,
+            "plate_draw": _plate_draw,
+            "expose": _expose_drawn,
+        }
+        fn = njit_cached(error_model="numpy")(kernels[name])
         _KERNELS[name] = fn
     return fn
 
@@ -2210,7 +2226,9 @@ class Renderer:
         full-frame float passes. Away from what was drawn this frame (farther than the lens's reach) the
         radiance is the static background, so there the exposed frame at gain 1 is one of
         ``_EXPOSED_BANK`` pre-exposed background frames (chosen at random: the background's read noise
-        cycles through that many independent fields, each a proper draw); near what was drawn it is
+        cycles through that many independent fields, each a proper draw — so the mean of many
+        frames keeps ≈ σ/√_EXPOSED_BANK = σ/4 of read noise there, see the module docstring); near
+        what was drawn it is
         exposed with noise from the noise bank at a random shift, as :meth:`expose` does
         (:func:`_expose_drawn`). Other gains take the general path."""
         buf, box = self._draw(base_T_platform, segments_base, occluded_legs)

@@ -47,8 +47,8 @@ smoothness prior between background knots settles the knots no residual pixel se
 
 Measured on the simulator's frames (hil_tests/test_edge_tracker_rendered.py, 6 poses, default
 appearance: textured background, Lambert shading, 1 DN noise; tracker → refined): hexapod directions
-median 3.7 → 0.30 mrad, max 12.7 → 2.0 mrad, edges median 0.066 → 0.004 px; Par4 median 21 → 1.2 mrad,
-max 78 → 4.4 mrad, edges median 0.16 → 0.0045 px. Without noise on a plain background the maximum is
+median 3.7 → 0.30 mrad, max 12.7 → 2.0 mrad, edges median 0.066 → 0.004 px; Par4 median 21 → 1.0 mrad,
+max 78 → 2.8 mrad, edges median 0.16 → 0.0045 px. Without noise on a plain background the maximum is
 0.4 / 0.9 mrad: what is left on the default frames is the read noise and the background texture.
 Cost: ≈ 0.3–0.6 s CPU per leg (2–3.5 s per hexapod frame, ≈ 1 s per Par4 frame) — a refinement to run
 when asked (a calibration, a static pose), not in the servo loop.
@@ -56,8 +56,8 @@ when asked (a calibration, a static pose), not in the servo loop.
 A leg is refined only when the fit can be trusted; otherwise it keeps the tracker's lines and
 ``refined`` is False with a reason: a limb not measured, a distorted camera (not supported: the
 limb lines would be curves), too short a clear stretch of both limbs, no convergence, a large residual,
-a large uncertainty, a large move from the tracker's lines (a refinement is a correction of hundredths of
-a pixel, not a new edge). Never a silently wrong line.
+a large uncertainty, a large move from the tracker's lines (a refinement corrects the tracker's bias
+of 0.03–0.24 px, it does not find a new edge: ``LimbFitParams.max_shift_px``). Never a silently wrong line.
 """
 
 from __future__ import annotations
@@ -94,12 +94,20 @@ class LimbFitParams:
         border_px: pixels this near the image border are not used, px.
         min_extent_ratio: the clear stretch of both limbs must cover at least this fraction of the
             leg's length inside the image...
-        min_extent_px: ...and at least this many px.
+        min_extent_px: ...and at least this many px. The residual errors that are not read noise (the
+            background texture the knots do not follow — the renderer's 16 px octave —, the shading
+            model) vary along the leg on a scale of ≈ 16 px; 80 px spans 5 such periods. Over a
+            shorter stretch they do not average and the independent-pixel σ is too small: measured,
+            a Par4 leg with a 50 px stretch 0.10 px off at σ 0.017 px (≈ 6σ); the shortest stretch
+            of a correctly refined leg on the tests' frames is 100 px (hexapod) / 120 px (Par4).
         loss_scale_dn: soft-L1 scale of the residuals, DN (the noise plus small model errors).
         max_rms_dn: refuse a fit whose robust residual RMS exceeds this, DN.
         max_sigma_px: refuse a fit whose limb-line standard deviation (at the ends of the clear
             stretch, from the Jacobian) exceeds this, px.
-        max_shift_px: refuse a fit that moves a limb line farther than this from the tracker's, px.
+        max_shift_px: refuse a fit that moves a limb line farther than this from the tracker's, px:
+            twice the largest correction a correct fit made on the tests' frames (the tracker's
+            shading bias on the Par4's 8–12 px legs: 0.24 px; hexapod 0.17 px) — a larger move is a
+            different edge, not a correction.
         max_nfev: function evaluations allowed to the fit.
         background_order: the background across the leg, per knot and side: 1 level + slope, 2 also a
             curvature (in the distance outside the limb, px).
@@ -116,7 +124,7 @@ class LimbFitParams:
     occlusion_margin_px: float = 4.0
     border_px: float = 3.0
     min_extent_ratio: float = 0.5
-    min_extent_px: float = 30.0
+    min_extent_px: float = 80.0
     loss_scale_dn: float = 3.0
     max_rms_dn: float = 4.0
     max_sigma_px: float = 0.02
@@ -141,8 +149,8 @@ class LegRefinement:
         edges: (2, 3) or (n, 2, 3) unit interpretation-plane normals (camera frame), oriented as the
             input; the tracker's own where not refined.
         refined: () or (n,) bool: the model fit was trusted and replaced the tracker's lines.
-        sigma_px: (2,) or (n, 2) standard deviation of each refined limb line at the farther end of its
-            clear stretch, px (NaN where not refined).
+        sigma_px: (2,) or (n, 2) standard deviation of each refined limb line at the farther projected
+            end of the leg (extrapolated past the clear stretch), px (NaN where not refined).
         shift_px: (2,) or (n, 2) largest move of each limb line from the tracker's over the clear stretch,
             px (NaN where not refined).
         rms_dn: () or (n,) robust RMS residual of the fit, DN (NaN where no fit ran).
@@ -544,7 +552,8 @@ def refine_leg(
     try:
         with _one_blas_thread():
             sol = _fit(prob, x0, p_)
-            sigma = _line_sigma(sol, float(np.std(sol.fun[: prob.obs.size])))
+            tau_end = float(np.max(np.abs(t_ends - t_c))) / t_half
+            sigma = _line_sigma(sol, float(np.std(sol.fun[: prob.obs.size])), max(tau_end, 1.0))
     except (ValueError, np.linalg.LinAlgError) as exc:
         return _unrefined(edges, f"fit failed: {exc}")
     r = sol.fun[: prob.obs.size]
@@ -568,7 +577,8 @@ def refine_leg(
         ga, gb = a - q * t_dir[0] / t_half, bb - q * t_dir[1] / t_half
         new_lines[j] = (ga, gb, c - off + q * t_c / t_half)
     n_new = camera.pixel_line_to_normal(new_lines)
-    n_new *= np.sign(np.sum(n_new * edges, axis=1))[:, None]
+    # Oriented as the input; never zeroed (np.sign(0) would, for a normal ⟂ the input, still flagged).
+    n_new *= np.where(np.sum(n_new * edges, axis=1) < 0.0, -1.0, 1.0)[:, None]
     psf = float(x[-1]) if prob.tap_ids is not None else math.nan
     return LegRefinement(n_new, np.array(True), sigma, shift, np.array(rms), [""], np.array(psf))
 
@@ -648,9 +658,17 @@ def _initial(
     return x
 
 
-def _line_sigma(sol: Any, sigma_dn: float) -> np.ndarray:
-    """(2,) standard deviation of each limb line at the farther end of the clear stretch (τ = ±1), px,
-    from the Jacobian at the solution (Gauss–Newton covariance, residual σ ``sigma_dn``)."""
+def _line_sigma(sol: Any, sigma_dn: float, tau_end: float) -> np.ndarray:
+    """(2,) standard deviation of each limb line at the farther projected end of the leg (τ = ±
+    ``tau_end`` ≥ 1: the line extrapolated past its clear stretch, where the leg's direction is used),
+    px, from the Jacobian at the solution (Gauss–Newton covariance, residual σ ``sigma_dn``).
+
+    It treats the pixels' residuals as independent. Measured on the rendered frames (default
+    appearance, both robots, 6 poses): the sandwich covariance with the residuals' empirical 2-D
+    autocovariance (Bartlett weights, lags up to 4 px) is 0.80–0.94 of this one — the texture and
+    shading errors do not correlate along the lines' influence weights on the clear stretches the
+    fit accepts — and |error|/σ has median 1.0 (hexapod) / 1.1 (Par4). What it misses is a short
+    stretch (the Par4 leg 0.10 px off at σ 0.017 px had 50 px): refused by ``min_extent_px``."""
     J = sol.jac
     JtJ = (J.T @ J).toarray() if scipy.sparse.issparse(J) else np.asarray(J.T @ J)
     try:
@@ -660,7 +678,8 @@ def _line_sigma(sol: Any, sigma_dn: float) -> np.ndarray:
     out = np.empty(2)
     for j in range(2):
         c = cov[2 * j : 2 * j + 2, 2 * j : 2 * j + 2]
-        out[j] = math.sqrt(max(c[0, 0] + c[1, 1] + 2.0 * abs(c[0, 1]), 0.0))
+        # displacement off + q·τ: its variance at τ = ±tau_end, the larger of the two
+        out[j] = math.sqrt(max(c[0, 0] + tau_end**2 * c[1, 1] + 2.0 * tau_end * abs(c[0, 1]), 0.0))
     return out
 
 
