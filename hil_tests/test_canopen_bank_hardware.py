@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
+import can
 import numpy as np
 import pytest
 
@@ -26,6 +27,10 @@ class Target:
     clock: Clock
     can_kwargs: dict[str, object]
     advance: Callable[[float], None]
+    # bank → a wait until its notifier thread has handled every frame on the bus (the simulator: the
+    # servo loop's NotifierBarrier, as in lock-step — heartbeats are stamped when handled, and the
+    # virtual world steps faster than the notifier drains; real time needs none)
+    settle_for: Callable[[CanopenBank], Callable[[], None]] = lambda bank: lambda: None
 
 
 @pytest.fixture(params=["sim", pytest.param("hardware", marks=pytest.mark.hardware)])
@@ -55,21 +60,34 @@ def target(request: pytest.FixtureRequest) -> Iterator[Target]:
     from jointfree.sim_backends.hil import HilWorld
 
     clock = VirtualClock()
-    world = HilWorld("gough_stewart", channel=f"jf_hw_sim_{next(_channels)}", clock=clock)
+    from jointfree.control.runner import NotifierBarrier
+
+    channel = f"jf_hw_sim_{next(_channels)}"
+    world = HilWorld("gough_stewart", channel=channel, clock=clock)
+    sender = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
     try:
-        yield Target(list(world.axes), clock, dict(world.can_kwargs), world.step)
+        yield Target(
+            list(world.axes),
+            clock,
+            dict(world.can_kwargs),
+            world.step,
+            lambda bank: NotifierBarrier(bank.network, sender).wait,
+        )
     finally:
         world.close()
+        sender.shutdown()
 
 
 def test_enable_hold_zero_then_disable(target: Target) -> None:
     bank = CanopenBank(target.axes, target.clock, **target.can_kwargs)
     try:
         bank.enable()
+        settle = target.settle_for(bank)
         zeros = np.zeros(bank.n_axes)
         for _ in range(30):  # 0.3 s at 100 Hz, zero velocity: the master heartbeat keeps the drives enabled
             bank.set_velocities(zeros)
             target.advance(0.01)
+            settle()
         h = bank.health()
         assert h.all_enabled, h.to_dict()
         ages = [a.heartbeat_age_s for a in h.axes]

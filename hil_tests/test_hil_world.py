@@ -14,10 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 import pytest
 
 from jointfree.clock import VirtualClock
+from jointfree.control.runner import NotifierBarrier
 from jointfree.drivers.canopen_bank import CanopenBank
 from jointfree.robots import load_robot
 from jointfree.sim_backends.cia402_drive import (
@@ -38,6 +40,11 @@ class Rig:
     world: HilWorld
     bank: CanopenBank
     clock: VirtualClock
+    # waits until the bank's notifier thread has handled every frame on the bus, as the servo loop
+    # does in lock-step: heartbeats are stamped when handled, so a notifier running behind the world
+    # (the world steps faster than it drains) would stamp old heartbeats as fresh
+    settle: Callable[[], None]
+    sender: can.BusABC
 
 
 def _rig(**world_kwargs: object) -> Rig:
@@ -52,7 +59,8 @@ def _rig(**world_kwargs: object) -> Rig:
         world.axes, clock, interface="virtual", channel=channel, sdo_timeout_s=2.0, state_timeout_s=20.0
     )
     bank.enable()
-    return Rig(world, bank, clock)
+    sender = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    return Rig(world, bank, clock, NotifierBarrier(bank.network, sender).wait, sender)
 
 
 @pytest.fixture
@@ -67,6 +75,7 @@ def make_rig() -> Iterator[Callable[..., Rig]]:
     for r in rigs:
         r.bank.close()
         r.world.close()
+        r.sender.shutdown()
 
 
 def _wait_for(cond: Callable[[], bool], what: str, timeout_s: float = 10.0) -> None:
@@ -88,6 +97,7 @@ def _run(r: Rig, cmds: np.ndarray) -> np.ndarray:
     for c in cmds:
         r.bank.set_velocities(c)
         r.world.step(CYCLE)
+        r.settle()
         q.append(r.world.true_joint_positions())
     return np.array(q)
 
