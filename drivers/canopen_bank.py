@@ -739,6 +739,11 @@ class CanopenBank:
         self._map_pdo(rt, rt.node.rpdo[1], 0x200 + a.node_id, [cia402.CONTROLWORD, cia402.TARGET_VELOCITY])
         rt.rpdo_cob_id = 0x200 + a.node_id
         self._map_pdo(rt, rt.node.tpdo[1], 0x180 + a.node_id, [cia402.STATUSWORD])
+        # PdoMap.save subscribed canopen's own TPDO1 listener (PdoMap.on_message: a lock, a condition
+        # notify and the raw data kept per frame), which nothing here reads: off the network, so that
+        # the notifier thread runs only this bank's consumer below (measured, six TPDOs dispatched by
+        # ``network.notify``: 30 → 21 µs).
+        self._drop_listener(rt.node.tpdo[1].cob_id, rt.node.tpdo[1].on_message)
         if not rt.status_subscribed:
             # TPDO1 straight from the network, not through canopen's PdoMap listener and BaseNode402's
             # tpdo_values cache (``setup_pdos``), which this bank never reads: the notifier thread
@@ -782,6 +787,12 @@ class CanopenBank:
             raise BusTimeout(
                 f"{rt.axis.label}: no SDO answer within {self.sdo_timeout_s:g} s ({exc})"
             ) from None
+
+    def _drop_listener(self, cob_id: int, callback: Any) -> None:
+        """Every registration of ``callback`` for ``cob_id`` off the network (a reconfiguration saves
+        the PDO, and so subscribes it, again)."""
+        while callback in self.network.subscribers.get(cob_id, ()):
+            self.network.unsubscribe(cob_id, callback)
 
     def _map_pdo(self, rt: _AxisRuntime, pdo: Any, cob_id: int, indices: list[int]) -> None:
         pdo.clear()

@@ -435,6 +435,10 @@ def test_a_short_tpdo1_is_no_status_and_the_next_good_one_is(rig) -> None:  # ty
     bank, drives, _ = rig("ros2_canopen_cia402_slave.eds", n=1)
     bank.enable()
     rt = bank._axes[0]
+    # Only the bank's own consumer listens on TPDO1: canopen's PdoMap listener, subscribed by its
+    # save(), was taken off (the notifier thread runs one callback per TPDO).
+    listeners = bank.network.subscribers[0x181]
+    assert len(listeners) == 1 and listeners[0] != rt.node.tpdo[1].on_message
     count, status = rt.status_count, rt.statusword
     assert _decode(status) is State.OPERATION_ENABLED
     drives[0].network.send_message(0x181, b"\x08")  # the fault bit alone, one byte short

@@ -117,7 +117,7 @@ def _enabled_bank(robot: Any) -> Iterator[tuple[Any, Any, Any]]:
     from jointfree.control.runner import NotifierBarrier
     from jointfree.drivers.canopen_bank import CanopenBank
     from jointfree.sim_backends.hil import HilWorld
-    from jointfree.sim_backends.virtual_bus import VirtualChannelBus
+    from jointfree.sim_backends.virtual_bus import SendOnlyVirtualBus, VirtualChannelBus
 
     channel = f"jointfree-bench-{uuid.uuid4().hex[:12]}"
     clock = VirtualClock()
@@ -125,7 +125,8 @@ def _enabled_bank(robot: Any) -> Iterator[tuple[Any, Any, Any]]:
     # The master's side of the virtual channel as the simulated runs open it (control/runner.py): the
     # same frames as python-can's VirtualBus, copied without ``copy.deepcopy``.
     bus = VirtualChannelBus(channel=channel, receive_own_messages=False)
-    marker_bus = VirtualChannelBus(channel=channel, receive_own_messages=False)
+    # The marker frames are only sent: a send-only bus, so that no copy of every frame queues up for it.
+    marker_bus = SendOnlyVirtualBus(channel=channel)
     bank = None
     try:
         bank = CanopenBank(world.axes, clock, bus=bus)

@@ -11,7 +11,7 @@ import time
 from typing import Any
 
 import can
-from can.interfaces.virtual import VirtualBus
+from can.interfaces.virtual import VirtualBus, channels, channels_lock
 
 
 class VirtualChannelBus(VirtualBus):
@@ -63,3 +63,26 @@ class FaultableVirtualBus(VirtualChannelBus):
         if self.failed:
             raise can.CanOperationError(self.failed)
         super().send(msg, timeout)
+
+
+class SendOnlyVirtualBus(VirtualChannelBus):
+    """A bus on the channel that only sends (a test's or a benchmark's marker frames): it takes its own
+    queue off the channel, so the other buses' frames are not copied into a queue nobody reads (one
+    copy and one ``Queue.put`` per frame saved, and no unbounded growth). ``recv`` never returns a frame.
+    """
+
+    def __init__(self, channel: str, **kwargs: Any) -> None:
+        super().__init__(channel=channel, receive_own_messages=False, **kwargs)
+        with channels_lock:
+            self.channel.remove(self.queue)
+
+    def shutdown(self) -> None:
+        # VirtualBus.shutdown removes the queue from the channel (and the channel once empty): put it
+        # back so that it can, unless the channel is gone already (every receiving bus shut down).
+        if self._open:
+            with channels_lock:
+                if channels.get(self.channel_id) is self.channel:
+                    self.channel.append(self.queue)
+                else:
+                    self._open = False
+        super().shutdown()
