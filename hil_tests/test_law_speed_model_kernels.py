@@ -178,7 +178,7 @@ def test_pose_input_features_equal_the_python_models_state(name: str, legs: list
 
 
 @pytest.mark.parametrize("name", ROBOTS)
-def test_fused_estimate_iteration_equals_the_separate_calls(name: str) -> None:
+def test_the_estimate_iteration_equals_the_separate_calls(name: str) -> None:
     robot = load_robot(name)
     setup = default_camera_setup(robot)
     from jointfree.control.laws.base import CameraExtrinsics

@@ -195,6 +195,11 @@ class Step:
     square: bool = False  # N is square and invertible by construction (pose servoing): solve, no pinv
 
 
+#: :meth:`Law._fast_command`'s result: (e (k,), ‖e‖, T̂ (4, 4), D_inv(T̂) (n, dof), N⁺e (dof,),
+#: cond(N), cond(D_inv))
+FastCommand = tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray, float, float]
+
+
 class StepFailure(Exception):
     """Internal: a law's step could not produce a command (reason word, message)."""
 
@@ -315,6 +320,15 @@ class Law(ABC):
     def compute(self, measurement: Measurement) -> LawOutput:
         """One control cycle: measurement → twist, q̇ (never raises on a runtime condition)."""
         try:
+            # the law's one-call path (it checks the measurement's finiteness itself); where it
+            # cannot serve, or fails, the general path below decides, in its own order
+            fast = self._fast_command(measurement)
+        except (StepFailure, KinematicsError):
+            fast = None
+        if fast is not None:
+            e, err_norm, T_hat, D, tau0, cond_n, cond_d = fast
+            return self._command(measurement, e, err_norm, T_hat, D, tau0, cond_n, cond_d)
+        try:
             m = measurement
             if not measurement_finite(m.cam_T_pattern, m.edges, m.directions, m.moments):
                 raise StepFailure(STOP_BAD_MEASUREMENT, "the measurement holds NaN or inf")
@@ -332,9 +346,24 @@ class Law(ABC):
             return self._stopped(STOP_KINEMATICS, str(exc), e, step.base_T_platform, cond_n)
         # solve_twist(N, e) and gram_cond(D) in one compiled call
         tau0, cond_n, cond_d = twist_and_conds(step.N, e, D, square=step.square)
+        return self._command(measurement, e, err_norm, step.base_T_platform, D, tau0, cond_n, cond_d)
+
+    def _command(
+        self,
+        measurement: Measurement,
+        e: np.ndarray,
+        err_norm: float,
+        T_hat: np.ndarray,
+        D: np.ndarray,
+        tau0: np.ndarray,
+        cond_n: float,
+        cond_d: float,
+    ) -> LawOutput:
+        """The cycle's command from the law's error e (k,), ‖e‖, pose estimate T̂ (4, 4), D_inv(T̂)
+        (n, dof), N⁺e (dof,) and the two condition numbers: the monitor, the gain and the limits."""
         slowdown, reason, message = self.monitor.assess(cond_n, cond_d)
         if reason is not None:
-            return self._stopped(reason, message, e, step.base_T_platform, cond_n, cond_d)
+            return self._stopped(reason, message, e, T_hat, cond_n, cond_d)
         lam = self.gain(err_norm)
         twist = -lam * tau0
         qdot = np.dot(D, twist)
@@ -360,20 +389,20 @@ class Law(ABC):
         if s != 1.0:
             twist, qdot = twist * s, qdot * s
         self._qdot_prev, self._t_prev = qdot, measurement.timestamp_s
-        return LawOutput(
-            twist=twist,
-            qdot=qdot,
-            error=e,
-            error_norm=err_norm,
-            gain=lam,
-            cond_interaction=cond_n,
-            cond_dinv=cond_d,
-            base_T_platform=step.base_T_platform,
-            limit_scale=s,
-            slowdown=slowdown,
-        )
+        # positional, in LawOutput's field order (a keyword call costs ≈0.5 µs more, every frame):
+        # twist, qdot, error, error_norm, gain, cond_interaction, cond_dinv, base_T_platform,
+        # limit_scale, slowdown
+        return LawOutput(twist, qdot, e, err_norm, lam, cond_n, cond_d, T_hat, s, slowdown)
 
     # -- for subclasses --------------------------------------------------------------------------
+    def _fast_command(self, measurement: Measurement) -> FastCommand | None:
+        """The cycle's (e, ‖e‖, T̂, D_inv(T̂), N⁺e, cond(N), cond(D_inv)) in one compiled call, or None:
+        then the finiteness check, :meth:`_step` and the separate calls run (default). Must give the
+        same numbers as those, check the measurement's finiteness as :meth:`compute` does, and change
+        no state unless it returns a result (an exception it raises is dropped: the general path
+        then runs and decides)."""
+        return None
+
     @abstractmethod
     def _desired(self, base_T_target: np.ndarray) -> np.ndarray:
         """Desired features from the target pose through the robot model and the camera extrinsics."""

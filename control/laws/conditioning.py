@@ -55,6 +55,11 @@ class ConditioningMonitor:
 
     def assess(self, cond_interaction: float, cond_dinv: float) -> tuple[float, str | None, str]:
         """(gain factor in [0, 1], stop reason or None, message)."""
+        slow_i, slow_d = self.interaction_slow, self.dinv_slow
+        # the common case, every frame: both below their slow thresholds (slow < stop: checked at
+        # construction) — what _factor gives, without its calls; NaN fails the comparisons
+        if slow_i is not None and slow_d is not None and cond_interaction <= slow_i and cond_dinv <= slow_d:
+            return 1.0, None, ""
         fi = self._factor(cond_interaction, self.interaction_slow, self.interaction_stop)
         fd = self._factor(cond_dinv, self.dinv_slow, self.dinv_stop)
         if fi == 0.0:

@@ -9,10 +9,10 @@ directory is writable):
 - each family's kernel evaluates the leg lines, and the laws' features on them (directions, lines,
   limb edges), straight in the camera frame in one pass (:meth:`CameraLegModel.features`), from the
   pose and the robot's geometry (the Par4's IKM and the planar robots' leg state compiled in
-  :mod:`jointfree.control.kinematics.model_kernels`, as is every family's D_inv); one iteration of the
-  pose estimate — evaluation, residual, Gauss–Newton step — is one call
-  (:meth:`CameraLegModel.gn_iteration`), and so are the twist and the monitor's two condition numbers
-  (:func:`twist_and_conds`);
+  :mod:`jointfree.control.kinematics.model_kernels`, as is every family's D_inv); a leg law's whole
+  command — the pose estimate, the error and interaction, D_inv, the twist and the monitor's two
+  condition numbers — is one call per frame (``LegLaw._fast_command``), the separate calls
+  (:meth:`CameraLegModel.gn_iteration`, :func:`twist_and_conds`) its general path;
 - the least-squares twist N⁺e by the normal equations — cond(N) from the eigenvalues of NᵀN
   (LAPACK's ``dsyevd``), the solve by Cholesky when those show NᵀN well conditioned; the pose
   estimate's Gauss–Newton step by Cholesky when NᵀN is provably far from rank deficient, fused with
@@ -249,7 +249,7 @@ class CameraLegModel:
     pose: the distance legs' vectors, the Par4's IKM and the planar robots' leg state compiled too
     (:mod:`jointfree.control.kinematics.model_kernels`, reading the robot's geometry at the call; where
     they fail, the Python models — ``Par4Robot.chains``, ``PlanarTwoLegRobot.leg_state`` — run and
-    raise). :meth:`gn_iteration` fuses one step of the pose estimate with the evaluation. Other
+    raise). :meth:`gn_iteration` is one step of the pose estimate on the evaluation. Other
     families: :class:`.interaction.LineModel`, transformed with numpy.
 
     Args:
@@ -336,32 +336,16 @@ class CameraLegModel:
         self, T: np.ndarray, kind: LegFeatureKind, target: np.ndarray, axes: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
         """One iteration of the pose estimate on every feature: (s (k,), J (k, dof)) = :meth:`features`
-        at T, r = target − s, and :func:`gn_move`'s (T·exp(ν̂), ‖ν‖) — (s, J, r, T_next, norm), in one
-        compiled call per family (:func:`.kernels.distance_gn` and its siblings), the same arithmetic
-        as the separate calls. ``target`` (k,) C-contiguous float64; ``axes`` (dof,) int64. Raises the
-        model's KinematicsError as :meth:`features`."""
-        k = self._k
-        code = k.KIND_CODES[kind]
-        args = (_ESTIMATE_MAX_STEP, _CHOLESKY_COND_MAX, _DIRECT_SOLVE_EIG_RATIO)
+        at T, r = target − s, and :func:`gn_move`'s (T·exp(ν̂), ‖ν‖) — (s, J, r, T_next, norm).
+        ``target`` (k,) C-contiguous float64; ``axes`` (dof,) int64. Raises the model's
+        KinematicsError as :meth:`features`.
+
+        The leg laws' general path (``LegLaw.estimate_pose``): the common frame runs the law kernels
+        (``LegLaw._fast_command``), which fuse this loop with the rest of the command."""
         Tc = _f64(T)
-        if self.kind == "distance":
-            res = k.distance_gn(self.cam_T_base, Tc, self._const, self.radius, code, target, axes, *args)
-        elif self.kind in ("par4", "planar_two_leg"):
-            # The two pose-input families take the same arguments after their own geometry.
-            gn = k.par4_pose_gn if self.kind == "par4" else k.planar_pose_gn
-            res = gn(
-                Tc, *self._geometry(), self._legs_i64, self._const, self.radius, code, target, axes, *args
-            )
-        else:
-            res = None
-        if res is None or res[0] != k.OK:  # the separate calls: they raise, or say why
-            s, J = self._evaluate(Tc, code)
-            r = target - s
-            T_next, norm = gn_move(Tc, J, r, axes)
-            return s, J, r, T_next, norm
-        _, s, J, r, T_next, norm, gn_status = res
-        if gn_status != k.OK:  # near rank deficiency: gn_move's pseudo-inverse path
-            T_next, norm = gn_move(Tc, J, r, axes)
+        s, J = self._evaluate(Tc, self._k.KIND_CODES[kind])
+        r = target - s
+        T_next, norm = gn_move(Tc, J, r, axes)
         return s, J, r, T_next, norm
 
     # -- per family ----------------------------------------------------------------------------------

@@ -17,14 +17,17 @@ stay in control/kinematics: the state kernels (:func:`par4_features`, :func:`pla
 numbers of the Python models (``Par4Robot.chains``, ``PlanarTwoLegRobot.leg_state``), the pose kernels
 (:func:`par4_pose_features`, :func:`planar_pose_features`) compute them from the pose with
 :mod:`jointfree.control.kinematics.model_kernels` (status :data:`MODEL_FAILED` where the Python model
-raises); the distance legs' vectors R·B_i + t − A_i are the model itself. :func:`distance_gn`,
-:func:`par4_pose_gn` and :func:`planar_pose_gn` add one Gauss–Newton step of the pose estimate
-(:func:`gn_move`) to the evaluation, :func:`lsq_and_cond` puts the twist and cond(D_inv) in one call.
+raises); the distance legs' vectors R·B_i + t − A_i are the model itself. :func:`lsq_and_cond` puts
+the twist and cond(D_inv) in one call. :func:`distance_law`, :func:`par4_law` and :func:`planar_law`
+compute a leg law's whole command — the pose estimate's Gauss–Newton loop (:func:`gn_move` on the
+features), the error and interaction, D_inv, :func:`lsq_and_cond` — in one call per frame
+(``LegLaw._fast_command``); where they meet a case the Python side handles, the law takes its
+general path, the separate calls (see the section "a leg law's whole command in one call").
 
-Compile cost of the fused kernels (cold, no cache; measured CPU on the development VM under load, see
-the issue-11 report): ``distance_gn`` ≈4 s, ``par4_pose_gn``/``planar_pose_gn`` ≈2.3 s each,
-``par4_pose_features``/``planar_pose_features`` ≈1.5 s each, ``lsq_and_cond`` ≈1 s — each a call fewer
-(≈2–3 µs) per iteration, several per control cycle.
+Compile cost (cold, no cache; measured CPU on the development VM under load, see the issue-11
+reports): ``par4_pose_features``/``planar_pose_features`` ≈1.5 s each, ``lsq_and_cond`` ≈1 s; the
+law kernels replace the session-4 fused iterations (``distance_gn`` ≈4 s, ``par4_pose_gn`` and
+``planar_pose_gn`` ≈2.3 s each — now the separate calls of the general path).
 
 Every feature kernel returns ``(status, s, J)``: status 0 and the features s (k,) with their interaction
 J (k, dof), camera frame, rows leg-major; otherwise a failure code (the caller raises the
@@ -40,8 +43,9 @@ J (k, dof), camera frame, rows leg-major; otherwise a failure code (the caller r
 
 Checked against the straightforward formulas by hil_tests/test_laws_fast_path_equivalence.py (the
 laws, the camera model against ``interaction.LineModel``, the edges against ``edge_jacobians``) and
-hil_tests/test_laws_kernels.py (the fused Gauss–Newton step, the failure codes, one compiled
-variant of each kernel for every robot and law).
+hil_tests/test_laws_kernels.py (the Gauss–Newton step, the failure codes, one compiled variant of
+each kernel for every robot and law); the law kernels against the laws' general path by
+hil_tests/test_law_fused_command.py.
 """
 
 from __future__ import annotations
@@ -659,59 +663,283 @@ def gn_move(
     return OK, se3_move(T, step, axes), norm
 
 
-# -- one Gauss–Newton iteration of the pose estimate, fused with the model ------------------------
-#: the fused iterations' status where the measured features do not match the model's layout
-SHAPE_MISMATCH = 6
+# -- the command: the twist and the monitor's two condition numbers in one call --------------------
+@_jit
+def lsq_and_cond(
+    N: np.ndarray, e: np.ndarray, D: np.ndarray, eig_ratio: float, cond_eig_ratio: float
+) -> tuple[int, np.ndarray, float, int, float]:
+    """(status, N⁺e, cond(N)) of :func:`lsq_solve` and (status, cond(D)) of :func:`gram_cond` — the
+    leg laws' twist and the monitor's condition numbers — in one call (each status as there)."""
+    status, x, cond_n = lsq_solve(N, e, eig_ratio)
+    status_d, cond_d = gram_cond(D, cond_eig_ratio)
+    return status, x, cond_n, status_d, cond_d
+
+
+# -- a leg law's whole command in one call (issue 11) ---------------------------------------------
+# ``LegLaw._fast_command``: the measurement's finiteness check (``Law.compute``), the pose estimate's
+# Gauss–Newton loop (``LegLaw.estimate_pose``), the law's error and interaction (``LegLaw._step``),
+# D_inv (``robot.dinv_compiled``), the twist and the monitor's two condition numbers
+# (:func:`lsq_and_cond`) — each by the same kernels as the separate calls, in the same order — in
+# one call per frame: the Python round trips between them (argument checks, the boxing of every
+# returned array) cost more than their arithmetic. Any condition the separate calls handle in Python
+# (a model failure, a rank-deficient step, an RMS misfit, an ill-conditioned N or D_inv, too few
+# valid rows, a non-finite measurement or model) returns :data:`TAKE_GENERAL_PATH`: the law then runs
+# the separate calls from the same state, which decide (and raise or stop with their messages) — the
+# kernel changes no state.
+
+#: the law kernels' status where the law must run its general path
+TAKE_GENERAL_PATH = 7
+
+#: the law kernels' ``lc`` (law constants, float64): cam_T_base (16, row-major; the distance legs'
+#: camera), then :data:`LAW_PRM_SIZE` parameters — leg radius (m), the estimate's damping max_norm,
+#: cond_max and eig_ratio_2 of :func:`gn_move`, eig_ratio and cond_eig_ratio of :func:`lsq_and_cond`,
+#: geodesic (1.0/0.0) — then the desired features s_d (k_law,) and −[s_d]× per 3-vector (k_law/3
+#: 3×3 blocks, row-major; zeros for a difference law)
+LAW_PRM_SIZE = 7
+LAW_CONST_HEAD = 16 + LAW_PRM_SIZE
 
 
 @_jit
-def _gn_after(
+def _all_finite(a: np.ndarray) -> bool:
+    """Every entry of ``a`` (1-D) finite (a loop: numba compiles no generator into ``all``)."""
+    for i in range(a.shape[0]):  # noqa: SIM110
+        if not math.isfinite(a[i]):
+            return False
+    return True
+
+
+@_jit
+def _law_inputs_ok(
+    s_est: np.ndarray,
+    vmask_est: np.ndarray,
+    s_law: np.ndarray,
+    vmask_law: np.ndarray,
+    lc: np.ndarray,
+    dof: int,
+    f0: np.ndarray,
+    f1: np.ndarray,
+    f2: np.ndarray,
+    f3: np.ndarray,
+) -> bool:
+    """The checks before the estimate: the measurement's arrays f0..f3 finite
+    (``Law.compute``'s ``measurement_finite``), the layouts consistent, and at least DOF valid rows of
+    the law's features (``LegLaw._valid_rows``: 3 per valid 3-vector of ``vmask_law``)."""
+    if not (
+        _all_finite(f0.ravel())
+        and _all_finite(f1.ravel())
+        and _all_finite(f2.ravel())
+        and _all_finite(f3.ravel())
+    ):
+        return False
+    k_law, k_est = s_law.shape[0], s_est.shape[0]
+    if k_law == 0 or k_law % 3 or (k_est != k_law and k_est != 2 * k_law):
+        return False
+    if vmask_law.shape[0] * 3 != k_law or vmask_est.shape[0] * 3 != k_est:
+        return False
+    if lc.shape[0] != LAW_CONST_HEAD + 4 * k_law:
+        return False
+    n = 0
+    for v in range(vmask_law.shape[0]):
+        if vmask_law[v]:
+            n += 3
+    return n >= dof
+
+
+@_jit
+def _compact_rows(x: np.ndarray, vmask: np.ndarray) -> np.ndarray:
+    """The rows of ``x`` (k,) whose 3-vector is valid (``vmask`` (k/3,) bool): x[repeat(vmask, 3)]."""
+    n_sel = 0
+    for v in range(vmask.shape[0]):
+        if vmask[v]:
+            n_sel += 3
+    out = np.empty(n_sel)
+    m = 0
+    for i in range(x.shape[0]):
+        if vmask[i // 3]:
+            out[m] = x[i]
+            m += 1
+    return out
+
+
+@_jit
+def _masked_gn(
     T: np.ndarray,
     s: np.ndarray,
     J: np.ndarray,
     target: np.ndarray,
+    vmask: np.ndarray,
     axes: np.ndarray,
-    max_norm: float,
-    cond_max: float,
-    eig_ratio_2: float,
+    prm: np.ndarray,
 ) -> tuple[int, np.ndarray, np.ndarray, float]:
-    """(gn status, r = target − s, T·exp(ν̂), ‖ν‖) of :func:`gn_move` on the model's (s, J) at T."""
+    """(gn status, r, T·exp(ν̂), ‖ν‖) of :func:`gn_move` on the valid rows of the model's (s (k,),
+    J (k, dof)) — those of the valid 3-vectors, ``vmask`` (k/3,) bool: r = target − s[rows], J[rows]
+    (``target`` the valid measured rows, :func:`_compact_rows`), as ``LegLaw.estimate_pose``."""
     k = s.shape[0]
-    r = np.empty(k)
+    n_sel = target.shape[0]
+    r = np.empty(n_sel)
+    if n_sel == k:  # every row valid: J itself
+        for i in range(k):
+            r[i] = target[i] - s[i]
+        gs, T_next, norm = gn_move(T, J, r, axes, prm[1], prm[2], prm[3])
+        return gs, r, T_next, norm
+    dof = J.shape[1]
+    Jr = np.empty((n_sel, dof))
+    m = 0
     for i in range(k):
-        r[i] = target[i] - s[i]
-    gs, T_next, norm = gn_move(T, J, r, axes, max_norm, cond_max, eig_ratio_2)
+        if vmask[i // 3]:
+            r[m] = target[m] - s[i]
+            for c in range(dof):
+                Jr[m, c] = J[i, c]
+            m += 1
+    gs, T_next, norm = gn_move(T, Jr, r, axes, prm[1], prm[2], prm[3])
     return gs, r, T_next, norm
 
 
 @_jit
-def distance_gn(
-    cam_T_base: np.ndarray,
-    T: np.ndarray,
-    const: np.ndarray,
-    radius: float,
-    kind: int,
-    target: np.ndarray,
-    axes: np.ndarray,
-    max_norm: float,
-    cond_max: float,
-    eig_ratio_2: float,
-) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
-    """One iteration of the pose estimate (``LegLaw.estimate_pose``, every feature valid) on distance
-    legs: (status, s, J) of :func:`distance_features` at T, then r = target − s and
-    (gn status, T·exp(ν̂), ‖ν‖) of :func:`gn_move` — returned as (status, s, J, r, T_next, norm,
-    gn status). A non-OK status (the model's failure, or :data:`SHAPE_MISMATCH`) leaves the rest
-    undefined; gn status :data:`NEEDS_EIGEN_PATH` asks the caller for the pseudo-inverse step."""
-    status, s, J = distance_features(cam_T_base, T, const, radius, kind)
-    if status != OK or s.shape[0] != target.shape[0]:
-        return (status if status != OK else SHAPE_MISMATCH), s, J, s, T, math.nan, NEEDS_EIGEN_PATH
-    gs, r, T_next, norm = _gn_after(T, s, J, target, axes, max_norm, cond_max, eig_ratio_2)
-    return OK, s, J, r, T_next, norm, gs
+def _estimate_done(norm: float, cold: int, it: int, min_iter: int) -> bool:
+    """``LegLaw.estimate_pose``'s stop test after iteration ``it`` (step ‖ν‖ = ``norm``)."""
+    return norm < 1e-10 or (cold == 0 and it + 1 >= min_iter and norm < 1e-4)
 
 
 @_jit
-def par4_pose_gn(
+def _law_tail(
     T: np.ndarray,
+    J: np.ndarray,
+    r: np.ndarray,
+    max_rms: float,
+    s_law: np.ndarray,
+    vmask_law: np.ndarray,
+    lc: np.ndarray,
+    D: np.ndarray,
+) -> tuple[int, np.ndarray]:
+    """After the estimate (T̂, the last evaluation's J (k_est, dof), its residual r): the RMS check of
+    ``LegLaw.estimate_pose``, the law's error and interaction on its valid rows (``LegLaw._step``),
+    the twist and the condition numbers (:func:`lsq_and_cond`).
+
+    Geodesic: e = −[s_d]× s, N = −[s_d]× J per 3-vector (the diagonal blocks of
+    ``LegLaw._neg_skew_d``); otherwise e = s − s_d, N = J (``lc``: see :data:`LAW_CONST_HEAD`). The
+    law's row 3v + a is the estimator's row 3·(k_est/k_law)·v + a (the same features, or the
+    directions of fitted lines (u, h)); ``vmask_law`` (k_law/3,) bool the law's valid 3-vectors.
+
+    Returns (status, out): out = [T̂ (16, row-major), N⁺e (dof), cond(N), cond(D), ‖e‖, e (valid
+    rows), D (n·dof, row-major)]; status :data:`TAKE_GENERAL_PATH` (out empty) where a separate call
+    would take a Python path."""
+    empty = np.empty(0)
+    rms = math.sqrt(np.dot(r, r) / r.shape[0]) if r.shape[0] else math.inf
+    if not rms <= max_rms:
+        return TAKE_GENERAL_PATH, empty
+    if not (np.all(np.isfinite(J)) and _all_finite(s_law)):  # the dense products would spread it
+        return TAKE_GENERAL_PATH, empty
+    k_law = s_law.shape[0]
+    stride = 3 * (J.shape[0] // k_law)
+    dof = J.shape[1]
+    n_sel = 0
+    for v in range(vmask_law.shape[0]):
+        if vmask_law[v]:
+            n_sel += 3
+    e = np.empty(n_sel)
+    N = np.empty((n_sel, dof))
+    geodesic = lc[16 + 6] != 0.0
+    desired = LAW_CONST_HEAD
+    blocks = LAW_CONST_HEAD + k_law
+    m = 0
+    for j in range(k_law):
+        v, a = j // 3, j % 3
+        if not vmask_law[v]:
+            continue
+        o = stride * v
+        if geodesic:
+            ob = blocks + 9 * v + 3 * a
+            g0, g1, g2 = lc[ob], lc[ob + 1], lc[ob + 2]
+            e[m] = g0 * s_law[3 * v] + g1 * s_law[3 * v + 1] + g2 * s_law[3 * v + 2]
+            for c in range(dof):
+                N[m, c] = g0 * J[o, c] + g1 * J[o + 1, c] + g2 * J[o + 2, c]
+        else:
+            e[m] = s_law[j] - lc[desired + j]
+            for c in range(dof):
+                N[m, c] = J[o + a, c]
+        m += 1
+    st, x, cond_n, st_d, cond_d = lsq_and_cond(N, e, D, lc[16 + 4], lc[16 + 5])
+    if st != OK or st_d != OK:
+        return TAKE_GENERAL_PATH, empty
+    nd = D.shape[0] * D.shape[1]
+    out = np.empty(16 + dof + 3 + n_sel + nd)
+    for i in range(4):
+        for c in range(4):
+            out[4 * i + c] = T[i, c]
+    o = 16
+    for c in range(dof):
+        out[o + c] = x[c]
+    o += dof
+    out[o], out[o + 1], out[o + 2] = cond_n, cond_d, math.sqrt(np.dot(e, e))
+    o += 3
+    for i in range(n_sel):
+        out[o + i] = e[i]
+    o += n_sel
+    for i in range(D.shape[0]):
+        for c in range(D.shape[1]):
+            out[o + D.shape[1] * i + c] = D[i, c]
+    return OK, out
+
+
+@_jit
+def distance_law(
+    const: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+    T0: np.ndarray,
+    kind: int,
+    cold: int,
+    min_iter: int,
+    max_rms: float,
+    s_est: np.ndarray,
+    vmask_est: np.ndarray,
+    s_law: np.ndarray,
+    vmask_law: np.ndarray,
+    lc: np.ndarray,
+    axes: np.ndarray,
+    f0: np.ndarray,
+    f1: np.ndarray,
+    f2: np.ndarray,
+    f3: np.ndarray,
+) -> tuple[int, np.ndarray]:
+    """A leg law's command on distance legs (the output: :func:`_law_tail`).
+
+    Args: const as :func:`distance_features`; A, B (n, 3) the robot's base and platform joints (m)
+    for D_inv (:func:`.model_kernels.distance_dinv`); T0 (4, 4) the estimate's start; kind the
+    estimator's features (:data:`KIND_CODES`); cold 1 on a cold start (≤ 50 iterations, else ≤ 10 and
+    at least ``min_iter``); max_rms the estimate's residual bound; s_est (k_est,) the measured
+    features the estimate fits, vmask_est (k_est/3,) bool their valid 3-vectors; s_law (k_law,) and
+    vmask_law the law's; lc the law's constants (:data:`LAW_CONST_HEAD`); axes (dof,) int64; f0..f3
+    the measurement's cam_T_pattern (4, 4), edges (n, 2, 3), directions and moments (n, 3) (empty
+    stand-ins when absent), for the finiteness check."""
+    if not _law_inputs_ok(s_est, vmask_est, s_law, vmask_law, lc, axes.shape[0], f0, f1, f2, f3):
+        return TAKE_GENERAL_PATH, np.empty(0)
+    cam_T_base = lc[:16].reshape((4, 4))
+    prm = lc[16:LAW_CONST_HEAD]
+    target = _compact_rows(s_est, vmask_est)
+    T = T0
+    J, r = np.empty((0, 0)), np.empty(0)
+    for it in range(50 if cold else 10):
+        status, s, J = distance_features(cam_T_base, T, const, prm[0], kind)
+        if status != OK or s.shape[0] != s_est.shape[0]:
+            return TAKE_GENERAL_PATH, np.empty(0)
+        gs, r, T_next, norm = _masked_gn(T, s, J, target, vmask_est, axes, prm)
+        if gs != OK:
+            return TAKE_GENERAL_PATH, np.empty(0)
+        if _estimate_done(norm, cold, it, min_iter):
+            if norm >= 1e-10:
+                T = T_next
+            break
+        T = T_next
+    D = np.empty((A.shape[0], axes.shape[0]))
+    if _mk.distance_dinv(T, A, B, axes, D) != OK:
+        return TAKE_GENERAL_PATH, np.empty(0)
+    return _law_tail(T, J, r, max_rms, s_law, vmask_law, lc, D)
+
+
+@_jit
+def par4_law(
     points: np.ndarray,
     attach: np.ndarray,
     psis: np.ndarray,
@@ -723,27 +951,52 @@ def par4_pose_gn(
     elbow: float,
     legs: np.ndarray,
     const: np.ndarray,
-    radius: float,
+    T0: np.ndarray,
     kind: int,
-    target: np.ndarray,
+    cold: int,
+    min_iter: int,
+    max_rms: float,
+    s_est: np.ndarray,
+    vmask_est: np.ndarray,
+    s_law: np.ndarray,
+    vmask_law: np.ndarray,
+    lc: np.ndarray,
     axes: np.ndarray,
-    max_norm: float,
-    cond_max: float,
-    eig_ratio_2: float,
-) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
-    """:func:`distance_gn` for the Par4: :func:`par4_pose_features` then the step."""
-    status, s, J = par4_pose_features(
-        T, points, attach, psis, rod_e, l, L, kappa, theta_limit, elbow, legs, const, radius, kind
-    )
-    if status != OK or s.shape[0] != target.shape[0]:
-        return (status if status != OK else SHAPE_MISMATCH), s, J, s, T, math.nan, NEEDS_EIGEN_PATH
-    gs, r, T_next, norm = _gn_after(T, s, J, target, axes, max_norm, cond_max, eig_ratio_2)
-    return OK, s, J, r, T_next, norm, gs
+    f0: np.ndarray,
+    f1: np.ndarray,
+    f2: np.ndarray,
+    f3: np.ndarray,
+) -> tuple[int, np.ndarray]:
+    """:func:`distance_law` for the Par4: the geometry (``Par4Robot.kernel_geometry()``), legs and const
+    of :func:`par4_pose_features`, D_inv by :func:`.model_kernels.par4_dinv`."""
+    if not _law_inputs_ok(s_est, vmask_est, s_law, vmask_law, lc, axes.shape[0], f0, f1, f2, f3):
+        return TAKE_GENERAL_PATH, np.empty(0)
+    prm = lc[16:LAW_CONST_HEAD]
+    target = _compact_rows(s_est, vmask_est)
+    T = T0
+    J, r = np.empty((0, 0)), np.empty(0)
+    for it in range(50 if cold else 10):
+        status, s, J = par4_pose_features(
+            T, points, attach, psis, rod_e, l, L, kappa, theta_limit, elbow, legs, const, prm[0], kind
+        )
+        if status != OK or s.shape[0] != s_est.shape[0]:
+            return TAKE_GENERAL_PATH, np.empty(0)
+        gs, r, T_next, norm = _masked_gn(T, s, J, target, vmask_est, axes, prm)
+        if gs != OK:
+            return TAKE_GENERAL_PATH, np.empty(0)
+        if _estimate_done(norm, cold, it, min_iter):
+            if norm >= 1e-10:
+                T = T_next
+            break
+        T = T_next
+    D = np.empty((4, 4))
+    if _mk.par4_dinv(T, points, attach, psis, rod_e, l, L, kappa, theta_limit, elbow, D) != OK:
+        return TAKE_GENERAL_PATH, np.empty(0)
+    return _law_tail(T, J, r, max_rms, s_law, vmask_law, lc, D)
 
 
 @_jit
-def planar_pose_gn(
-    T: np.ndarray,
+def planar_law(
     family: int,
     P: np.ndarray,
     g: np.ndarray,
@@ -752,29 +1005,44 @@ def planar_pose_gn(
     assembly: float,
     legs: np.ndarray,
     const: np.ndarray,
-    radius: float,
+    T0: np.ndarray,
     kind: int,
-    target: np.ndarray,
+    cold: int,
+    min_iter: int,
+    max_rms: float,
+    s_est: np.ndarray,
+    vmask_est: np.ndarray,
+    s_law: np.ndarray,
+    vmask_law: np.ndarray,
+    lc: np.ndarray,
     axes: np.ndarray,
-    max_norm: float,
-    cond_max: float,
-    eig_ratio_2: float,
-) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, int]:
-    """:func:`distance_gn` for the planar two-leg robots: :func:`planar_pose_features` then the step."""
-    status, s, J = planar_pose_features(T, family, P, g, l2, modes, assembly, legs, const, radius, kind)
-    if status != OK or s.shape[0] != target.shape[0]:
-        return (status if status != OK else SHAPE_MISMATCH), s, J, s, T, math.nan, NEEDS_EIGEN_PATH
-    gs, r, T_next, norm = _gn_after(T, s, J, target, axes, max_norm, cond_max, eig_ratio_2)
-    return OK, s, J, r, T_next, norm, gs
-
-
-# -- the command: the twist and the monitor's two condition numbers in one call --------------------
-@_jit
-def lsq_and_cond(
-    N: np.ndarray, e: np.ndarray, D: np.ndarray, eig_ratio: float, cond_eig_ratio: float
-) -> tuple[int, np.ndarray, float, int, float]:
-    """(status, N⁺e, cond(N)) of :func:`lsq_solve` and (status, cond(D)) of :func:`gram_cond` — the
-    leg laws' twist and the monitor's condition numbers — in one call (each status as there)."""
-    status, x, cond_n = lsq_solve(N, e, eig_ratio)
-    status_d, cond_d = gram_cond(D, cond_eig_ratio)
-    return status, x, cond_n, status_d, cond_d
+    f0: np.ndarray,
+    f1: np.ndarray,
+    f2: np.ndarray,
+    f3: np.ndarray,
+) -> tuple[int, np.ndarray]:
+    """:func:`distance_law` for the planar two-leg robots: the geometry
+    (``PlanarTwoLegRobot.kernel_geometry()``), legs and const of :func:`planar_pose_features`, D_inv
+    by :func:`.model_kernels.planar_dinv`."""
+    if not _law_inputs_ok(s_est, vmask_est, s_law, vmask_law, lc, axes.shape[0], f0, f1, f2, f3):
+        return TAKE_GENERAL_PATH, np.empty(0)
+    prm = lc[16:LAW_CONST_HEAD]
+    target = _compact_rows(s_est, vmask_est)
+    T = T0
+    J, r = np.empty((0, 0)), np.empty(0)
+    for it in range(50 if cold else 10):
+        status, s, J = planar_pose_features(T, family, P, g, l2, modes, assembly, legs, const, prm[0], kind)
+        if status != OK or s.shape[0] != s_est.shape[0]:
+            return TAKE_GENERAL_PATH, np.empty(0)
+        gs, r, T_next, norm = _masked_gn(T, s, J, target, vmask_est, axes, prm)
+        if gs != OK:
+            return TAKE_GENERAL_PATH, np.empty(0)
+        if _estimate_done(norm, cold, it, min_iter):
+            if norm >= 1e-10:
+                T = T_next
+            break
+        T = T_next
+    D = np.empty((2, 2))
+    if _mk.planar_dinv(T, family, P, g, l2, modes, assembly, D) != OK:
+        return TAKE_GENERAL_PATH, np.empty(0)
+    return _law_tail(T, J, r, max_rms, s_law, vmask_law, lc, D)

@@ -22,6 +22,9 @@ from typing import Any
 import numpy as np
 
 from jointfree.control.kinematics.base import ParallelRobot
+from jointfree.control.kinematics.distance_leg import DistanceLegRobot
+from jointfree.control.kinematics.par4 import Par4Robot
+from jointfree.control.kinematics.planar_two_leg import PlanarTwoLegRobot
 from jointfree.control.laws.base import (
     STOP_KINEMATICS,
     STOP_POSE_ESTIMATE,
@@ -33,9 +36,14 @@ from jointfree.control.laws.base import (
 )
 from jointfree.control.laws.conditioning import ConditioningMonitor
 from jointfree.control.laws.fastpath import (
+    _CHOLESKY_COND_MAX,
+    _DIRECT_SOLVE_EIG_RATIO,
+    _ESTIMATE_MAX_STEP,
+    _GRAM_COND_EIG_RATIO,
     CameraLegModel,
     LegFeatureKind,
     gn_move,
+    measurement_finite,
     skew,
     warm_gn_move,
 )
@@ -45,6 +53,56 @@ from jointfree.control.laws.limits import Limits
 from jointfree.errors import ConfigError, KinematicsError
 from jointfree.numba_kernels import as_f64, as_i64
 from jointfree.vision.features import Measurement
+
+#: :meth:`LegLaw._fast_inputs`'s result
+FastInputs = tuple[LegFeatureKind, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+#: :meth:`LegLaw._lean_lines`'s result: u (3n,), lines (6n,), both edges valid (n,) or None
+LeanLines = tuple[np.ndarray, np.ndarray, np.ndarray | None]
+
+#: the law kernels' feature codes (:data:`.kernels.KIND_CODES`, without importing numba here)
+_KIND_CODES = {"directions": 0, "lines": 1, "edges": 2}
+_EMPTY2 = np.zeros((0, 3))
+_EMPTY3 = np.zeros((0, 2, 3))
+#: the law kernels' finiteness arguments: the measurement's cam_T_pattern, edges, directions, moments
+FiniteArgs = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+#: … when the caller already checked
+_NO_CHECK: FiniteArgs = (_EMPTY2, _EMPTY3, _EMPTY2, _EMPTY2)
+
+
+def _kernel_layout(a: Any, ndim: int) -> bool:
+    """``a`` is a C-contiguous, writable float64 array of ``ndim`` dimensions (the kernels' one layout:
+    another would compile another variant)."""
+    return type(a) is np.ndarray and a.ndim == ndim and a.dtype.char == "d" and a.flags.carray
+
+
+def _finite_args(m: Measurement) -> FiniteArgs | None:
+    """The measurement's cam_T_pattern (4, 4), edges (n, 2, 3), directions and moments (n, 3) for the
+    law kernels' finiteness check (empty stand-ins when absent), or None when one is not in the
+    kernels' layout (:func:`_kernel_layout`; the caller then checks in Python). Written out: it runs
+    every frame."""
+    P, E, U, H = m.cam_T_pattern, m.edges, m.directions, m.moments
+    if P is None:
+        P = _EMPTY2
+    elif not _kernel_layout(P, 2):
+        return None
+    if E is None:
+        E = _EMPTY3
+    elif not _kernel_layout(E, 3):
+        return None
+    if U is None:
+        U = _EMPTY2
+    elif not _kernel_layout(U, 2):
+        return None
+    if H is None:
+        H = _EMPTY2
+    elif not _kernel_layout(H, 2):
+        return None
+    return P, E, U, H
+
+
+#: the law kernels' ``blocks`` of a difference law (none)
+_NO_BLOCKS = np.zeros((0, 3, 3))
 
 
 class LegLaw(Law):
@@ -98,6 +156,9 @@ class LegLaw(Law):
         if self._initial_guess.shape != (4, 4) or not np.all(np.isfinite(self._initial_guess)):
             raise ConfigError(f"law {self.name}", "initial_guess_T", "expected a finite 4×4 pose")
         self._T_est: np.ndarray | None = None
+        self._mask_cache: dict[int, np.ndarray] = {}
+        self._edges_shape = (n, 2, 3)
+        self._vectors_shape = (n, 3)
         super().__init__(robot, camera, base_T_target, gain=gain, limits=limits, monitor=monitor)
         if self.camera.mount != "eye_to_hand":
             raise ConfigError(
@@ -108,6 +169,10 @@ class LegLaw(Law):
         # compile (or load from numba's cache) both paths of the estimate's step now, not in a cycle
         s_flat, J_flat = self.model_flat(self.base_T_target)
         warm_gn_move(self.base_T_target, J_flat, s_flat, self._axes_i64)
+        self._fast_family = self._fast_family_of(robot)
+        # the common measurement's shortcut to the kernel's inputs (_fast_inputs): per law
+        self._lean_inputs = self._fast_family is not None and self._lean_ok()
+        self._warm_fast_command()
 
     # -- model side -----------------------------------------------------------------------------
     def describe_features(self) -> str:
@@ -133,13 +198,17 @@ class LegLaw(Law):
         # e = s × s_d = −[s_d]× s and N = −[s_d]× J: the same matrix every frame, kept — as one
         # block-diagonal (k, k) matrix, so that e and N are one matmul each
         self._neg_skew_d = None
+        # the law kernels' form of it: its diagonal blocks (k/3, 3, 3); none for the difference
+        self._neg_skew_blocks = _NO_BLOCKS
         if self.geodesic:
             blocks = -skew(s.reshape(-1, 3))
             m = blocks.shape[0]
             M = np.zeros((m, 3, m, 3))
             M[np.arange(m), :, np.arange(m), :] = blocks
             self._neg_skew_d = M.reshape(3 * m, 3 * m)
+            self._neg_skew_blocks = np.ascontiguousarray(blocks)
         self._desired_flat = s.reshape(-1).copy()
+        self._set_law_const()
         return s
 
     def estimator_features(
@@ -226,8 +295,10 @@ class LegLaw(Law):
         self._T_est = T
         return T, s, J
 
-    def _step(self, measurement: Measurement) -> Step:
-        s_meas, valid = self.measured_flat(measurement)
+    def _valid_rows(self, s_meas: np.ndarray, valid: np.ndarray | None) -> np.ndarray | None:
+        """The valid rows (k,) bool of the measured features ``s_meas`` (k,) given their validity
+        (legs, vectors_per_leg) — None when every row is valid; raises StepFailure (tracking lost)
+        when they cannot determine the twist."""
         dof = len(self._twist_axes)  # Law.__init__'s copy of robot.twist_axes
         rows: np.ndarray | None = None  # None: every row (all features valid, no fancy indexing)
         if valid is not None and not valid.all():
@@ -237,6 +308,11 @@ class LegLaw(Law):
                 raise StepFailure(STOP_TRACKING, f"only {legs_seen} of {len(self.legs)} legs measured")
         elif s_meas.size < dof:
             raise StepFailure(STOP_TRACKING, f"only {len(self.legs)} of {len(self.legs)} legs measured")
+        return rows
+
+    def _step(self, measurement: Measurement) -> Step:
+        s_meas, valid = self.measured_flat(measurement)
+        rows = self._valid_rows(s_meas, valid)
         model, s_est, valid_est = self.estimator_features(measurement, s_meas, valid)
         try:
             if model == self.model_flat:  # bound methods: equal, never identical
@@ -268,6 +344,216 @@ class LegLaw(Law):
         """The law's feature interaction (k, dof) at T̂ when the estimate fitted other features
         (default: evaluate)."""
         return self.model_flat(T_hat)[1]
+
+    # -- the whole command in one compiled call ----------------------------------------------------
+    def _fast_family_of(self, robot: ParallelRobot) -> str | None:
+        """The camera model's family when :meth:`_fast_command` may serve this law (its kernel computes
+        what :meth:`_step` and ``Law.compute``'s separate calls would), else None: a law or robot
+        whose per-frame methods a subclass or the instance replaced takes the general path."""
+        kind = self.cam_model.kind
+        own: dict[str, Any] = {  # the families with a compiled D_inv of their own
+            "distance": DistanceLegRobot,
+            "par4": Par4Robot,
+            "planar_two_leg": PlanarTwoLegRobot,
+        }
+        family = own.get(kind)
+        if (
+            family is None
+            or type(robot).dinv_compiled is not family.dinv_compiled
+            or "dinv_compiled" in vars(robot)
+            or type(self)._step is not LegLaw._step
+            or type(self).estimate_pose is not LegLaw.estimate_pose
+            or type(self)._fast_command is not LegLaw._fast_command
+            or any(n in vars(self) for n in ("_step", "estimate_pose", "_interaction_from_estimator"))
+        ):
+            return None
+        return kind
+
+    def _law_rows_of_estimator(self, model: Any) -> bool:
+        """True when the law's interaction is rows of the estimator ``model``'s last evaluation, as
+        :meth:`_step` takes it: the law's own features (or, :class:`LegDirectionLaw`, the direction
+        rows of fitted lines) — the law kernels' layout rule (:func:`.kernels._law_tail`)."""
+        return bool(model == self.model_flat)
+
+    def _all_valid(self, n: int) -> np.ndarray:
+        """(n,) bool, all True (kept per size)."""
+        mask = self._mask_cache.get(n)
+        if mask is None:
+            mask = self._mask_cache[n] = np.ones(n, dtype=bool)
+        return mask
+
+    def _vector_mask(self, valid: np.ndarray | None, k: int) -> np.ndarray:
+        """(k/3,) bool C-contiguous: the validity of each measured 3-vector (all True when None)."""
+        if valid is None:
+            return self._all_valid(k // 3)
+        v = valid.ravel()  # a view when C-contiguous, else a C-contiguous copy
+        # a read-only view (a read-only measurement) would compile another variant: a copy
+        return v if v.flags.writeable else v.copy()
+
+    def _lean_ok(self) -> bool:
+        """Whether the law's :meth:`_fast_inputs` may take its shortcut for the common measurement
+        (checked once, at construction): not where a subclass or the instance replaced the methods
+        the shortcut stands for. Default: no shortcut."""
+        return False
+
+    def _methods_are(self, owner: type, names: Sequence[str]) -> bool:
+        """``type(self)``'s methods ``names`` are ``owner``'s (or, where ``owner`` does not define them,
+        what it inherits), and the instance replaced none."""
+        return all(getattr(type(self), n) is getattr(owner, n) for n in names) and not any(
+            n in vars(self) for n in names
+        )
+
+    def _lean_lines(self, m: Measurement, finite: FiniteArgs) -> LeanLines | None:
+        """The common measurement's leg lines for the shortcuts of :meth:`_fast_inputs`: (u (3n,),
+        lines (6n,) = (u_i, h_i) per leg, ok (n,) bool — both edges valid — or None when no edge
+        validity is given), what ``measured_flat`` and ``_measured_lines`` give; None unless every
+        leg is observed, the directions and moments are in the kernels' layout (``finite``, checked by
+        :func:`_finite_args`) with the robot's shapes and the validity is a (n, 2) bool array."""
+        U, H, ev = m.directions, m.moments, m.edge_valid
+        if (
+            not self._all_legs
+            or finite is _NO_CHECK
+            or U is None
+            or H is None
+            or U.shape != self._vectors_shape
+            or H.shape != self._vectors_shape
+        ):
+            return None
+        ok = None
+        if ev is not None:
+            if type(ev) is not np.ndarray or ev.dtype.char != "?" or ev.shape != self._edges_shape[:2]:
+                return None
+            ok = ev[:, 0] & ev[:, 1]  # np.all(edge_valid, axis=1), cheaper
+        return U.ravel(), np.concatenate((U, H), axis=1).ravel(), ok
+
+    def _fast_inputs(self, m: Measurement, finite: FiniteArgs) -> FastInputs | None:
+        """The law kernel's inputs for measurement ``m``: (the estimator's feature kind, s_est (k_est,)
+        and the validity of its 3-vectors (k_est/3,) bool, the law's s (k_law,) and its validity; the
+        kernels' layouts: :func:`.numba_kernels.as_f64`, C-contiguous bool) —
+        from :meth:`measured_flat` and :meth:`estimator_features`, as :meth:`_step`; None when
+        :meth:`_step`'s estimate would not be the camera model's fused one (the general path then).
+        ``finite``: :func:`_finite_args`'s arrays (:data:`_NO_CHECK` when the measurement's layout is
+        another), which a subclass's shortcut may read."""
+        s_meas, valid = self.measured_flat(m)
+        model, s_est, valid_est = self.estimator_features(m, s_meas, valid)
+        kind = self.fused_kind(model)
+        if kind is None or not self._law_rows_of_estimator(model):
+            return None
+        vmask = self._vector_mask(valid, s_meas.size)
+        s_law = as_f64(s_meas)
+        if model == self.model_flat:
+            return kind, s_law, vmask, s_law, vmask
+        return kind, as_f64(s_est), self._vector_mask(valid_est, s_est.size), s_law, vmask
+
+    def _fast_command(self, measurement: Measurement) -> Any:
+        """``Law.compute``'s finiteness check, :meth:`_step`, D_inv(T̂) and
+        :func:`.fastpath.twist_and_conds` in one call of the family's law kernel
+        (:func:`.kernels.distance_law`, :func:`.kernels.par4_law`, :func:`.kernels.planar_law`), on
+        the same measured features and validity; None where the kernel says a separate call would
+        take a Python path (the law then runs them, from the same state: the kernel changes none)."""
+        if self._fast_family is None:
+            return None
+        finite = _finite_args(measurement)
+        if finite is None:  # another layout: the Python check
+            if not measurement_finite(
+                measurement.cam_T_pattern, measurement.edges, measurement.directions, measurement.moments
+            ):
+                return None
+            finite = _NO_CHECK
+        inputs = self._fast_inputs(measurement, finite)
+        if inputs is None:
+            return None
+        kind, s_est, vmask_est, s_law, vmask_law = inputs
+        res = self._call_law_kernel(kind, s_est, vmask_est, s_law, vmask_law, finite)
+        if res[0] != 0:
+            return None
+        out = res[1]
+        dof = self._axes_i64.shape[0]
+        n_legs = self._n_legs_robot
+        o = 19 + dof
+        n_e = out.size - o - n_legs * dof
+        T_hat = out[:16].reshape(4, 4)
+        self._T_est = T_hat
+        return (
+            out[o : o + n_e],
+            float(out[18 + dof]),
+            T_hat,
+            out[o + n_e :].reshape(n_legs, dof),
+            out[16 : 16 + dof],
+            float(out[16 + dof]),
+            float(out[17 + dof]),
+        )
+
+    def _call_law_kernel(
+        self,
+        kind: LegFeatureKind,
+        s_est: np.ndarray,
+        vmask_est: np.ndarray,
+        s_law: np.ndarray,
+        vmask_law: np.ndarray,
+        finite: FiniteArgs,
+    ) -> tuple[int, np.ndarray]:
+        """The family's law kernel from the current estimate (cold: ``initial_guess_T``)."""
+        cm = self.cam_model
+        k = cm._k
+        T_est = self._T_est
+        cold = T_est is None
+        tail = (
+            self._initial_guess if T_est is None else T_est,
+            _KIND_CODES[kind],
+            1 if cold else 0,
+            max(1, self.estimator_iterations),
+            float(self.max_estimate_rms),
+            s_est,
+            vmask_est,
+            s_law,
+            vmask_law,
+            self._law_const,
+            self._axes_i64,
+            *finite,
+        )
+        family = self._fast_family
+        if family == "distance":
+            robot: Any = self.robot
+            A, B = as_f64(robot.base_joints_m), as_f64(robot.platform_joints_m)
+            return k.distance_law(cm._const, A, B, *tail)
+        if family == "par4":
+            return k.par4_law(*cm._geometry(), cm._legs_i64, cm._const, *tail)
+        return k.planar_law(*cm._geometry(), cm._legs_i64, cm._const, *tail)
+
+    def _set_law_const(self) -> None:
+        """The law kernels' constants ``lc`` (:data:`.kernels.LAW_CONST_HEAD`) for the current target."""
+        blocks = self._neg_skew_blocks
+        k = self._desired_flat.size
+        self._law_const = np.concatenate(
+            [
+                self.cam_model.cam_T_base.reshape(-1),
+                [
+                    self.cam_model.radius,
+                    _ESTIMATE_MAX_STEP,
+                    _CHOLESKY_COND_MAX,
+                    _DIRECT_SOLVE_EIG_RATIO,
+                    _DIRECT_SOLVE_EIG_RATIO,
+                    _GRAM_COND_EIG_RATIO,
+                    1.0 if self.geodesic else 0.0,
+                ],
+                self._desired_flat,
+                blocks.reshape(-1) if blocks.size else np.zeros(3 * k),
+            ]
+        ).astype(float)
+
+    def _warm_fast_command(self) -> None:
+        """Compile (or load from numba's cache) the law kernel now, not in a control cycle: one call at
+        the target on the desired features (no state changes)."""
+        if self._fast_family is None:
+            return
+        s = as_f64(self._desired_flat.copy())
+        every = self._all_valid(s.size // 3)
+        T_est, self._T_est = self._T_est, None
+        try:
+            self._call_law_kernel(self.feature_kind, s, every, s, every, _NO_CHECK)
+        finally:
+            self._T_est = T_est
 
     def _legs_array(self, name: str, a: np.ndarray | None, shape_tail: tuple[int, ...]) -> np.ndarray:
         if a is None:
@@ -333,6 +619,38 @@ class LegDirectionLaw(LegLaw):
         if model == self._line_features and "_line_features" not in vars(self):
             return "lines"
         return super().fused_kind(model)
+
+    def _lean_ok(self) -> bool:
+        # the directions and the lines fitted by the estimate (pose_from auto or lines, with
+        # directions and moments measured): what measured_flat and estimator_features give
+        return self.pose_from != "directions" and self._methods_are(
+            LegDirectionLaw,
+            (
+                "measured_flat",
+                "estimator_features",
+                "_line_features",
+                "model_flat",
+                "fused_kind",
+                "_interaction_from_estimator",
+                "_law_rows_of_estimator",
+            ),
+        )
+
+    def _fast_inputs(self, m: Measurement, finite: FiniteArgs) -> FastInputs | None:
+        lean = self._lean_lines(m, finite) if self._lean_inputs else None
+        if lean is None:
+            return super()._fast_inputs(m, finite)
+        u, lines, ok = lean
+        n = self._n_legs_robot
+        if ok is None:
+            return "lines", lines, self._all_valid(2 * n), u, self._all_valid(n)
+        return "lines", lines, np.repeat(ok, 2), u, ok
+
+    def _law_rows_of_estimator(self, model: Any) -> bool:
+        # fitted the lines (u, h): the direction rows of J_est (_interaction_from_estimator)
+        if model == self._line_features:
+            return type(self)._interaction_from_estimator is LegDirectionLaw._interaction_from_estimator
+        return super()._law_rows_of_estimator(model)
 
     def _interaction_from_estimator(self, J_est: np.ndarray, T_hat: np.ndarray) -> np.ndarray:
         n = len(self.legs)
@@ -427,6 +745,34 @@ class LegEdgeLaw(LegLaw):
         # C-contiguous float64: the layout the compiled estimate step is built for
         return np.ascontiguousarray(n_im.reshape(-1)), np.ascontiguousarray(L_im.reshape(-1, dof))
 
+    def _lean_ok(self) -> bool:
+        # the camera-frame edges: what measured_flat and fused_kind give without image_K
+        return self.image_K is None and self._methods_are(
+            LegEdgeLaw, ("measured_flat", "model_flat", "estimator_features", "fused_kind")
+        )
+
+    def _fast_inputs(self, m: Measurement, finite: FiniteArgs) -> FastInputs | None:
+        # the common measurement (float64 edges, bool validity, the robot's shapes): measured_flat's
+        # arrays without its checks and masks — the kernel applies the validity; else measured_flat
+        edges, ev = m.edges, m.edge_valid
+        if (
+            self._lean_inputs
+            and type(edges) is np.ndarray
+            and edges.dtype.char == "d"
+            and edges.shape == self._edges_shape
+            and (
+                ev is None
+                or (type(ev) is np.ndarray and ev.dtype.char == "?" and ev.shape == self._edges_shape[:2])
+            )
+        ):
+            if not self._all_legs:
+                edges = edges[self.legs]
+                ev = None if ev is None else ev[self.legs]
+            s = as_f64(edges).ravel()  # a view (C-contiguous); ravel costs less than reshape
+            vmask = self._vector_mask(ev, s.size)
+            return "edges", s, vmask, s, vmask
+        return super()._fast_inputs(m, finite)
+
     def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
         edges = self._legs_array("edges", m.edges, (2, 3))
         valid = self._edges_valid(m)
@@ -458,6 +804,19 @@ class PluckerLineLaw(LegLaw):
 
     def measured_flat(self, m: Measurement) -> tuple[np.ndarray, np.ndarray | None]:
         return _measured_lines(self, m)
+
+    def _lean_ok(self) -> bool:
+        return self._methods_are(
+            PluckerLineLaw, ("measured_flat", "estimator_features", "model_flat", "fused_kind")
+        )
+
+    def _fast_inputs(self, m: Measurement, finite: FiniteArgs) -> FastInputs | None:
+        lean = self._lean_lines(m, finite) if self._lean_inputs else None
+        if lean is None:
+            return super()._fast_inputs(m, finite)
+        _, lines, ok = lean
+        vmask = self._all_valid(2 * self._n_legs_robot) if ok is None else np.repeat(ok, 2)
+        return "lines", lines, vmask, lines, vmask
 
 
 _UNKNOWN: Any = object()
