@@ -1,9 +1,9 @@
-"""The exposure kernel's whole-vector passes (``camera_render._blur5_row_padded`` and the padded
-exposure loop in ``_expose_drawn``) give the exact-length passes' values: on intervals of every
-length 1 … 40 px at every start column, at the image's left and right borders (where the kernel falls
-back to :func:`_blur_row`) and in the noise field's last rows, the exposed pixels equal
-``cv2.addWeighted`` of the full-frame blur (``_blur_box_kernel``, exact-length passes), and no pixel
-outside the exposed intervals is written."""
+"""The exposure kernel's whole-vector passes (``camera_render._blur5_expose_padded``: the blur fused with
+the exposure, and the padded exposure loop in ``_expose_drawn``) give the exact-length passes' values:
+on intervals of every length 1 … 40 px at every start column, at the image's left and right borders
+(where the kernel falls back to :func:`_blur_row`) and in the noise field's last rows, the exposed
+pixels equal ``cv2.addWeighted`` of the full-frame blur (``_blur_box_kernel``, exact-length passes), and
+no pixel outside the exposed intervals is written."""
 
 from __future__ import annotations
 

@@ -73,7 +73,7 @@ the exposure compiled ≈ 1.5–1.9 ms (the par4 ≈ 1.1–1.3 ms): the legs ≈
 box ≈ 0.25 ms, the exposure ≈ 0.2 ms, the buffers' reset ≈ 0.15 ms. The blur fused into the exposure,
 over the exposed pixels only (≈ 105k of the hexapod's ≈ 250k-pixel drawn box): ≈ 0.3 ms for both
 (≈ 3 ns a pixel, mostly per-interval loop overhead on row intervals of a few tens of pixels); its
-passes over whole 8-lane vectors (:func:`_blur5_row_padded`, the same values): the kernel alone on
+passes over whole 8-lane vectors (:func:`_blur5_expose_padded`, the same values): the kernel alone on
 warm data 0.56 → 0.33 ms, in the render ≈ −0.07 ms a hexapod frame (there its noise-bank and buffer
 reads miss the cache).
 """
@@ -81,6 +81,7 @@ reads miss the cache).
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -99,6 +100,7 @@ _COS_30 = math.cos(math.radians(30.0))
 # least this (else over the whole span; see Renderer._draw_leg_undistorted).
 _BAND_MIN_SLOPE = 0.35
 _EXPOSED_BANK = 16  # pre-exposed background frames (see Renderer.render)
+_FRAME_POOL = 4  # output frames Renderer.render recycles once nothing else holds them (see _new_frame)
 # No leg grid drawn: (row starts, rows per grid, width per grid), see Renderer._restore.
 _NO_GRIDS = (np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64))
 
@@ -739,17 +741,33 @@ def _blur_row(
             out[i] += w * col[i + t]
 
 
-def _blur5_row_padded(
-    buf: np.ndarray, H: int, W: int, r: int, a: int, b: int, wts: np.ndarray, col: np.ndarray, out: np.ndarray
+def _blur5_expose_padded(
+    buf: np.ndarray,
+    H: int,
+    W: int,
+    r: int,
+    a: int,
+    b: int,
+    wts: np.ndarray,
+    col: np.ndarray,
+    noise_flat: np.ndarray,
+    nb: Any,
+    s32: Any,
+    out_dn: np.ndarray,
 ) -> None:
     """:func:`_blur_row` of the default lens (5 taps, ``wts`` (5,) float32) over columns ``a`` … ``b``
-    of row ``r``, both passes run over whole 8-lane vectors: ``out[0 : m8]`` (m8 = b − a + 1 rounded
-    up to a multiple of 8; the values past b − a are of the pixels right of the interval, never read)
-    from ``col[0 : n8]`` (n8 = m8 + 4 rounded up to 8). On intervals of a few tens of pixels the
-    scalar remainder loops of the exact-length passes cost more than their vector loops (measured:
-    the exposure kernel 0.56 → 0.43 ms a hexapod frame). The same operations in the same order at every
-    pixel, so the same values. Caller's contract: a − 2 ≥ 0 and a − 2 + n8 ≤ W (every read inside
-    the rows of the image), ``col`` ≥ n8 and ``out`` ≥ m8 long; inlined in :func:`_expose_drawn`."""
+    of row ``r``, fused with :func:`_expose_drawn`'s exposure: saturate(rint(blurred + σ·noise)) into
+    ``out_dn[0 : m8]`` uint8, the noise from ``noise_flat[nb + i]`` and σ = ``s32`` (float32). Both
+    passes run over whole 8-lane vectors: m8 = b − a + 1 rounded up to a multiple of 8 (the values past
+    b − a are of the pixels right of the interval, never stored in the frame), the vertical pass over
+    ``col[0 : n8]`` (n8 = m8 + 4 rounded up to 8). On intervals of a few tens of pixels the scalar
+    remainder loops of the exact-length passes cost more than their vector loops (measured: the
+    exposure kernel 0.56 → 0.43 ms a hexapod frame), and the horizontal pass fused with the exposure
+    keeps the blurred value in a register (0.385 → 0.33 ms on three stored hexapod frames). The same
+    float32 operations in the same order at every pixel as the exact passes and the exposure loop,
+    so the same values. Caller's contract: a − 2 ≥ 0 and a − 2 + n8 ≤ W (every read inside the rows
+    of the image), nb + m8 ≤ the noise field's size, ``col`` ≥ n8 and ``out_dn`` ≥ m8 long; inlined
+    in :func:`_expose_drawn`."""
     lo = a - 2
     m8 = (b - a + 1 + 7) // 8 * 8
     n8 = (m8 + 4 + 7) // 8 * 8
@@ -767,13 +785,17 @@ def _blur5_row_padded(
         acc += w3 * buf[p3 + u]
         acc += w4 * buf[p4 + u]
         col[i] = acc
+    one = np.float32(1.0)
     for i in range(m8):
         acc = w0 * col[i]
         acc += w1 * col[i + 1]
         acc += w2 * col[i + 2]
         acc += w3 * col[i + 3]
         acc += w4 * col[i + 4]
-        out[i] = acc
+        # the exposure of _expose_drawn (row[q] * one + noise · σ, rint, saturate to uint8)
+        x = acc * one + noise_flat[nb + np.uint64(i)] * s32
+        x = np.rint(x)
+        out_dn[i] = np.uint8(min(max(x, np.float32(0.0)), np.float32(255.0)))
 
 
 def _blur_box_kernel(
@@ -846,7 +868,7 @@ def _expose_drawn(
     one = np.float32(1.0)
     a_ = np.empty(n_obj, np.int64)
     b_ = np.empty(n_obj, np.int64)
-    # Scratch rows, padded for the whole-vector loops (_blur5_row_padded's and the exposure's).
+    # Scratch rows, padded for the whole-vector loops (_blur5_expose_padded's and the exposure's).
     col = np.empty(W + wts.shape[0] + 16, np.float32)  # _blur_row's scratch
     row = np.empty(W + 8, np.float32)  # the blurred radiance of an interval
     row_dn = np.empty(W + 8, np.uint8)  # its exposure
@@ -875,22 +897,24 @@ def _expose_drawn(
                 b = max(b, b_[i])
             i += 1
             m8 = (b - a + 1 + 7) // 8 * 8
-            if ks == 5 and a >= 2 and a - 2 + (m8 + 4 + 7) // 8 * 8 <= W:
-                _blur5_row_padded(buf, H, W, r, a, b, wts, col, row)
-            else:
-                _blur_row(buf, H, W, r, a, b, wts, col, row)
             # The exposure over whole 8-lane vectors into row_dn, then its b − a + 1 values into the
             # frame (the uint8 store must stop at b). Past b the values are garbage, never stored: the
-            # blurred row there is _blur5_row_padded's (or stale); the noise read stays inside the
-            # field (≤ 7 values past a row's end spill into the next row — checked, for a field whose
-            # last row would be read: the renderer's pad of 64 never gets there).
+            # blurred row there is of the pixels right of the interval (or stale); the noise read stays
+            # inside the field (≤ 7 values past a row's end spill into the next row — checked, for a
+            # field whose last row would be read: the renderer's pad of 64 never gets there).
             nb_i = (oy + r) * noise_w + ox + a
-            m_dn = m8 if nb_i + m8 <= noise_flat.shape[0] else b - a + 1
+            padded_noise = nb_i + m8 <= noise_flat.shape[0]
             nb = np.uint64(nb_i)
-            for q in range(m_dn):  # (not i: the interval loop's index)
-                x = row[q] * one + noise_flat[nb + np.uint64(q)] * s32
-                x = np.rint(x)
-                row_dn[q] = np.uint8(min(max(x, np.float32(0.0)), np.float32(255.0)))
+            if ks == 5 and a >= 2 and a - 2 + (m8 + 4 + 7) // 8 * 8 <= W and padded_noise:
+                # the default lens: blur and exposure in one pass per interval (the same values)
+                _blur5_expose_padded(buf, H, W, r, a, b, wts, col, noise_flat, nb, s32, row_dn)
+            else:
+                _blur_row(buf, H, W, r, a, b, wts, col, row)
+                m_dn = m8 if padded_noise else b - a + 1
+                for q in range(m_dn):  # (not i: the interval loop's index)
+                    x = row[q] * one + noise_flat[nb + np.uint64(q)] * s32
+                    x = np.rint(x)
+                    row_dn[q] = np.uint8(min(max(x, np.float32(0.0)), np.float32(255.0)))
             ob = np.uint64(r * W + a)
             for q in range(b - a + 1):
                 out_flat[ob + np.uint64(q)] = row_dn[q]
@@ -1237,7 +1261,7 @@ def _kernel(name: str) -> Any:
     :func:`_plate_pixels`, ``reset``: :func:`_reset_rows`, ``draw_leg``: :func:`_draw_leg_compiled`,
     ``plate_draw``: :func:`_plate_draw`, ``expose``: :func:`_expose_drawn`, ``blur``:
     :func:`_blur_box_kernel`; and the helpers they inline or call, :func:`_box_coverage_1`,
-    :func:`_plane_line_1`, :func:`_plate_lines_1`, :func:`_blur_row`, :func:`_blur5_row_padded`. numba is imported
+    :func:`_plane_line_1`, :func:`_plate_lines_1`, :func:`_blur_row`, :func:`_blur5_expose_padded`. numba is imported
     here (~0.4 s, only a rendered camera needs it); every one goes through
     :func:`jointfree.numba_kernels.njit_cached` (``cache=True``, and without the cache — one
     :class:`~jointfree.numba_kernels.NumbaCacheWarning` — when no cache directory is writable).
@@ -1268,9 +1292,9 @@ def _kernel(name: str) -> Any:
             _reflect_row = njit_cached(inline="always", error_model="numpy")(_reflect_row)
         if not isinstance(_blur_row, numba.core.registry.CPUDispatcher):
             _blur_row = njit_cached(inline="always", error_model="numpy")(_blur_row)
-        global _blur5_row_padded
-        if not isinstance(_blur5_row_padded, numba.core.registry.CPUDispatcher):
-            _blur5_row_padded = njit_cached(inline="always", error_model="numpy")(_blur5_row_padded)
+        global _blur5_expose_padded
+        if not isinstance(_blur5_expose_padded, numba.core.registry.CPUDispatcher):
+            _blur5_expose_padded = njit_cached(inline="always", error_model="numpy")(_blur5_expose_padded)
         if not isinstance(_plate_lines_1, numba.core.registry.CPUDispatcher):
             _plate_lines_1 = njit_cached(error_model="numpy")(_plate_lines_1)
         if name == "draw_leg":
@@ -1368,6 +1392,11 @@ class Renderer:
             # so that they join exactly).
             self._background = _kernel("blur")(self._background_raw.reshape(-1), H, W, 0, H, 0, W, self._psf)
         self._touched: list[tuple[int, int, int, int]] = []  # boxes drawn in the current frame
+        # _touched as an int64 array for the leg kernel (see _touched_array): its buffer, the list it
+        # mirrors and how many of its boxes are copied.
+        self._touched_buf = np.zeros((16, 4), np.int64)
+        self._touched_src: list[tuple[int, int, int, int]] | None = None
+        self._touched_n = 0
         # z-buffer of inverse depths 1/z (1/m; 0: nothing drawn) — affine in the pixel for every plane, so
         # the fast paths test and store it without a division; see _draw.
         self._inv_depth = np.zeros(H * W, dtype=np.float32)
@@ -1392,6 +1421,9 @@ class Renderer:
             for _ in range(_EXPOSED_BANK)
         ]
         self._exposed_plain: np.ndarray | None = None
+        # Output frames handed out by render, reused once nothing else references them (_new_frame).
+        self._frames: list[np.ndarray] = []
+        self._frame_sentinel = [np.zeros(0, np.uint8)]  # held by this list only (see _new_frame)
         # The last frame's scene (its inputs and _draw's result) and its lens-blurred box.
         self._last_scene: (
             tuple[
@@ -1753,7 +1785,7 @@ class Renderer:
                 ]
             )
         self._leg_prm[19] = _BAND_MIN_SLOPE  # read per call: the tests change it
-        prev = np.array(self._touched, dtype=np.int64).reshape(-1, 4)
+        prev = self._touched_array()
         status, row_start, K, r0, r1, c0, c1 = _kernel("draw_leg")(
             color, inv_depth, P0, P1, self._leg_prm, prev
         )
@@ -1762,6 +1794,23 @@ class Renderer:
             self._grids[len(self._touched) - 1] = (row_start, K)  # the pixels drawn (see _restore)
         elif status == 2:
             self._draw_leg(P0, P1, color, inv_depth)
+
+    def _touched_array(self) -> np.ndarray:
+        """The boxes drawn so far in this frame (``_touched``) as an (m, 4) int64 C-contiguous array — a
+        view of a buffer kept up to date incrementally: ``_touched`` only grows within a frame (a new
+        list each frame), and ``np.array`` of the whole list before every leg cost ≈ 3 µs a leg."""
+        touched, n = self._touched, len(self._touched)
+        if self._touched_src is not touched:
+            self._touched_src, self._touched_n = touched, 0
+        if self._touched_buf.shape[0] < n:
+            grown = np.zeros((2 * n, 4), np.int64)
+            grown[: self._touched_n] = self._touched_buf[: self._touched_n]
+            self._touched_buf = grown
+        buf = self._touched_buf
+        for i in range(self._touched_n, n):
+            buf[i] = touched[i]
+        self._touched_n = n
+        return buf[:n]
 
     def _draw_leg(self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
         R = self.radius_m
@@ -1945,18 +1994,28 @@ class Renderer:
         return tex, k
 
     def _draw_plate_undistorted(
-        self, Rm: np.ndarray, O: np.ndarray, V: np.ndarray, color: np.ndarray, inv_depth: np.ndarray
+        self,
+        Rm: np.ndarray,
+        O: np.ndarray,
+        V: np.ndarray,
+        color: np.ndarray,
+        inv_depth: np.ndarray,
+        NO: float | None = None,
     ) -> None:
         """The plate on an undistorted camera, dense over its bounding box: the coverage of its outline
         from the signed distance to its nearest edge (affine per edge), the print by one
         ``cv2.warpPerspective`` of the cached prefiltered texture (the plane → image map is a
         homography), the exact depth of the plane (1/z affine in the pixel). ``V`` (m, 3): the outline
-        in the camera frame. (``cv2.fillConvexPoly`` with LINE_AA was tried for the outline: it grows
+        in the camera frame; ``NO``: N·O (the plate normal's dot product with its origin), when the
+        caller has it. (``cv2.fillConvexPoly`` with LINE_AA was tried for the outline: it grows
         the polygon by about half a pixel, 45 DN steps along the outline against the exact path.)"""
         H, W = self.shape
         h = V @ self.model.K.T  # the pinhole projection (all z > 0: checked by the caller)
         px = h[:, :2] / h[:, 2:]
-        (lo_u, lo_v), (hi_u, hi_v) = px.min(axis=0).tolist(), px.max(axis=0).tolist()
+        # The box of the image outline: min/max over a handful of vertices in plain floats (exact, as
+        # numpy's reductions; those cost µs a call).
+        pu, pv = px[:, 0].tolist(), px[:, 1].tolist()
+        lo_u, lo_v, hi_u, hi_v = min(pu), min(pv), max(pu), max(pv)
         u0 = max(math.floor(lo_u) - 1, 0)
         u1 = min(math.ceil(hi_u) + 1, W - 1)
         v0 = max(math.floor(lo_v) - 1, 0)
@@ -1966,12 +2025,14 @@ class Renderer:
         tw, th = u1 - u0 + 1, v1 - v0 + 1
         self._touched.append((v0, v1, u0, u1))
         N = Rm[:, 2]
-        NO = float(N @ O)
+        if NO is None:
+            NO = float(N @ O)
         # Box pixel (i, j) → ray r = K⁻¹(u0 + i, v0 + j, 1) → plane point t·r, t = N·O / N·r → pattern
         # (x, y) = Rᵀ(t r − O): homogeneous rows (N·O) Rᵀ − (RᵀO) Nᵀ over Nᵀ.
         RtO = Rm.T @ O
         Hq = np.empty((3, 3))  # rows: (N·O) Rᵀ[:2] − (RᵀO)[:2] Nᵀ, then Nᵀ (np.vstack's values)
-        np.subtract(NO * Rm.T[:2], np.outer(RtO[:2], N), out=Hq[:2])
+        # (RᵀO)[:2] Nᵀ as np.outer computes it — one product per entry — without its Python-level set-up.
+        np.subtract(NO * Rm.T[:2], RtO[:2, None] * N, out=Hq[:2])
         Hq[2] = N
         shift = np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
         Hq = Hq @ self.model.K_inv @ shift
@@ -1981,13 +2042,14 @@ class Renderer:
         ho = self.model.K @ O
         pc = (float(ho[0] / ho[2]) - u0, float(ho[1] / ho[2]) - v0)
         q3 = np.array([[pc[0], pc[1], 1.0], [pc[0] + 1.0, pc[1], 1.0], [pc[0], pc[1] + 1.0, 1.0]]) @ Hq.T
-        q = q3[:, :2] / q3[:, 2:]
-        foot = np.abs(q[1] - q[0]) + np.abs(q[2] - q[0])
+        # q = q3[:, :2] / q3[:, 2:] and foot = |q1 − q0| + |q2 − q0| in plain floats (the same float64
+        # operations as numpy's on these 2-vectors, without their per-call cost).
+        (x0, y0, w0), (x1, y1, w1), (x2, y2, w2) = q3.tolist()
+        qx0, qy0, qx1, qy1, qx2, qy2 = x0 / w0, y0 / w0, x1 / w1, y1 / w1, x2 / w2, y2 / w2
+        foot = (abs(qx1 - qx0) + abs(qx2 - qx0), abs(qy1 - qy0) + abs(qy2 - qy0))
         # About 2 texels per pixel along the finer axis (the bilinear tent adds ½ px; 2, 4 and 8
         # texels/px give the same solvePnP errors over 12 poses as the per-pixel path, 2 the smallest).
-        tex, k = self._print_texture(
-            2.0 * cell / max(float(foot.min()), 1e-9), (foot[0] / cell, foot[1] / cell)
-        )
+        tex, k = self._print_texture(2.0 * cell / max(min(foot), 1e-9), (foot[0] / cell, foot[1] / cell))
         tau = cell / k
         ox, oy = float(self._grid_origin[0]), float(self._grid_origin[1])
         to_tex = np.array(
@@ -2007,8 +2069,6 @@ class Renderer:
         light = float(ndl * np.float32(1.0 - amb) + np.float32(amb))
         # 1/z = N·r / N·O, affine in the pixel.
         a, b, c = self._affine_px(N, 1.0 / NO)
-        ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
-        zt = inv_depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
         if not self._reference_kernels:
             # The edge lines, the coverage and the composite in one compiled pass (no band, no fill:
             # see _plate_draw); a sharp corner takes the dense path below.
@@ -2022,6 +2082,8 @@ class Renderer:
             iz_abc = np.array([a, b, c], dtype=np.float32)
             _kernel("plate")(color, inv_depth, W, u0, v0, cov, albedo, light, iz_abc)
             return
+        ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
+        zt = inv_depth.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
         iz = np.add(
             (np.float32(a) * np.arange(u0, u1 + 1, dtype=np.float32))[None, :],
             (np.float32(c) + np.float32(b) * np.arange(v0, v1 + 1, dtype=np.float32))[:, None],
@@ -2104,13 +2166,14 @@ class Renderer:
     def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
         Rm, O = cam_T_pattern[:3, :3], cam_T_pattern[:3, 3]
         N = Rm[:, 2]  # plate normal (into the plate, away from the printed face)
-        if float(N @ O) <= 0:
+        NO = float(N @ O)
+        if NO <= 0:
             return  # seen from behind or edge-on
         V = self._outline3 @ Rm.T + O  # (m, 3) camera frame
         if np.any(V[:, 2] <= 1e-3):
             return
         # A lens with distortion renders on its undistorted canvas (see _make_canvas): never here.
-        self._draw_plate_undistorted(Rm, O, V, color, inv_depth)
+        self._draw_plate_undistorted(Rm, O, V, color, inv_depth, NO)
 
     def _draw_occluder(
         self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, inv_depth: np.ndarray
@@ -2292,8 +2355,7 @@ class Renderer:
     ) -> tuple[np.ndarray, tuple[int, int, int, int] | None]:
         """:meth:`_draw` without the check for an unchanged scene."""
         H, W = self.shape
-        sigma = self.options.optics_blur_px
-        reach = int(np.ceil(4.0 * sigma)) + 1 if sigma > 0 else 0
+        reach = self._reach  # int(np.ceil(4.0 * sigma)) + 1, made once
         if self._canvas is not None:
             # Distortion: draw on the undistorted canvas, remap what was drawn into this image.
             canvas_img, _ = self._canvas._draw(base_T_platform, segments_base, occluded_legs)
@@ -2419,6 +2481,26 @@ class Renderer:
         np.maximum(img, 0.0, out=img)
         return cv2.convertScaleAbs(img)
 
+    def _new_frame(self, src: np.ndarray) -> np.ndarray:
+        """A copy of ``src`` (H, W) uint8 that the caller owns: one of the frames this renderer handed out
+        before when nothing references it any more (no frame, view or buffer of it is alive elsewhere:
+        its reference count is the pool's own), else a new array (kept in the pool, up to
+        ``_FRAME_POOL``). A frame a caller still holds is never written again. Why: a fresh 768 kB
+        array per frame costs its page faults (the allocator returns freed blocks of this size to the
+        system), ≈ 40 µs a frame more than a copy into memory already mapped."""
+        # An object that only a list holds, counted the same way: the interpreter's own references
+        # (the expression's temporary, the call's argument) cancel whatever its version counts.
+        unreferenced = sys.getrefcount(self._frame_sentinel[0])
+        for i in range(len(self._frames)):
+            if sys.getrefcount(self._frames[i]) == unreferenced:
+                frame = self._frames[i]
+                np.copyto(frame, src)
+                return frame
+        frame = src.copy()
+        if len(self._frames) < _FRAME_POOL:
+            self._frames.append(frame)
+        return frame
+
     def render(
         self,
         base_T_platform: np.ndarray,
@@ -2442,11 +2524,11 @@ class Renderer:
         if gain != 1.0:
             return self.expose(self._compose(buf, box), rng, gain)
         if s > 0:
-            out = self._exposed_background(int(rng.integers(_EXPOSED_BANK))).copy()
+            out = self._new_frame(self._exposed_background(int(rng.integers(_EXPOSED_BANK))))
         else:
             if self._exposed_plain is None:
                 self._exposed_plain = self.expose(self._background, rng, 1.0)
-            out = self._exposed_plain.copy()
+            out = self._new_frame(self._exposed_plain)
         if box is not None:
             r0, r1, c0, c1 = box
             if s > 0:
