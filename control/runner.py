@@ -803,7 +803,8 @@ class RenderedLegVision:
     edge at the law's current pose estimate (the initial guess before the first estimate), and the
     tracker's full-frame re-acquisition (LSD) for it. Directions and moments follow from the edges
     (paper 003 eqs 8, 12–13); a leg with a lost edge is flagged in ``edge_valid`` and its features
-    zeroed (never NaN, never a guess).
+    zeroed (never NaN, never a guess). On an 8-bit frame a frame without an edge to re-acquire is one
+    compiled call (:meth:`EdgeTracker.track_leg_frame`); ``last_result`` keeps its EdgeTrackResult.
     """
 
     def __init__(self, robot: ParallelRobot, setup: Any, law_ref: list[Any], initial_T: np.ndarray) -> None:
@@ -845,18 +846,15 @@ class RenderedLegVision:
         self.radius_m = np.array(
             np.broadcast_to(np.asarray(robot.leg_radius_m, dtype=float), (robot.n_legs,))
         )
-        # The compiled prediction's placeholders for "no last measurement" (n, 2, 3) and (n, 2).
-        self._no_last = np.zeros((robot.n_legs, 2, 3))
-        self._no_last_valid = np.zeros((robot.n_legs, 2), bool)
         # What every frame calls, imported once (an import statement costs microseconds per frame).
         from jointfree.vision.edge_tracker import leg_lines, measurable_edges, predict_edges
         from jointfree.vision.features import Measurement
 
         self._per_frame_functions = (leg_lines, measurable_edges, predict_edges, Measurement)
         from jointfree.numba_kernels import as_f64
-        from jointfree.vision.edge_tracker import _as_bool, _kernel, _polygon_arrays
 
-        self._predict_functions = (as_f64, _as_bool, _kernel, _polygon_arrays)
+        self._as_f64 = as_f64
+        self.last_result: Any = None  # the last frame's EdgeTrackResult (leg checks applied), for logs
 
     def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Model limb normals (n, 2, 3), their normalized image extents (n, 2, 2, 2) and the leg axis
@@ -898,40 +896,15 @@ class RenderedLegVision:
         mask: np.ndarray = legs_ok & ~behind
         return mask
 
-    def _predict_compiled(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The prediction (n, 2, 3), extents (n, 2, 2, 2), the edges to re-acquire (n, 2) and the
-        visible sites (n·2, K) at the pose estimate ``T``, as the numpy-path branch of
-        :meth:`__call__` computes them, in one compiled call (``edge_kernels.loop_predict``); the
-        tracker's sites on the prediction are handed to it for :meth:`EdgeTracker.track`."""
-        as_f64, _as_bool, _kernel, _polygon_arrays = self._predict_functions
+    def _segments_and_plate(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The leg axis segments (n, 2, 3) and the plate outline (k, 3), camera frame, m, at the pose
+        estimate ``T`` (setup.cam_T_pattern(T) is cam_T_base @ (T @ platform_T_pattern))."""
+        as_f64 = self._as_f64
         cam_T_base = self.cam_T_base
         seg_cam = as_f64(self.robot.leg_segments(T) @ cam_T_base[:3, :3].T + cam_T_base[:3, 3])
-        cam_T_pattern = cam_T_base @ (T @ self.platform_T_pattern)  # setup.cam_T_pattern(T)
+        cam_T_pattern = cam_T_base @ (T @ self.platform_T_pattern)
         plate_cam = self.plate_pattern @ cam_T_pattern[:3, :3].T + cam_T_pattern[:3, 3]
-        hulls, starts, planes = _polygon_arrays([plate_cam])
-        has_last = self.last is not None and self.last_valid is not None
-        tr = self.tracker
-        out = _kernel("loop_predict")(
-            seg_cam,
-            self.radius_m,
-            as_f64(self.last) if has_last else self._no_last,
-            _as_bool(self.last_valid) if has_last else self._no_last_valid,
-            has_last,
-            hulls,
-            starts,
-            planes,
-            self.n_sites,
-            self.visibility_margin,
-            tr._K,
-            tr._K_inv,
-            tr._bounds,
-            int(tr.params.min_inliers),
-            float(tr.params.min_extent_ratio),
-        )
-        _, extents, pred, fresh, mask, xy, px, nrm, tan, in_image, have_all = out
-        if have_all:
-            tr.keep_sites(pred.reshape(-1, 3), extents.reshape(-1, 2, 2), (xy, px, nrm, tan, in_image))
-        return pred, extents, fresh, mask
+        return seg_cam, plate_cam
 
     def __call__(self, frame: Any) -> Any:
         leg_lines, measurable_edges, predict_edges, Measurement = self._per_frame_functions
@@ -943,8 +916,33 @@ class RenderedLegVision:
         T_est = getattr(law, "_T_est", None)
         T = T_est if T_est is not None else self.T_guess
         n = self.robot.n_legs
-        if self.tracker._kernels_apply():
-            pred, extents, fresh, mask = self._predict_compiled(T)
+        tracker = self.tracker
+        if tracker.frame_kernel_applies(frame.image):
+            # The whole frame in one compiled call (prediction, visibility, tracking, leg checks,
+            # features) unless an edge is to be re-acquired (then the prediction only: below).
+            seg_cam, plate_cam = self._segments_and_plate(T)
+            lf = tracker.track_leg_frame(
+                frame.image,
+                seg_cam,
+                self.radius_m,
+                [plate_cam],
+                self.last,
+                self.last_valid,
+                self.legs.lonely_jump_px,
+            )
+            if lf.result is not None:
+                assert lf.next_prediction is not None
+                valid = lf.result.valid.reshape(n, 2)
+                self.last, self.last_valid, self.last_result = lf.next_prediction, valid, lf.result
+                return Measurement(
+                    timestamp_s=frame.timestamp_s,
+                    edges=lf.edges,
+                    edge_valid=valid,
+                    directions=lf.directions,
+                    moments=lf.moments,
+                    quality={"edges_valid": float(np.count_nonzero(valid)), "edges_total": float(valid.size)},
+                )
+            pred, extents, fresh, mask = lf.predicted, lf.extents, lf.fresh, lf.site_mask
             flat_pred = pred.reshape(-1, 3)
             flat_ext = extents.reshape(-1, 2, 2)
         else:
@@ -961,17 +959,18 @@ class RenderedLegVision:
             mask = self._visible_sites(T, seg_cam, flat_pred, flat_ext)
             # An edge the model predicts hidden (behind the plate or a nearer leg) is out of sight,
             # not lost: no full-frame re-acquisition for it.
-            in_image = self.tracker.sites_in_image(flat_pred, flat_ext)
-            fresh &= measurable_edges(mask, self.tracker.params, in_image).reshape(n, 2)
+            in_image = tracker.sites_in_image(flat_pred, flat_ext)
+            fresh &= measurable_edges(mask, tracker.params, in_image).reshape(n, 2)
         if fresh.any():
-            res = self.tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1), site_mask=mask)
+            res = tracker.reacquire(frame.image, flat_pred, flat_ext, fresh.reshape(-1), site_mask=mask)
         else:
-            res = self.tracker.track(frame.image, flat_pred, flat_ext, site_mask=mask)
+            res = tracker.track(frame.image, flat_pred, flat_ext, site_mask=mask)
         self.legs.check(res, pred, extents, self.last_valid)
         normals = np.asarray(res.normals, dtype=float).reshape(n, 2, 3)
         valid = np.asarray(res.valid, dtype=bool).reshape(n, 2)
         self.last = np.where(valid[..., None], normals, pred)
         self.last_valid = valid
+        self.last_result = res
         # Zeros for lost edges and for the lines of legs with a lost edge (lines.lines_from_edges of
         # the others): never NaN, never a guess.
         edges, u, h = leg_lines(normals, valid, self.radius_m)

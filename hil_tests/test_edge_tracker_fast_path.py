@@ -205,17 +205,15 @@ def test_loop_vision_kernels_equal_the_numpy_path(hexapod: Any, frames: list[tup
     fast = RenderedLegVision(robot, setup, [laws[0]], frames[0][0])
     slow = RenderedLegVision(robot, setup, [laws[1]], frames[0][0])
     slow.tracker.use_kernels = False
-    results: dict[str, et.EdgeTrackResult] = {}
-    for name, v in (("fast", fast), ("slow", slow)):
-        for method in ("track", "reacquire"):
-            orig = getattr(v.tracker, method)
+    one_call: list[bool] = []  # per frame of the fast vision: tracked in one call (track_leg_frame)
+    track_leg_frame = fast.tracker.track_leg_frame
 
-            def wrap(*a: Any, _o: Any = orig, _n: str = name, **k: Any) -> Any:
-                r = _o(*a, **k)
-                results[_n] = r
-                return r
+    def spy(*a: Any) -> Any:
+        lf = track_leg_frame(*a)
+        one_call.append(lf.result is not None)
+        return lf
 
-            setattr(v.tracker, method, wrap)
+    fast.tracker.track_leg_frame = spy  # type: ignore[method-assign]
     lost = 0
     for k, (T, frame) in enumerate(frames):
         T_est = T.copy()
@@ -223,7 +221,8 @@ def test_loop_vision_kernels_equal_the_numpy_path(hexapod: Any, frames: list[tup
         for law in laws:
             law._T_est = T_est if k % 5 else None  # sometimes no estimate: the initial guess
         ma, mb = fast(frame), slow(frame)
-        _compare_results(results["fast"], results["slow"], f"frame {k}")
+        # The result of the frame, leg checks applied (the one-call path's or track()'s/reacquire()'s).
+        _compare_results(fast.last_result, slow.last_result, f"frame {k}")
         assert np.array_equal(ma.edge_valid, mb.edge_valid), k
         for name in ("edges", "directions", "moments"):
             assert np.allclose(getattr(ma, name), getattr(mb, name), rtol=0.0, atol=1e-9), (k, name)
@@ -231,6 +230,8 @@ def test_loop_vision_kernels_equal_the_numpy_path(hexapod: Any, frames: list[tup
         assert np.array_equal(fast.tracker._blur_edge, slow.tracker._blur_edge), k
         lost += int((~ma.edge_valid).sum())
     assert fast.tracker.lsd_runs == slow.tracker.lsd_runs > 0  # re-acquisitions compared too
+    # Most frames took the one-call path; the others (edges to re-acquire) were compared too.
+    assert len(one_call) == len(frames) and len(frames) // 2 < sum(one_call) < len(frames)
     # The sweep did exercise lost edges (hidden, out of range) and edges tracked on every frame.
     assert lost > 0 and lost < 12 * len(frames)
 

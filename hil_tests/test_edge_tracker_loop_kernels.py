@@ -9,7 +9,10 @@ three numpy checks they replaced did (residual outliers, inconsistent limb pairs
 tracked rendered frames and on perturbed copies of them; the loop vision's own visibility
 (:meth:`RenderedLegVision._visible_sites`) is :func:`visible_site_mask` of the plate; and the sites
 kept between :meth:`EdgeTracker.sites_in_image` and :meth:`EdgeTracker.track` are not changed by
-either."""
+either; the loop vision's one call per frame (:meth:`EdgeTracker.track_leg_frame`,
+``edge_kernels.loop_frame``) gives bit for bit what the kernels called one by one give (prediction,
+tracking, leg checks, features, learned polarities and blurs, the RANSAC draws left for the next
+frame), and frames it leaves to ``reacquire``/``track`` are tracked as before."""
 
 from __future__ import annotations
 
@@ -274,3 +277,63 @@ def test_loop_visibility_is_the_plate_and_legs_mask_and_kept_sites_stay_unchange
         assert np.array_equal(fresh.sites_in_image(fp, fe), kept[4])
     assert hidden > 0  # the plate and nearer legs did hide sites
     assert res.valid.any()
+
+
+# -- the loop vision's one call per frame ------------------------------------------------------------
+
+
+def test_one_call_frame_is_bit_identical_to_the_kernels_one_by_one(hexapod: Any, frames: Any) -> None:
+    robot, setup = hexapod
+    rng = np.random.default_rng(3)
+    laws = [types.SimpleNamespace(_T_est=None), types.SimpleNamespace(_T_est=None)]
+    fused = RenderedLegVision(robot, setup, [laws[0]], frames[0][0])
+    steps = RenderedLegVision(robot, setup, [laws[1]], frames[0][0])
+    # The kernels one by one: the vision's other branch (model edges, prediction, visibility, then
+    # EdgeTracker.track / reacquire and LegEdgeTracker.check), still compiled.
+    steps.tracker.frame_kernel_applies = lambda image: False  # type: ignore[method-assign]
+    assert steps.tracker._kernels_apply()
+    one_call: list[bool] = []
+    track_leg_frame = fused.tracker.track_leg_frame
+
+    def spy(*a: Any) -> Any:
+        lf = track_leg_frame(*a)
+        one_call.append(lf.result is not None)
+        return lf
+
+    fused.tracker.track_leg_frame = spy  # type: ignore[method-assign]
+    for k, (T, frame) in enumerate(frames * 2):  # twice: a second pass with learned state
+        T_est = T.copy()
+        T_est[:3, 3] += rng.normal(0.0, 0.002, 3)
+        for law in laws:
+            law._T_est = T_est if k % 4 else None
+        ma, mb = fused(frame), steps(frame)
+        for name in ("edges", "directions", "moments", "edge_valid"):
+            assert np.array_equal(getattr(ma, name), getattr(mb, name)), (k, name)
+        a, b = fused.last_result, steps.last_result
+        assert a.reason == b.reason, k
+        for name in ("normals", "valid", "n_sites", "n_inliers", "inlier_ratio", "residual_px", "jump_px"):
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), (k, name)
+        assert np.array_equal(a.inlier_mask, b.inlier_mask), k
+        assert np.array_equal(a.candidates_px, b.candidates_px, equal_nan=True), k
+        assert np.array_equal(fused.last, steps.last) and np.array_equal(fused.last_valid, steps.last_valid)
+        assert np.array_equal(fused.tracker._polarity, steps.tracker._polarity), k
+        assert np.array_equal(fused.tracker._blur_edge, steps.tracker._blur_edge), k
+        assert fused.tracker._blur_age == steps.tracker._blur_age, k
+        assert fused.tracker._frame == steps.tracker._frame, k
+        assert fused.tracker.lsd_runs == steps.tracker.lsd_runs, k
+    # The generators are at the same point of their streams (draws given back were drawn again).
+    assert np.array_equal(fused.tracker._draws(12, 32), steps.tracker._draws(12, 32))
+    # Both branches of the one call: tracked, and left to reacquire()/track().
+    assert steps.tracker.lsd_runs > 0 and 0 < sum(one_call) < len(one_call)
+
+
+def test_draws_given_back_are_drawn_again_in_order() -> None:
+    tracker = et.EdgeTracker(load_camera_setup(load_robot("gough_stewart")).model)
+    ref = np.random.default_rng(tracker.params.seed).random(12 * 32 * 4)
+    a = tracker._draws(12, 32)
+    tracker._give_back(a)
+    b = tracker._draws(6, 32)  # fewer than given back
+    c = tracker._draws(12, 32)  # the rest and new ones
+    d = tracker._draws(6, 32)
+    got = np.concatenate([b.ravel(), c.ravel(), d.ravel()])
+    assert np.array_equal(got, ref[: got.size])

@@ -9,13 +9,17 @@ in the same arithmetic (float32 where that path is float32), site by site instea
 operations: at 12 edges × 32 sites numpy's per-call overhead, not the arithmetic, was the cost.
 hil_tests/test_edge_tracker_fast_path.py compares both paths. Others replace numpy or OpenCV calls of
 the loop's vision with the same numbers, cheaper (hil_tests/test_edge_tracker_loop_kernels.py):
-:func:`sample_u8` reads the search profiles of an 8-bit image as ``cv2.remap`` of :func:`maps` would
-(only the sites searched, only the rows the search reads), :func:`leg_checks` decides the leg-level
-checks (residual outliers, limb pairs, lonely edges) in one pass, :func:`loop_predict` runs the
-loop's per-frame prediction (model edges, prediction, visibility, sites, measurability) in one call;
-the search keeps each site's edge and limit instead of dividing per row, and sums each step-model
-projection in a register. The tracker calls them with positional arguments (numba's keyword
-dispatch costs ~0.1 ms a call).
+:func:`sample_into` (and :func:`sample_u8`) reads the search profiles of an 8-bit image as
+``cv2.remap`` of :func:`maps` would (only the sites searched, only the rows the search reads),
+:func:`leg_checks` decides the leg-level checks (residual outliers, limb pairs, lonely edges) in one
+pass, :func:`loop_predict` runs the loop's per-frame prediction (model edges, prediction, visibility,
+sites, measurability) in one call, and :func:`loop_frame` the loop's whole frame (prediction,
+sampling straight into the summed profiles, search, fits, leg checks, features) in one call, its
+results written into three flat arrays (each array a kernel returns costs ≈1 µs to box); the search
+keeps each site's edge and limit instead of dividing per row, and computes the step-model
+projections of a window all at once, each summed in its own order. Branch-free sums and selects
+(adding 0.0, which leaves a sum started at +0.0 unchanged) replace data-dependent branches. The
+tracker calls them with positional arguments (numba's keyword dispatch costs ~0.1 ms a call).
 
 Importing this module compiles nothing (numba compiles each kernel on its first call, or loads it
 from its on-disk cache) but imports numba (≈0.25 s): :mod:`edge_tracker` imports it lazily
@@ -26,7 +30,10 @@ path, which the checks then refuse.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+from numba.extending import intrinsic
 
 from jointfree.numba_kernels import njit_cached
 
@@ -125,6 +132,158 @@ def maps(
     return mx, my
 
 
+@intrinsic
+def _load_u16(typingctx: Any, arr: Any, idx: Any) -> Any:
+    """``_load_u16(arr, i)``: the bytes ``arr[i]`` and ``arr[i + 1]`` of a 1-D uint8 array as one
+    little-endian uint16 (``arr[i] | arr[i + 1] << 8`` on x86 and ARM), one unaligned load, no bounds
+    check (the caller's positions are inside). Two bilinear neighbours per load: the sampler's loads
+    are its cost."""
+    from llvmlite import ir
+    from numba.core import cgutils, types
+
+    sig = types.uint16(arr, idx)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        return builder.load(builder.bitcast(ptr, ir.IntType(16).as_pointer()), align=1)
+
+    return sig, codegen
+
+
+@njit_cached(error_model="numpy", inline="always")  # numba-IR inlined: no call per sample
+def _bilinear_u8(img: np.ndarray, fx: np.float32, fy: np.float32) -> np.float32:
+    """One sample of :func:`sample_into`, anywhere (the border replicated): the uint8 image (H, W) at
+    the float32 position (fx, fy), px, interpolated and rounded as ``cv2.remap`` does."""
+    H, W = img.shape
+    fx0 = np.floor(fx)
+    fy0 = np.floor(fy)
+    a, b = fx - fx0, fy - fy0
+    # Clamped as floats first: a position far outside would overflow an integer.
+    x0 = int(min(max(fx0, np.float32(-1.0)), np.float32(W)))
+    y0 = int(min(max(fy0, np.float32(-1.0)), np.float32(H)))
+    x1, y1 = min(max(x0 + 1, 0), W - 1), min(max(y0 + 1, 0), H - 1)
+    x0, y0 = min(max(x0, 0), W - 1), min(max(y0, 0), H - 1)
+    p00, p01 = np.float32(img[y0, x0]), np.float32(img[y0, x1])
+    p10, p11 = np.float32(img[y1, x0]), np.float32(img[y1, x1])
+    v0 = p00 + a * (p01 - p00)
+    v1 = p10 + a * (p11 - p10)
+    v0 += b * (v1 - v0)
+    return np.rint(v0)
+
+
+@njit_cached(error_model="numpy")
+def sample_into(
+    img: np.ndarray,
+    px: np.ndarray,
+    nrm: np.ndarray,
+    tan: np.ndarray,
+    ok: np.ndarray,
+    steps32: np.ndarray,
+    offs32: np.ndarray,
+    s0: int,
+    s1: int,
+    raw: np.ndarray,
+    prof: np.ndarray,
+) -> None:
+    """The profiles of :meth:`EdgeTracker._search` read from a uint8 image ``img`` (H, W) as
+    ``cv2.remap(img, *maps(...), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)`` reads them (bit
+    for bit: hil_tests/test_edge_tracker_loop_kernels.py), without building the maps: px, nrm, tan (M, 2)
+    float64 sites, ok (M,), steps32 (S,), offs32 (P,) float32; only the profile samples s0 ≤ s < s1
+    (the search reads no others) of the sites ok. Written into ``raw`` (S, P·M) uint8, column j·M + i
+    for profile j of site i, and/or ``prof`` (S, M) float32, the sum of site i's P profiles (what the
+    search uses); a (0, 0) array for the one not wanted. Nothing else is written (the caller zeroes
+    them).
+
+    OpenCV's bilinear interpolation (4.11+, ``warp_common.scalar.hpp``): the float32 position (site +
+    step·normal + offset·tangent, in float32 as :func:`maps`) splits into its floor and fraction (α, β);
+    v = p₀₀ + α(p₀₁ − p₀₀) and p₁₀ + α(p₁₁ − p₁₀) are blended by β, in float32, and rounded half to
+    even; a neighbour outside the image is the nearest border pixel (replicate). A site whose samples
+    all lie a pixel inside the image (every site the tracker searches) is read in three passes over
+    its P·(s1 − s0) samples — positions, the four neighbours (two 16-bit loads), the interpolation —
+    of which the first and the last vectorize; the others sample by sample with the border rule.
+    (Prefetching the next sites' rows was tried: slower on frames in the L3 cache, the bench's case.)"""
+    H, W = img.shape
+    flat = img.reshape(-1)
+    M = px.shape[0]
+    P = offs32.shape[0]
+    n = s1 - s0
+    if n <= 0:
+        return
+    N = P * n
+    want_raw = raw.shape[0] > 0
+    want_prof = prof.shape[0] > 0
+    # Sample c = j·n + k: step s0 + k of profile j.
+    sj = np.empty(N, np.float32)
+    oj = np.empty(N, np.float32)
+    for j in range(P):
+        for k in range(n):
+            sj[j * n + k] = steps32[s0 + k]
+            oj[j * n + k] = offs32[j]
+    ax = np.empty(N, np.float32)
+    ay = np.empty(N, np.float32)
+    # int32 offsets (the positions pass then vectorizes twice as wide), for an image of < 2³¹ pixels;
+    # a larger one is read by the border path.
+    at = np.empty(N, np.int32)
+    W32 = np.int32(W)
+    small = H * W < 2**31 - 1
+    qa = np.empty(N, np.uint16)  # p₀₀ | p₀₁ << 8
+    qb = np.empty(N, np.uint16)  # p₁₀ | p₁₁ << 8
+    val = np.empty(N, np.float32)
+    for i in range(M):
+        if not ok[i]:
+            continue
+        bx, by = np.float32(px[i, 0]), np.float32(px[i, 1])
+        tx, ty = np.float32(tan[i, 0]), np.float32(tan[i, 1])
+        nx, ny = np.float32(nrm[i, 0]), np.float32(nrm[i, 1])
+        # Positions are affine in the step and the offset: the four extreme samples bound the others
+        # (a pixel of margin covers the rounding).
+        inside = small
+        for j in (0, P - 1):
+            for k in (0, n - 1):
+                fx = sj[k] * nx + (bx + offs32[j] * tx)
+                fy = sj[k] * ny + (by + offs32[j] * ty)
+                if not (fx >= 1.0 and fy >= 1.0 and fx <= W - 3.0 and fy <= H - 3.0):
+                    inside = False
+        if inside:
+            for c in range(N):
+                fx = sj[c] * nx + (bx + oj[c] * tx)
+                fy = sj[c] * ny + (by + oj[c] * ty)
+                fx0 = np.floor(fx)
+                fy0 = np.floor(fy)
+                ax[c] = fx - fx0
+                ay[c] = fy - fy0
+                at[c] = np.int32(fy0) * W32 + np.int32(fx0)
+            for c in range(N):
+                o = np.int64(at[c])
+                qa[c] = _load_u16(flat, o)  # type: ignore[call-arg]  # (numba intrinsic: no typing context here)
+                qb[c] = _load_u16(flat, o + W)
+            for c in range(N):
+                a16, b16 = qa[c], qb[c]
+                p00, p01 = np.float32(a16 & 255), np.float32(a16 >> 8)
+                p10, p11 = np.float32(b16 & 255), np.float32(b16 >> 8)
+                v0 = p00 + ax[c] * (p01 - p00)
+                v1 = p10 + ax[c] * (p11 - p10)
+                v0 += ay[c] * (v1 - v0)
+                val[c] = np.rint(v0)  # in 0 … 255 already
+        else:
+            for c in range(N):
+                val[c] = _bilinear_u8(img, sj[c] * nx + (bx + oj[c] * tx), sj[c] * ny + (by + oj[c] * ty))
+        if want_raw:
+            for j in range(P):
+                for k in range(n):
+                    raw[s0 + k, j * M + i] = np.uint8(np.int32(val[j * n + k]))
+        if want_prof:
+            # The sum of the profiles in order, as the search summed the raw values (integers:
+            # exact in float32 either way).
+            for k in range(n):
+                v = val[k]
+                for j in range(1, P):
+                    v += val[j * n + k]
+                prof[s0 + k, i] = v
+
+
 @njit_cached(error_model="numpy")
 def sample_u8(
     img: np.ndarray,
@@ -137,92 +296,25 @@ def sample_u8(
     s0: int,
     s1: int,
 ) -> np.ndarray:
-    """The profiles of :meth:`EdgeTracker._search` read from a uint8 image ``img`` (H, W) as
-    ``cv2.remap(img, *maps(...), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)`` reads them (bit
-    for bit: hil_tests/test_edge_tracker_loop_kernels.py), without building the maps: px, nrm, tan (M, 2)
-    float64 sites, ok (M,), steps32 (S,), offs32 (P,) float32; only the profile samples s0 ≤ s < s1
-    (the search reads no others). Returns raw (S, P·M) uint8, column j·M + i for profile j of site i;
-    zero for the sites not ok and the samples outside s0 … s1 − 1 (the search ignores them).
-
-    OpenCV's bilinear interpolation (4.11+, ``warp_common.scalar.hpp``): the float32 position (site +
-    step·normal + offset·tangent, in float32 as :func:`maps`) splits into its floor and fraction (α, β);
-    v = p₀₀ + α(p₀₁ − p₀₀) and p₁₀ + α(p₁₁ − p₁₀) are blended by β, in float32, and rounded half to
-    even; a neighbour outside the image is the nearest border pixel (replicate). A site whose samples
-    all lie a pixel inside the image (every site the tracker searches) is read in three passes per
-    profile — positions, the four neighbours' bytes, the interpolation — of which the first and the
-    last vectorize; the others pixel by pixel with the border rule."""
-    H, W = img.shape
-    flat = img.reshape(-1)
-    M = px.shape[0]
-    S = steps32.shape[0]
-    P = offs32.shape[0]
-    raw = np.zeros((S, P * M), np.uint8)
-    n = s1 - s0
-    st = steps32[s0:s1].copy()
-    ax = np.empty(n, np.float32)
-    ay = np.empty(n, np.float32)
-    at = np.empty(n, np.int64)
-    q = np.empty((4, n), np.uint8)
-    for i in range(M):
-        if not ok[i]:
-            continue
-        bx, by = np.float32(px[i, 0]), np.float32(px[i, 1])
-        tx, ty = np.float32(tan[i, 0]), np.float32(tan[i, 1])
-        nx, ny = np.float32(nrm[i, 0]), np.float32(nrm[i, 1])
-        # Positions are affine in the step and the offset: the four extreme samples bound the others
-        # (a pixel of margin covers the rounding).
-        inside = n > 0
-        for j in (0, P - 1):
-            for k in (0, n - 1):
-                fx = st[k] * nx + (bx + offs32[j] * tx)
-                fy = st[k] * ny + (by + offs32[j] * ty)
-                if not (fx >= 1.0 and fy >= 1.0 and fx <= W - 3.0 and fy <= H - 3.0):
-                    inside = False
-        for j in range(P):
-            ox = bx + offs32[j] * tx
-            oy = by + offs32[j] * ty
-            col = j * M + i
-            if inside:
-                for k in range(n):
-                    fx = st[k] * nx + ox
-                    fy = st[k] * ny + oy
-                    fx0 = np.floor(fx)
-                    fy0 = np.floor(fy)
-                    ax[k] = fx - fx0
-                    ay[k] = fy - fy0
-                    at[k] = np.int64(fy0) * W + np.int64(fx0)
-                for k in range(n):
-                    o = at[k]
-                    q[0, k] = flat[o]
-                    q[1, k] = flat[o + 1]
-                    q[2, k] = flat[o + W]
-                    q[3, k] = flat[o + W + 1]
-                for k in range(n):
-                    p00, p01 = np.float32(q[0, k]), np.float32(q[1, k])
-                    p10, p11 = np.float32(q[2, k]), np.float32(q[3, k])
-                    v0 = p00 + ax[k] * (p01 - p00)
-                    v1 = p10 + ax[k] * (p11 - p10)
-                    v0 += ay[k] * (v1 - v0)
-                    raw[s0 + k, col] = np.uint8(np.int32(np.rint(v0)))  # in 0 … 255 already
-            else:
-                for k in range(n):
-                    fx = st[k] * nx + ox
-                    fy = st[k] * ny + oy
-                    fx0 = np.floor(fx)
-                    fy0 = np.floor(fy)
-                    a, b = fx - fx0, fy - fy0
-                    # Clamped as floats first: a position far outside would overflow an integer.
-                    x0 = int(min(max(fx0, np.float32(-1.0)), np.float32(W)))
-                    y0 = int(min(max(fy0, np.float32(-1.0)), np.float32(H)))
-                    x1, y1 = min(max(x0 + 1, 0), W - 1), min(max(y0 + 1, 0), H - 1)
-                    x0, y0 = min(max(x0, 0), W - 1), min(max(y0, 0), H - 1)
-                    p00, p01 = np.float32(img[y0, x0]), np.float32(img[y0, x1])
-                    p10, p11 = np.float32(img[y1, x0]), np.float32(img[y1, x1])
-                    v0 = p00 + a * (p01 - p00)
-                    v1 = p10 + a * (p11 - p10)
-                    v0 += b * (v1 - v0)
-                    raw[s0 + k, col] = np.uint8(np.int32(np.rint(v0)))
+    """The profiles of :meth:`EdgeTracker._search` read from a uint8 image as :func:`sample_into` reads
+    them (arguments as there). Returns raw (S, P·M) uint8, column j·M + i for profile j of site i; zero
+    for the sites not ok and the samples outside s0 … s1 − 1 (the search ignores them)."""
+    raw = np.zeros((steps32.shape[0], offs32.shape[0] * px.shape[0]), np.uint8)
+    sample_into(img, px, nrm, tan, ok, steps32, offs32, s0, s1, raw, np.zeros((0, 0), np.float32))
     return raw
+
+
+@njit_cached(error_model="numpy", inline="always")  # numba-IR inlined into search_prof
+def _project(ut_t: np.ndarray, w: np.ndarray, acc: np.ndarray) -> None:
+    """acc (C,) = Σ_q ut_t[q, c] · w[q], for ut_t (L, C) and w (L,), each sum taken in the order
+    q = 0 … L − 1 from 0.0 (as a scalar loop per c would: the same float64 results)."""
+    L, C = ut_t.shape
+    for c in range(C):
+        acc[c] = 0.0
+    for q in range(L):
+        wq = w[q]
+        for c in range(C):
+            acc[c] += ut_t[q, c] * wq
 
 
 @njit_cached(error_model="numpy")
@@ -246,17 +338,85 @@ def search(
     nrm: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
     """:meth:`EdgeTracker._search` (one candidate per site) and :meth:`_step_refine` on the sampled
-    profiles (:func:`sample_u8`, or ``cv2.remap`` of :func:`maps` for a float32 image).
+    profiles raw (S, 3·M) (uint8 from :func:`sample_u8`, or float32 from ``cv2.remap`` of :func:`maps`):
+    their sum per site, then :func:`search_prof` (the other arguments and the results as there)."""
+    S = steps32.shape[0]
+    M = raw.shape[1] // 3
+    prof = np.empty((S, M), np.float32)
+    for s in range(S):
+        for i in range(M):
+            v = np.float32(raw[s, i])
+            v += np.float32(raw[s, M + i])
+            v += np.float32(raw[s, 2 * M + i])
+            prof[s, i] = v
+    return search_prof(
+        prof,
+        pol,
+        ok,
+        lim32,
+        steps32,
+        n_search,
+        pad,
+        min_contrast,
+        smooth_across,
+        step_px,
+        ut_blur,
+        grid,
+        chosen,
+        force_choice,
+        n_sites,
+        px,
+        nrm,
+        np.zeros((0, 0), np.uint8),
+        nrm,
+        np.zeros(0, np.float32),
+        0,
+        S,
+    )
 
-    raw (S, 3·M) the sampled profiles (uint8 or float32); pol (M,) learned polarity per site; ok (M,)
+
+@njit_cached(error_model="numpy")
+def search_prof(
+    prof: np.ndarray,
+    pol: np.ndarray,
+    ok: np.ndarray,
+    lim32: np.ndarray,
+    steps32: np.ndarray,
+    n_search: int,
+    pad: int,
+    min_contrast: float,
+    smooth_across: bool,
+    step_px: float,
+    ut_blur: np.ndarray,
+    grid: np.ndarray,
+    chosen: np.ndarray,
+    force_choice: bool,
+    n_sites: int,
+    px: np.ndarray,
+    nrm: np.ndarray,
+    img: np.ndarray,
+    tan: np.ndarray,
+    offs32: np.ndarray,
+    d0: int,
+    d1: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """:meth:`EdgeTracker._search` (one candidate per site) and :meth:`_step_refine` on the summed
+    profiles prof (S, M) float32 (the three parallel profiles of each site added, :func:`search` or
+    :func:`sample_into`).
+
+    pol (M,) learned polarity per site; ok (M,)
     sites searched; lim32 (m,) float32 per-edge search limit, px (inf: none); ut_blur (B, 4·G, L) the
     step-model bases, per blur σ, (basis vector, offset δ), window sample; grid (G,) the offsets δ, px; chosen (m,) each edge's blur (−1: none yet);
     force_choice: choose every edge's blur afresh; px, nrm (M, 2) the sites and their pixel normals.
+    img (H, W) uint8, tan (M, 2), offs32 (P,), d0, d1: when img is not empty, prof holds only the rows
+    d0 … d1 − 1 (:func:`sample_into` of img; rows the derivative and the peak test need) and the
+    step-model window rows of each candidate outside them are read here, from img, as
+    :func:`sample_into` reads them; (0, 0): prof is complete.
     Returns cand_px (M, 2) the candidate points (site + s·normal, s its position along the normal,
     px; NaN for the sites without one); cand_ok (M,); sign (M,) float32 contrast sign; b_edge (m,) the
     blurs; chose: whether the blurs were chosen (then b_edge is the new choice)."""
     S = steps32.shape[0]
-    M = raw.shape[1] // 3
+    M = prof.shape[1]
     m = M // n_sites
     n = n_search
     lo = pad - 3
@@ -266,13 +426,6 @@ def search(
     W = L // 2
     minc = np.float32(min_contrast)
     gscale = np.float32(1.0 / ((24.0 if smooth_across else 6.0) * step_px))
-    prof = np.empty((S, M), np.float32)
-    for s in range(S):
-        for i in range(M):
-            v = np.float32(raw[s, i])
-            v += np.float32(raw[s, M + i])
-            v += np.float32(raw[s, 2 * M + i])
-            prof[s, i] = v
     n_g = S - 4
     # Derivative and score rows for all sites at once (contiguous rows: the loops vectorize).
     gvals = np.empty((n_g, M), np.float32)
@@ -306,11 +459,12 @@ def search(
     for r in range(2 * n + 1):
         pos = abs(steps32[pad + r])
         for i in range(M):
+            # Branch-free selects (the loop over the sites vectorizes).
             c = score[1 + lo + r, i]
-            peak = c >= score[lo + r, i] and c > score[2 + lo + r, i] and c >= minc and pos <= lim_site[i]
-            if peak and c > best[i]:
-                best[i] = c
-                idx[i] = r
+            peak = (c >= score[lo + r, i]) & (c > score[2 + lo + r, i]) & (c >= minc) & (pos <= lim_site[i])
+            take = peak & (c > best[i])
+            best[i] = c if take else best[i]
+            idx[i] = r if take else idx[i]
     j0 = np.empty(M, np.int64)
     cand_ok = np.empty(M, np.bool_)
     sign = np.empty(M, np.float32)
@@ -320,6 +474,25 @@ def search(
         j0[i] = gi + 2
         g = gvals[gi, i]
         sign[i] = np.float32(1.0) if g > 0 else (np.float32(-1.0) if g < 0 else np.float32(0.0))
+    if img.size > 0:
+        # The window rows of the candidates (±W around j0) not sampled yet: only a peak near either
+        # end of the search range reaches them.
+        P = offs32.shape[0]
+        for i in range(M):
+            if not cand_ok[i]:
+                continue
+            for r in range(j0[i] - W, j0[i] + W + 1):
+                if d0 <= r < d1:
+                    continue
+                bx, by = np.float32(px[i, 0]), np.float32(px[i, 1])
+                tx, ty = np.float32(tan[i, 0]), np.float32(tan[i, 1])
+                nx, ny = np.float32(nrm[i, 0]), np.float32(nrm[i, 1])
+                st = steps32[r]
+                v = np.float32(0.0)
+                for j in range(P):
+                    vj = _bilinear_u8(img, st * nx + (bx + offs32[j] * tx), st * ny + (by + offs32[j] * ty))
+                    v = vj if j == 0 else v + vj
+                prof[r, i] = v
     # Step model: windows, their energies, the residual curves.
     # Only for the sites with a candidate: the others' windows are never used.
     win = np.zeros((M, L))
@@ -349,19 +522,21 @@ def search(
             choose = True
     b_edge = chosen.copy()
     # Projections of a window on the 4 basis vectors of each offset δ (rows q4·G + δ of ut_blur[b]),
-    # each summed over the window samples in order in a register (an accumulator array would be
-    # stored and reloaded at every sample).
-    acc = np.empty(4 * G)
+    # each summed over the window samples in order — all 4·G of them at once per sample (the loop
+    # over c vectorizes; each projection still adds its terms in the order q = 0 … L − 1).
+    C4 = 4 * G
+    ut_t = np.empty((n_blurs, L, C4))
+    for b in range(n_blurs):
+        for q in range(L):
+            for c in range(C4):
+                ut_t[b, q, c] = ut_blur[b, c, q]
+    acc = np.empty(C4)
     if choose:
         total = np.zeros((n_blurs, m))
         for i in range(M):
             if cand_ok[i]:
                 for b in range(n_blurs):
-                    for c in range(4 * G):
-                        proj = 0.0
-                        for q in range(L):
-                            proj += ut_blur[b, c, q] * win[i, q]
-                        acc[c] = proj
+                    _project(ut_t[b], win[i], acc)
                     lo_r = np.inf
                     for gg in range(G):
                         p0, p1, p2, p3 = acc[gg], acc[G + gg], acc[2 * G + gg], acc[3 * G + gg]
@@ -383,11 +558,7 @@ def search(
             cand_px[i, 0] = cand_px[i, 1] = np.nan
             continue
         b = max(b_edge[edge_of[i]], 0)
-        for c in range(4 * G):
-            proj = 0.0
-            for q in range(L):
-                proj += ut_blur[b, c, q] * win[i, q]
-            acc[c] = proj
+        _project(ut_t[b], win[i], acc)
         for gg in range(G):
             p0, p1, p2, p3 = acc[gg], acc[G + gg], acc[2 * G + gg], acc[3 * G + gg]
             curve[gg] = energy[i] - (((p0 * p0 + p1 * p1) + p2 * p2) + p3 * p3)
@@ -437,10 +608,12 @@ def ransac_line(
         support = 0
         rsum = 0.0
         for k in range(K):
+            # Branch-free (an inlier test per candidate and hypothesis mispredicts half the time);
+            # adding 0.0 for an outlier leaves the sum unchanged, bit for bit.
             r = abs(d[k] - alpha - beta * t[k])
-            if r < thr and usable[k]:
-                support += 1
-                rsum += r
+            inl = (r < thr) & usable[k]
+            support += inl
+            rsum += r if inl else 0.0
         sc = support - rsum / (thr * (K + 1))
         if not np.isfinite(sc):
             sc = -np.inf
@@ -493,23 +666,24 @@ def refit_line(
         sw = 0.0
         st = 0.0
         sd = 0.0
+        # Branch-free sums (adding 0.0 for an outlier: the same sums, bit for bit — a sum started at
+        # +0.0 never becomes −0.0, so + 0.0 leaves it unchanged).
         for k in range(K):
             inl = dist[k] < thr_e
             inlier[k] = inl
-            if inl:
-                sw += 1.0
-                st += t[k]
-                sd += d[k]
+            sw += 1.0 if inl else 0.0
+            st += t[k] if inl else 0.0
+            sd += d[k] if inl else 0.0
         sw1 = max(sw, 1.0)
         tm = st / sw1
         dm = sd / sw1
         stt = 0.0
         std = 0.0
         for k in range(K):
-            if inlier[k]:
-                tc = t[k] - tm
-                stt += tc * tc
-                std += tc * d[k]
+            inl = inlier[k]
+            tc = t[k] - tm
+            stt += tc * tc if inl else 0.0
+            std += tc * d[k] if inl else 0.0
         b = std / stt if (sw >= 2 and stt > 0) else np.nan
         a = dm - b * tm
         n_in = int(sw)
@@ -1016,7 +1190,19 @@ def loop_predict(
     bounds: np.ndarray,
     min_inliers: int,
     min_extent_ratio: float,
-) -> tuple[np.ndarray | bool, ...]:
+) -> tuple[
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    np.ndarray,
+    bool,
+]:
     """What the loop's vision (:class:`jointfree.control.runner.RenderedLegVision`) computes before it
     tracks, in one call of the kernels it made one by one: :func:`model_edges` of seg_cam (n, 2, 3)
     and radius_m (n,); the prediction (:func:`predict` of last (n, 2, 3), last_valid (n, 2) when
@@ -1048,3 +1234,197 @@ def loop_predict(
         for j in range(2):
             fresh[i, j] = (not (has_last and last_valid[i, j])) and meas[2 * i + j]
     return model, ext, pred, fresh, mask, xy, px, nrm, tan, ok, have_all
+
+
+@njit_cached(error_model="numpy")
+def loop_frame(
+    img: np.ndarray,
+    seg_cam: np.ndarray,
+    radius_m: np.ndarray,
+    last: np.ndarray,
+    last_valid: np.ndarray,
+    has_last: bool,
+    hulls: np.ndarray,
+    hull_start: np.ndarray,
+    planes: np.ndarray,
+    kmat: np.ndarray,
+    kinv: np.ndarray,
+    bounds: np.ndarray,
+    iprm: np.ndarray,
+    fprm: np.ndarray,
+    limits: np.ndarray,
+    steps32: np.ndarray,
+    offs32: np.ndarray,
+    ut_blur: np.ndarray,
+    grid: np.ndarray,
+    polarity: np.ndarray,
+    chosen: np.ndarray,
+    rand: np.ndarray,
+    out_f: np.ndarray,
+    out_b: np.ndarray,
+    out_i: np.ndarray,
+) -> int:
+    """One frame of the loop's leg-edge vision in one call (``EdgeTracker.track_leg_frame``, which
+    lays out the arguments and reads the results): :func:`loop_predict`; then, unless an edge is to
+    be re-acquired or a prediction is missing, what ``EdgeTracker.track`` does with the kernels
+    (:func:`sample_into` summing the profiles, :func:`search_prof`, :func:`fit_judge`), the leg-level
+    checks (:func:`leg_checks`, applied: the edges refused lose their normal and residual) and the
+    Measurement's features (:func:`leg_lines`) — the same arithmetic as those calls one by one.
+
+    img (H, W) uint8; seg_cam … bounds as :func:`loop_predict`; iprm (8,) int64 = (K sites per edge,
+    min_inliers, n_search, pad, first row, end row of the samples read, force_choice, smooth_across);
+    fprm (10,) = (visibility margin, min_extent_ratio, min_contrast, step_px, inlier_px,
+    min_inlier_px, px per normalized unit, residual factor, residual floor px, lonely_px);
+    limits (5,), steps32, offs32, ut_blur, grid as :func:`search_prof` / :func:`fit_judge`; polarity
+    (m·K,) learned polarities; chosen (m,) blurs; rand (m, 2H) the RANSAC draws.
+    Writes out_f, out_b, out_i (float64, bool, int64; the layout of ``edge_tracker._FrameLayout``).
+    Returns 0 (tracked), 1 (an edge to re-acquire: only the prediction is written) or 2 (a row
+    without a finite prediction or extent: likewise)."""
+    n = seg_cam.shape[0]
+    m = 2 * n
+    K = iprm[0]
+    M = m * K
+    _, ext, pred, fresh, mask, xy, px, nrm, tan, ok, have_all = loop_predict(
+        seg_cam,
+        radius_m,
+        last,
+        last_valid,
+        has_last,
+        hulls,
+        hull_start,
+        planes,
+        K,
+        fprm[0],
+        kmat,
+        kinv,
+        bounds,
+        iprm[1],
+        fprm[1],
+    )
+    # out_f: pred 6n, ext 8n, normals 3m, ratio m, resid m, residual_px m, jump m, extent m,
+    # cand_px 2M, edges 6n, u 3n, h 3n, next 6n, seps 2n, pseps 2n, med 1, polarity M.
+    f = 0
+    for v in pred.ravel():
+        out_f[f] = v
+        f += 1
+    for v in ext.ravel():
+        out_f[f] = v
+        f += 1
+    # out_b: fresh 2n, mask M, valid_fit m, valid m, fitted m, inlier M.
+    b = 0
+    any_fresh = False
+    for v in fresh.ravel():
+        out_b[b] = v
+        any_fresh |= v
+        b += 1
+    for v in mask.ravel():
+        out_b[b] = v
+        b += 1
+    if not have_all:
+        return 2
+    if any_fresh:
+        return 1
+    pxf = px.reshape(M, 2)
+    nrmf = nrm.reshape(M, 2)
+    searched = ok & mask
+    okf = searched.reshape(M)
+    # The rows the derivative and the peak test read (the step windows reach 1–2 rows further on
+    # each side: search_prof reads those for the few peaks near either end of the range).
+    pad, n_s, smooth = iprm[3], iprm[2], iprm[7] != 0
+    d0 = pad - (3 if smooth else 2)
+    d1 = pad + 2 * n_s + (4 if smooth else 3)
+    tanf = tan.reshape(M, 2)
+    prof = np.zeros((steps32.shape[0], M), np.float32)
+    sample_into(img, pxf, nrmf, tanf, okf, steps32, offs32, d0, d1, np.zeros((0, 0), np.uint8), prof)
+    lim32 = np.full(m, np.inf, np.float32)
+    cand_px, cand_ok, sign, b_edge, chose = search_prof(
+        prof,
+        polarity,
+        okf,
+        lim32,
+        steps32,
+        n_s,
+        pad,
+        fprm[2],
+        smooth,
+        fprm[3],
+        ut_blur,
+        grid,
+        chosen,
+        iprm[6] != 0,
+        K,
+        pxf,
+        nrmf,
+        img,
+        tanf,
+        offs32,
+        d0,
+        d1,
+    )
+    have = np.ones(m, np.bool_)
+    flat_pred = pred.reshape(m, 3)
+    scale = fprm[6]
+    normals, valid_fit, n_sites, n_in, ratio, resid, jump, fitted, extent_ratio, inlier, pol_new = fit_judge(
+        cand_px.reshape(m, K, 2),
+        cand_ok.reshape(m, K),
+        flat_pred,
+        kinv,
+        scale,
+        rand,
+        xy,
+        ok,
+        searched,
+        have,
+        fprm[4],
+        fprm[5],
+        limits,
+        sign.reshape(m, K),
+    )
+    residual_px = np.empty(m)
+    for k in range(m):
+        residual_px[k] = resid[k] if valid_fit[k] else np.nan
+    confirmed = last_valid.copy() if has_last else np.zeros((n, 2), np.bool_)
+    why, med, seps, pseps = leg_checks(
+        normals, valid_fit, residual_px, jump, pred, ext, confirmed, scale, fprm[7], fprm[8], fprm[9]
+    )
+    valid = valid_fit.copy()
+    for k in range(m):
+        if why[k] != 0:
+            valid[k] = False
+            normals[k, :] = np.nan
+            residual_px[k] = np.nan
+    edges, u, h = leg_lines(normals.reshape(n, 2, 3), valid.reshape(n, 2), radius_m)
+    for arr in (normals.ravel(), ratio, resid, residual_px, jump, extent_ratio, cand_px.ravel()):
+        for v in arr:
+            out_f[f] = v
+            f += 1
+    for arr in (edges.ravel(), u.ravel(), h.ravel()):
+        for v in arr:
+            out_f[f] = v
+            f += 1
+    # The next prediction: the measured edges where valid, this one elsewhere.
+    for k in range(m):
+        for c in range(3):
+            out_f[f] = normals[k, c] if valid[k] else flat_pred[k, c]
+            f += 1
+    for arr in (seps.ravel(), pseps.ravel()):
+        for v in arr:
+            out_f[f] = v
+            f += 1
+    out_f[f] = med
+    f += 1
+    for v in pol_new.ravel():
+        out_f[f] = v
+        f += 1
+    for arr in (valid_fit, valid, fitted, inlier.ravel()):
+        for v in arr:
+            out_b[b] = v
+            b += 1
+    # out_i: n_sites m, n_in m, why m, b_edge m, chose 1.
+    i = 0
+    for arr in (n_sites, n_in, why, b_edge):
+        for v in arr:
+            out_i[i] = v
+            i += 1
+    out_i[i] = 1 if chose else 0
+    return 0

@@ -29,7 +29,10 @@ test), and hil_tests/test_edge_tracker_fast_path.py checks that both give the sa
 reasons. Importing this module does not import numba (≈0.25 s CPU): the first kernel call does;
 :func:`warm_kernels` compiles (or loads from numba's cache) every kernel with the loop's types, to be
 called before the drives are enabled.
-No Python loop runs over sites or over tracked edges (only over the lost ones, to say why).
+No Python loop runs over sites or over tracked edges (only over the lost ones, to say why). The
+loop's vision makes a whole frame — prediction, visibility, sampling, search, fits, leg checks,
+features — in one compiled call (:meth:`EdgeTracker.track_leg_frame`), the same arithmetic as the
+kernels one by one (hil_tests/test_edge_tracker_loop_kernels.py), unless an edge is to be re-acquired.
 
 A fit is only reported valid when it is well supported — enough inlier sites, a large enough inlier
 ratio (against the sites predicted visible) and extent along the edge (against every site in
@@ -181,6 +184,75 @@ class EdgeTrackResult:
         }
 
 
+@dataclass
+class LegFrame:
+    """One frame of :meth:`EdgeTracker.track_leg_frame` for n legs (m = 2n edges, K sites each).
+
+    Attributes:
+        predicted: (n, 2, 3) the edges' predictions (camera frame, oriented like the model).
+        extents: (n, 2, 2, 2) their normalized extents.
+        fresh: (n, 2) the edges to re-acquire (not measured last frame, measurable now).
+        site_mask: (m, K) the sites predicted visible (not behind a nearer leg or an occluder).
+        result: the tracked edges, leg-level checks applied; None when the frame was left to the
+            caller (an edge to re-acquire, or a prediction missing).
+        edges, directions, moments: the Measurement's features (:func:`leg_lines`), with ``result``.
+        next_prediction: (n, 2, 3) the measured edges where valid, the prediction elsewhere.
+    """
+
+    predicted: np.ndarray
+    extents: np.ndarray
+    fresh: np.ndarray
+    site_mask: np.ndarray
+    result: EdgeTrackResult | None = None
+    edges: np.ndarray | None = None
+    directions: np.ndarray | None = None
+    moments: np.ndarray | None = None
+    next_prediction: np.ndarray | None = None
+
+
+class _FrameLayout:
+    """Where ``edge_kernels.loop_frame`` writes each result in its float64, bool and int64 outputs
+    (slices, in the kernel's order), for n legs and K sites per edge."""
+
+    def __init__(self, n: int, K: int) -> None:
+        self.n, self.K = n, K
+        m, M = 2 * n, 2 * n * K
+        sizes_f = [
+            ("pred", 6 * n),
+            ("ext", 8 * n),
+            ("normals", 3 * m),
+            ("ratio", m),
+            ("resid", m),
+            ("residual_px", m),
+            ("jump", m),
+            ("extent", m),
+            ("cand_px", 2 * M),
+            ("edges", 6 * n),
+            ("u", 3 * n),
+            ("h", 3 * n),
+            ("next", 6 * n),
+            ("seps", 2 * n),
+            ("pseps", 2 * n),
+            ("med", 1),
+            ("polarity", M),
+        ]
+        sizes_b = [("fresh", m), ("mask", M), ("valid_fit", m), ("valid", m), ("fitted", m), ("inlier", M)]
+        sizes_i = [("n_sites", m), ("n_in", m), ("why", m), ("b_edge", m), ("chose", 1)]
+        self.all_rows = np.ones(m, bool)  # every row has a prediction (read only)
+        self.f, self.size_f = self._slices(sizes_f)
+        self.b, self.size_b = self._slices(sizes_b)
+        self.i, self.size_i = self._slices(sizes_i)
+
+    @staticmethod
+    def _slices(sizes: list[tuple[str, int]]) -> tuple[dict[str, slice], int]:
+        out: dict[str, slice] = {}
+        at = 0
+        for name, size in sizes:
+            out[name] = slice(at, at + size)
+            at += size
+        return out, at
+
+
 def measurable_edges(site_mask: Any, params: EdgeTrackerParams, in_image: Any = None) -> np.ndarray:
     """(m,) bool: the edges whose visible sites could pass :meth:`EdgeTracker.track`'s checks at all —
     at least ``min_inliers`` visible sites inside the image, spanning at least ``min_extent_ratio`` of
@@ -297,7 +369,7 @@ KERNEL_NAMES = (
     "measurable",
     "predict",
     "leg_lines",
-    "loop_predict",
+    "loop_frame",
 )
 """Every kernel of :mod:`jointfree.vision.edge_kernels` the tracker calls on the loop's (uint8) images, for
 :func:`warm_kernels` and its tests (``ransac_line`` and ``refit_line`` are compiled into ``fit_judge``, ``limb_pairs`` into ``leg_checks``;
@@ -351,6 +423,8 @@ class EdgeTracker:
         self._K_inv = np.array(camera.K_inv, dtype=np.float64)
         self._limits_of: tuple[EdgeTrackerParams, np.ndarray] | None = None  # (params, their limits)
         self._sites_memo: tuple[Any, tuple[np.ndarray, ...]] | None = None  # see :meth:`_sites`
+        self._frame_layout: _FrameLayout | None = None  # see :meth:`track_leg_frame`
+        self._drawn_back: np.ndarray | None = None  # draws taken and given back (see :meth:`_draws`)
 
     def _set_steps(self, search_px: int) -> None:
         h = self.params.step_px
@@ -370,6 +444,26 @@ class EdgeTracker:
         self._bounds = np.array([lo, cam.width - 0.5 - lo, cam.height - 0.5 - lo])
         self._grid = _step_grid(h)
         self._n_grid = len(self._grid)
+        # edge_kernels.loop_frame's integer and float parameters (see there); [6] is set per frame.
+        p = self.params
+        self._frame_iprm = np.array(
+            [p.sites_per_edge, p.min_inliers, n, _PAD, self._row0, self._row1, 0, int(p.smooth_across)],
+            dtype=np.int64,
+        )
+        self._frame_fprm = np.array(
+            [
+                visibility_margin(cam),
+                p.min_extent_ratio,
+                p.min_contrast,
+                h,
+                p.inlier_px,
+                p.min_inlier_px,
+                float(cam.pixel_scale),
+                _RESIDUAL_FACTOR,
+                _RESIDUAL_FLOOR_PX,
+                0.0,  # lonely_px: per call
+            ]
+        )
         if self.params.subpixel == "step":
             U = _step_model_bases(h)  # (L, B·G·4), columns (σ, δ, basis vector)
             L_ = U.shape[0]
@@ -454,15 +548,26 @@ class EdgeTracker:
             self._in_image(px).reshape(m, K),
         )
 
-    def keep_sites(self, normals: np.ndarray, extents_xy: np.ndarray, sites: tuple[np.ndarray, ...]) -> None:
-        """Hand :meth:`track` the sites (xy, px, nrm, tan, ok as :meth:`_sites` returns them) that the
-        caller computed with the site kernel for ``normals`` (m, 3) and ``extents_xy`` (m, 2, 2) —
-        the loop's vision does, in ``edge_kernels.loop_predict``; track() uses them when it is given
-        those very predictions (compiled path only)."""
-        nv = as_f64(normals)
-        ends_in = as_f64(extents_xy).reshape(nv.shape[0], 2, 2)
-        K = self.params.sites_per_edge
-        self._sites_memo = ((nv.tobytes(), ends_in.tobytes(), self._bounds.tobytes(), K), sites)
+    def _draws(self, m: int, cols: int) -> np.ndarray:
+        """(m, cols) the next uniform draws of the tracker's generator (the RANSAC pairs): the ones
+        handed back by :meth:`_give_back` first, then fresh ones — the same stream either way
+        (``Generator.random`` draws one double after another)."""
+        back = self._drawn_back
+        if back is None:
+            return self._rng.random((m, cols))
+        self._drawn_back = None
+        need = m * cols
+        if back.size > need:
+            self._drawn_back = back[need:]
+        if back.size >= need:
+            return back[:need].reshape(m, cols)
+        return np.concatenate([back, self._rng.random(need - back.size)]).reshape(m, cols)
+
+    def _give_back(self, drawn: np.ndarray) -> None:
+        """Return unused draws of :meth:`_draws` (the last ones taken): the next call takes them."""
+        back = self._drawn_back
+        flat = drawn.reshape(-1)
+        self._drawn_back = flat if back is None else np.concatenate([flat, back])
 
     def _kernels_apply(self) -> bool:
         """Whether :meth:`track` runs the compiled kernels: the default tuning (one candidate per
@@ -698,7 +803,7 @@ class EdgeTracker:
         rows = np.arange(m)[:, None]
         count = ok.sum(axis=1)
         order = np.argsort(~ok, axis=1, kind="stable")  # usable candidates first
-        pick = (self._rng.random((m, 2 * H)) * count[:, None]).astype(int)
+        pick = (self._draws(m, 2 * H) * count[:, None]).astype(int)
         pick = np.minimum(pick, np.maximum(count - 1, 0)[:, None])
         ids = order[rows, pick]
         ta, tb = t[rows, ids[:, :H]], t[rows, ids[:, H:]]
@@ -1013,7 +1118,7 @@ class EdgeTracker:
             self._blur_edge, self._blur_age = b_edge, 0
         else:
             self._blur_age += 1
-        rand = self._rng.random((m, 2 * p.ransac_hypotheses))
+        rand = self._draws(m, 2 * p.ransac_hypotheses)
         out = _kernel("fit_judge")(  # positional, in the kernel's order (see above)
             cand_px.reshape(m, K, 2),
             cand_ok.reshape(m, K),
@@ -1046,6 +1151,159 @@ class EdgeTracker:
             reason=reasons,
             inlier_mask=inlier.reshape(m, K, 1),
             candidates_px=cand_px.reshape(m, K, 1, 2),
+        )
+
+    # -- the loop's frame ------------------------------------------------------------------------
+    def track_leg_frame(
+        self,
+        image: Any,
+        segments_cam: Any,
+        radius_m: Any,
+        occluders_cam: Any,
+        last: np.ndarray | None,
+        last_valid: np.ndarray | None,
+        lonely_jump_px: float,
+    ) -> LegFrame:
+        """One frame of the loop's leg-edge vision (:class:`jointfree.control.runner.RenderedLegVision`)
+        in one compiled call (``edge_kernels.loop_frame``), with the results :meth:`track` and
+        :meth:`LegEdgeTracker.check` would give (and the same learned state: polarities, blurs, RANSAC
+        draws, frame count).
+
+        The prediction of each of the n legs' edges is its last measurement ``last`` (n, 2, 3) where
+        ``last_valid`` (n, 2) (None, None: none yet), else the model edge of the axis segments
+        ``segments_cam`` (n, 2, 3) (camera frame, m; radii ``radius_m`` (n,) float64); the sites
+        hidden by a nearer leg or by ``occluders_cam`` (planar convex polygons, camera frame) are not
+        searched. When an edge not measured last frame is measurable now (it is to be re-acquired
+        with LSD), or a prediction is not finite, only the prediction is made: ``result`` is None and
+        the caller runs :meth:`reacquire` or :meth:`track` itself, then the leg checks. Otherwise
+        the edges are tracked and the leg-level checks applied (``lonely_jump_px`` as
+        :attr:`LegEdgeTracker.lonely_jump_px`), and the Measurement's features are made.
+
+        Only for a camera without distortion and the default search (see :meth:`_kernels_apply`) on
+        a C-contiguous uint8 image of the camera's size: :meth:`frame_kernel_applies`."""
+        segments_cam = as_f64(segments_cam).reshape(-1, 2, 3)
+        n = segments_cam.shape[0]
+        radius_m = _radii(radius_m, n)
+        p = self.params
+        K = p.sites_per_edge
+        m = 2 * n
+        lay = self._frame_layout
+        if lay is None or lay.n != n or lay.K != K:
+            lay = self._frame_layout = _FrameLayout(n, K)
+        has_last = last is not None and last_valid is not None
+        if self._polarity is None or self._polarity.shape != (m, K) or not p.learn_polarity:
+            self._polarity = np.zeros((m, K))
+        chosen = self._blur_edge
+        fresh_blur = chosen is None or chosen.shape != (m,)
+        chosen_arr = np.full(m, -1, np.int64) if fresh_blur else np.asarray(chosen, dtype=np.int64)
+        # The RANSAC draws of this frame, as track() would draw them; given back when the frame is
+        # left to track()/reacquire(), which then draw them.
+        rand = self._draws(m, 2 * p.ransac_hypotheses)
+        hulls, starts, planes = _polygon_arrays(occluders_cam)
+        out_f = np.empty(lay.size_f)
+        out_b = np.empty(lay.size_b, np.bool_)
+        out_i = np.empty(lay.size_i, np.int64)
+        iprm = self._frame_iprm
+        self._frame_fprm[9] = float(lonely_jump_px)
+        iprm[6] = 1 if (fresh_blur or self._blur_age >= _BLUR_REFRESH) else 0
+        status = _kernel("loop_frame")(  # positional, in the kernel's order (see _track_kernels)
+            image,
+            segments_cam,
+            radius_m,
+            as_f64(last) if has_last else np.zeros((n, 2, 3)),
+            _as_bool(last_valid) if has_last else np.zeros((n, 2), np.bool_),
+            has_last,
+            hulls,
+            starts,
+            planes,
+            self._K,
+            self._K_inv,
+            self._bounds,
+            iprm,
+            self._frame_fprm,
+            self._judge_limits(),
+            self._steps32,
+            _OFFS32,
+            self._step_UT_kernel,
+            self._grid,
+            as_f64(self._polarity).reshape(m * K),
+            chosen_arr,
+            rand,
+            out_f,
+            out_b,
+            out_i,
+        )
+        f, b, i = lay.f, lay.b, lay.i
+        pred = out_f[f["pred"]].reshape(n, 2, 3)
+        ext = out_f[f["ext"]].reshape(n, 2, 2, 2)
+        fresh = out_b[b["fresh"]].reshape(n, 2)
+        mask = out_b[b["mask"]].reshape(m, K)
+        if status != 0:
+            self._give_back(rand)
+            return LegFrame(pred, ext, fresh, mask)
+        self._frame += 1
+        if out_i[i["chose"]][0]:
+            self._blur_edge, self._blur_age = out_i[i["b_edge"]], 0
+        else:
+            self._blur_age += 1
+        if p.learn_polarity:
+            self._polarity = out_f[f["polarity"]].reshape(m, K)
+        valid_fit = out_b[b["valid_fit"]]
+        n_sites, n_in = out_i[i["n_sites"]], out_i[i["n_in"]]
+        ratio, resid, jump = out_f[f["ratio"]], out_f[f["resid"]], out_f[f["jump"]]
+        reasons = self._reasons(
+            valid_fit,
+            lay.all_rows,
+            n_sites,
+            out_b[b["fitted"]],
+            n_in,
+            ratio,
+            out_f[f["extent"]],
+            resid,
+            jump,
+        )
+        why = out_i[i["why"]]
+        if why.any():
+            seps, pseps = out_f[f["seps"]].reshape(n, 2), out_f[f["pseps"]].reshape(n, 2)
+            med = float(out_f[f["med"]][0])
+            resid_l = resid.tolist()
+            for k in np.flatnonzero(why).tolist():
+                reasons[k] = _check_reason(int(why[k]), k, resid_l[k], med, seps, pseps)
+        valid = out_b[b["valid"]]
+        res = EdgeTrackResult(
+            normals=out_f[f["normals"]].reshape(m, 3),
+            valid=valid,
+            n_sites=n_sites,
+            n_inliers=n_in,
+            inlier_ratio=ratio,
+            residual_px=out_f[f["residual_px"]],
+            jump_px=jump,
+            reason=reasons,
+            inlier_mask=out_b[b["inlier"]].reshape(m, K, 1),
+            candidates_px=out_f[f["cand_px"]].reshape(m, K, 1, 2),
+        )
+        return LegFrame(
+            pred,
+            ext,
+            fresh,
+            mask,
+            result=res,
+            edges=out_f[f["edges"]].reshape(n, 2, 3),
+            directions=out_f[f["u"]].reshape(n, 3),
+            moments=out_f[f["h"]].reshape(n, 3),
+            next_prediction=out_f[f["next"]].reshape(n, 2, 3),
+        )
+
+    def frame_kernel_applies(self, image: Any) -> bool:
+        """Whether :meth:`track_leg_frame` can track ``image``: the compiled path (:meth:`_kernels_apply`)
+        on a writable C-contiguous uint8 image of the camera's size."""
+        cam = self.camera
+        return (
+            type(image) is np.ndarray
+            and image.dtype == np.uint8
+            and image.shape == (cam.height, cam.width)
+            and image.flags.carray
+            and self._kernels_apply()
         )
 
     # -- re-acquisition -----------------------------------------------------------------------
@@ -1459,22 +1717,9 @@ class LegEdgeTracker:
         if not why.any():
             return
         for k in np.flatnonzero(why).tolist():
-            code, i = int(why[k]), k // 2
-            if code == 1:
-                reason = (
-                    f"residual {res.residual_px[k]:.2f} px, > {_RESIDUAL_FACTOR:g}× the frame's median "
-                    f"{med:.2f} px"
-                )
-            elif code == 2:
-                reason = (
-                    f"limbs of leg {i + 1} inconsistent (separation {seps[i, 0]:.1f}/{seps[i, 1]:.1f} px, "
-                    f"predicted {pseps[i, 0]:.1f}/{pseps[i, 1]:.1f} px)"
-                )
-            else:
-                reason = "unconfirmed: the leg's other limb is lost" + (
-                    " and this edge is not a continuation of its last measurement" if code == 3 else ""
-                )
-            _invalidate(res, k, reason)
+            _invalidate(
+                res, k, _check_reason(int(why[k]), k, float(res.residual_px[k]), float(med), seps, pseps)
+            )
 
     def check(self, res: EdgeTrackResult, predicted: Any, extents_xy: Any, confirmed: Any = None) -> None:
         """The leg-level checks of :meth:`track`, in place on ``res`` (the n·2 edges, limb 1 and 2 of
@@ -1634,6 +1879,23 @@ class LegEdgeTracker:
         )
 
 
+def _check_reason(code: int, k: int, residual_px: float, med: float, seps: Any, pseps: Any) -> str:
+    """Why the leg-level check ``code`` (:func:`edge_kernels.leg_checks`: 1 residual, 2 limb pair,
+    3/4 lonely edge) refused edge ``k`` (limb k % 2 of leg k // 2): its residual, px, the frame's
+    median residual, the legs' limb separations and their predictions (n, 2), px."""
+    i = k // 2
+    if code == 1:
+        return f"residual {residual_px:.2f} px, > {_RESIDUAL_FACTOR:g}× the frame's median {med:.2f} px"
+    if code == 2:
+        return (
+            f"limbs of leg {i + 1} inconsistent (separation {seps[i, 0]:.1f}/{seps[i, 1]:.1f} px, "
+            f"predicted {pseps[i, 0]:.1f}/{pseps[i, 1]:.1f} px)"
+        )
+    return "unconfirmed: the leg's other limb is lost" + (
+        " and this edge is not a continuation of its last measurement" if code == 3 else ""
+    )
+
+
 def _invalidate(res: EdgeTrackResult, i: int, why: str) -> None:
     res.valid[i] = False
     res.normals[i] = np.nan
@@ -1701,27 +1963,11 @@ def warm_kernels(camera: CameraModel, n_legs: int) -> None:
     flat_pred, flat_ext = pred.reshape(-1, 3), extents.reshape(-1, 2, 2)
     measurable_edges(mask, tracker.params, tracker.sites_in_image(flat_pred, flat_ext))
     image = np.full((camera.height, camera.width), 128, np.uint8)
-    # The loop's vision's compiled prediction (RenderedLegVision._predict_compiled), with and
-    # without a last measurement.
-    hulls, starts, planes = _polygon_arrays([plate_cam])
-    for has_last in (False, True):
-        _kernel("loop_predict")(
-            as_f64(seg_cam),
-            as_f64(radius_m),
-            as_f64(pred),
-            _as_bool(valid),
-            has_last,
-            hulls,
-            starts,
-            planes,
-            int(tracker.params.sites_per_edge),
-            visibility_margin(camera),
-            tracker._K,
-            tracker._K_inv,
-            tracker._bounds,
-            int(tracker.params.min_inliers),
-            float(tracker.params.min_extent_ratio),
-        )
+    # The loop's vision's one call per frame (RenderedLegVision: EdgeTracker.track_leg_frame), without
+    # and with a last measurement (the blank image tracks nothing: compiled all the same).
+    for last, last_valid in ((None, None), (pred, valid)):
+        tracker.track_leg_frame(image, seg_cam, radius_m, [plate_cam], last, last_valid, legs.lonely_jump_px)
+    tracker.reset()
     res = tracker.track(image, flat_pred, flat_ext, limit_px=3.0, site_mask=mask)
     tracker.reset()  # the blank image taught it nothing
     legs.check(res, pred, extents, valid)
