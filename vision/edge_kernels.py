@@ -30,12 +30,16 @@ path, which the checks then refuse.
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import numpy as np
 from numba.extending import intrinsic
 
 from jointfree.numba_kernels import njit_cached
+
+if sys.byteorder != "little":  # _load_u16 reads two neighbouring bytes as one little-endian word
+    raise ImportError("jointfree.vision.edge_kernels: the sampler assumes a little-endian CPU (x86, ARM)")
 
 
 @njit_cached(error_model="numpy")
