@@ -11,6 +11,7 @@ model's bias cost). The per robot / pose / leg table: benchmarks/leg_direction_b
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
@@ -19,7 +20,7 @@ import pytest
 pytest.importorskip("jointfree.sim_backends.camera_render", reason="the renderer is not built yet")
 
 from jointfree.robots import load_robot
-from jointfree.sim_backends.camera_render import RenderOptions
+from jointfree.sim_backends.camera_render import Renderer, RenderOptions
 from jointfree.sim_backends.render_fisher import (
     LegFisher,
     expected_max,
@@ -144,3 +145,26 @@ def test_bound_is_attained_by_an_oracle_and_respected_by_the_refinement(legs: li
     rms = np.sqrt(np.mean(np.sum(err**2, axis=2), axis=0))  # (legs,)
     for leg, r, b in zip(legs, rms, bounds):
         assert r >= b, f"leg {leg}: refinement RMS {r * 1e3:.2f} below the bound {b * 1e3:.2f} mrad"
+
+
+def test_oracle_on_the_renderers_independent_frames_is_unbiased() -> None:
+    """The renderer's own frames with ``RenderOptions.independent_noise`` (30 frames of the Par4's home
+    pose, plain background, 1 DN): the oracle fit's mean direction error is within 3 of its standard
+    errors on both components of legs 1 and 3 (measured |z| ≤ 1.9), its efficiency as above (measured 0.93). (With
+    the default noise bank the same 30 frames give leg 1 a depth-component mean of −0.44 mrad, z = −4.2:
+    two frames' noise fields are shifted copies with probability 1/4, see camera_render's Sensor.)"""
+    lf, T, seg = _fisher("par4", PLAIN)
+    seg_cam = lf.cam_segments(T, seg)
+    r = Renderer(lf.setup, lf.radius_m, None, replace(PLAIN, independent_noise=True), seed=lf.seed)
+    bounds, ms = [], []
+    for leg in (1, 3):
+        mask = refinement_mask(lf.renderer.model, seg_cam, leg, lf.radius_m, [lf.plate_cam(T)]).mask
+        e = np.array(
+            [oracle_fit(lf, T, seg, leg, r.render(T, seg, np.random.default_rng(s)), mask) for s in range(30)]
+        )
+        z = e.mean(axis=0) / (e.std(axis=0, ddof=1) / math.sqrt(len(e)))
+        assert np.all(np.abs(z) < 3.0), (leg, z)
+        bounds.append(lf.leg_bound(T, seg, leg, mask=mask, information="additive").sigma_rad)
+        ms.append(float(np.mean(np.sum(e**2, axis=1))))
+    eff = sum(b * b for b in bounds) / sum(ms)
+    assert 0.5 < eff < 1.6, f"oracle efficiency {eff:.2f}"

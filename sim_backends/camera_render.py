@@ -39,15 +39,27 @@ front hides the one behind (paper 001 §8).
   their exposure; :meth:`Renderer.render_radiance`: the drawn box); the rest of the frame is the
   background blurred once by the same blur — together exactly the full-frame blur of the scene (and
   ``cv2.GaussianBlur``'s to float32 rounding: ≤ 1e-4 DN).
-* Sensor: exposure gain, Gaussian read noise (drawn from a seeded bank of noise fields shifted at random
-  — a full-frame normal draw per frame would cost more than the whole render), rounding to uint8, in one
-  ``cv2.addWeighted``. :meth:`Renderer.render` exposes only where the blurred frame can differ from the
+* Sensor: exposure gain, Gaussian read noise, rounding to uint8 with saturation, in one
+  ``cv2.addWeighted``. The read noise, by default, comes from a seeded bank of 4 stored noise fields
+  shifted at random by < 64 px (a full-frame normal draw per frame would cost more than the whole
+  render), and :meth:`Renderer.render` exposes only where the blurred frame can differ from the
   background — the drawn pixels grown by the lens's reach, per object and image row
-  (:func:`_expose_drawn`, ``cv2.addWeighted``'s arithmetic); elsewhere the frame is one of a bank of
-  pre-exposed background frames (see there): the same noise distribution per frame everywhere, but
-  not independent from frame to frame in the background — it cycles through the 16 frames, so a
-  temporal mean over many frames keeps ≈ σ/4 of read noise there (σ/√16), not σ/√n: averaging frames
-  to beat the noise down works only near what was drawn.
+  (:func:`_expose_drawn`, ``cv2.addWeighted``'s arithmetic); elsewhere the frame is one of a bank of 16
+  pre-exposed background frames (each from one of the 4 fields at a fixed shift), drawn at random.
+  Within a frame that is the right noise (i.i.d. pixels, σ; √(σ² + 1/12) with the rounding). Between
+  frames it is not independent (hil_tests/test_render_noise_independence.py measures it, at σ = 1 DN
+  on the hexapod's home pose): pixel by pixel the noise of two frames is uncorrelated near what was
+  drawn (the mean of N frames has σ/√N there), but two frames' noise fields are, with probability
+  ≈ 1/4, shifted copies of one another (among any 5 frames, two are) — a statistic pooled along a leg
+  (a direction estimate) is then correlated from frame to frame although no pixel is (an ideal fit of a
+  Par4 leg over 30 frames of one pose: a spurious 0.44 mrad mean error, 4 of its standard errors); and
+  the background repeats: two frames share it with probability 1/16 and its temporal mean over N frames
+  keeps √(1/16 + 15/(16N)) σ in expectation (measured 0.33 σ at N = 16, 0.27 σ at N = 64), never less
+  than σ/4 whatever N. ``RenderOptions.independent_noise`` draws every frame's noise afresh instead —
+  i.i.d. normals from the frame's generator over the whole frame, background included, the same σ,
+  rounding and saturation (two frames: |r| < 0.01, no shifted copies; the mean of N frames σ/√N
+  everywhere) — for multi-frame studies (averaging, Monte Carlo over frames of one pose), at ≈ 11 ms a
+  1024×768 frame (the normal draw: more than the rest of the render).
 * Frame to frame: the same scene as the last frame (a robot at rest, bit for bit) is not drawn again;
   only its sensor noise is new. The drawing buffer and the z-buffer are reset only where the last frame
   wrote (a leg's grid rows, the plate's and the cards' boxes).
@@ -100,6 +112,9 @@ _COS_30 = math.cos(math.radians(30.0))
 # least this (else over the whole span; see Renderer._draw_leg_undistorted).
 _BAND_MIN_SLOPE = 0.35
 _EXPOSED_BANK = 16  # pre-exposed background frames (see Renderer.render)
+# Prefiltered print textures kept (see Renderer._print_texture): a walk over 25 sampled poses uses 16
+# (scale, footprint) keys; 8 missed half the frames there (≈ 0.1 ms a miss). At most ≈ 0.3 MB each.
+_TEX_CACHE = 32
 _FRAME_POOL = 4  # output frames Renderer.render recycles once nothing else holds them (see _new_frame)
 # No leg grid drawn: (row starts, rows per grid, width per grid), see Renderer._restore.
 _NO_GRIDS = (np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0, np.int64))
@@ -117,10 +132,31 @@ class RenderOptions:
             and ``print_black_dn``.
         ambient: fraction of light that does not depend on the surface orientation.
         sensor_noise_dn: σ of the Gaussian read noise (0: none).
+        independent_noise: draw every frame's read noise afresh — i.i.d. standard normals (float32)
+            from the frame's generator over the whole frame, background included (no stored noise
+            fields, no pre-exposed background frames), the same σ, rounding and saturation — so that
+            frames are independent given the scene and the mean of N frames has σ/√N of read noise
+            everywhere and for any statistic. Use it for multi-frame studies: averaging frames, a Monte
+            Carlo over frames of one pose (bias, variance, efficiency against a bound). Slower: a
+            full-frame normal draw and exposure per frame (≈ 11 ms at 1024×768, against ≈ 0.5–2 ms for
+            the whole default render). The default (False) takes each frame's noise from a bank of 4
+            stored fields shifted at random by < 64 px and the background far from what was drawn from
+            16 pre-exposed frames: right within a frame (i.i.d. pixels, σ) and pixel by pixel near what
+            was drawn, but two frames' noise are shifted copies with probability ≈ 1/4 (statistics
+            pooled over many pixels, e.g. along a leg, are correlated between frames) and the
+            background's temporal mean never falls below σ/4 — see the module docstring (Sensor).
         optics_blur_px: σ of the lens's point-spread function, a Gaussian, px (0: an ideal lens; the
             pixel's own box filter remains). Real lenses blur by 0.5–1 px; without any, cv2.cornerSubPix
             shows a sub-pixel-phase bias of up to 0.08 px on a perfectly box-filtered chessboard.
         occluder_dn: level of an occluding card.
+        light_dir: the direction from the scene towards the light, camera frame (x right, y down, z
+            forward; any length but 0: normalised by the renderer) — a surface of outward normal n is lit
+            in proportion to clip(n·L, 0, 1), plus the ambient part. Default: a light near the camera
+            (−z: towards it), a little to its left, with much ambient light (a lab's diffuse lighting):
+            the legs show a gentle gradient. A hard side light makes the brightness
+            rise steeply just inside the dark limb, which pulls a gradient-peak edge tracker inward by up
+            to 0.4 px on thin legs (measured with the project's LegEdgeTracker); the default keeps it
+            under 0.25 px.
     """
 
     background: str = "textured"
@@ -133,6 +169,8 @@ class RenderOptions:
     sensor_noise_dn: float = 1.0
     optics_blur_px: float = 0.7
     occluder_dn: float = 90.0
+    light_dir: tuple[float, float, float] = (-0.15, 0.05, -1.0)
+    independent_noise: bool = False
 
     def __post_init__(self) -> None:
         if self.background not in ("plain", "textured"):
@@ -143,6 +181,11 @@ class RenderOptions:
             raise ValueError(f"RenderOptions: sensor_noise_dn must be >= 0, got {self.sensor_noise_dn}")
         if not 0.0 <= self.optics_blur_px <= 10.0:
             raise ValueError(f"RenderOptions: optics_blur_px must be in [0, 10], got {self.optics_blur_px}")
+        light = np.asarray(self.light_dir, dtype=np.float64)
+        if light.shape != (3,) or not np.all(np.isfinite(light)) or not np.any(light != 0.0):
+            raise ValueError(
+                f"RenderOptions: light_dir must be 3 finite numbers, not all 0, got {self.light_dir!r}"
+            )
 
 
 def _box_coverage(
@@ -1372,11 +1415,9 @@ class Renderer:
             float(self._y.min()) - my,
             float(self._y.max()) + my,
         )
-        # A light near the camera, a little to its left, and much ambient light (a lab's diffuse lighting):
-        # the legs show a gentle gradient. A hard side light makes the brightness rise steeply just
-        # inside the dark limb, which pulls a gradient-peak edge tracker inward by up to 0.4 px on thin
-        # legs (measured with the project's LegEdgeTracker); this lighting keeps it under 0.25 px.
-        self._light = np.array([-0.15, 0.05, -1.0]) / np.linalg.norm([-0.15, 0.05, -1.0])
+        # The light's unit direction (3,) float64, camera frame (see RenderOptions.light_dir).
+        light = np.array(self.options.light_dir, dtype=np.float64)
+        self._light = light / np.linalg.norm(light)
         rng = np.random.default_rng(seed)
         # The scene is drawn on the unblurred background; the lens blur then covers what was drawn, and
         # the static rest of the frame is the background blurred once, here.
@@ -1400,10 +1441,12 @@ class Renderer:
         # z-buffer of inverse depths 1/z (1/m; 0: nothing drawn) — affine in the pixel for every plane, so
         # the fast paths test and store it without a division; see _draw.
         self._inv_depth = np.zeros(H * W, dtype=np.float32)
-        # The noise bank only with noise (the canvas of a distorted camera has none of its own).
+        # The noise bank only with noise drawn from it (the canvas of a distorted camera has none of its
+        # own; independent noise is drawn per frame, see expose).
+        self._banked_noise = self.options.sensor_noise_dn > 0 and not self.options.independent_noise
         self._noise_bank = (
             rng.standard_normal((_NOISE_BANK, H + _NOISE_PAD, W + _NOISE_PAD), dtype=np.float32)
-            if self.options.sensor_noise_dn > 0
+            if self._banked_noise
             else np.zeros((0, 0, 0), np.float32)
         )
         # Frame buffers (see render): the radiance drawn in place, reset where the last frame drew; the
@@ -1454,6 +1497,7 @@ class Renderer:
         # The outline in the pattern plane as 3-D points (z = 0), made once (see _draw_plate).
         self._outline3 = np.column_stack([self.plate_outline, np.zeros(len(self.plate_outline))])
         self._k_inv_arr = np.array(self._k_inv)  # the plate kernel's K⁻¹ entries
+        self._plate_shift = np.eye(3)  # the plate box's offset, set per frame (see _draw_plate_undistorted)
         self._grid, self._cell_m, self._grid_origin = self._make_print_grid()
         self._tex_cache: dict[tuple[int, float, float], np.ndarray] = {}  # print textures by texels per cell
         self._canvas: Renderer | None = None
@@ -1461,7 +1505,7 @@ class Renderer:
             self._make_canvas(seed)
         if self._canvas is None:
             self._radiance = self._background_raw.copy()  # the drawing buffer, now (see _restore)
-        if self.options.sensor_noise_dn > 0:
+        if self._banked_noise:
             # The exposed-background bank now (a static table, as the noise bank: ≈ 0.7 ms a frame, which
             # a short run would otherwise pay in its first frames).
             for j in range(_EXPOSED_BANK):
@@ -1988,7 +2032,7 @@ class Renderer:
         if tex is None:
             tex = np.repeat(np.repeat(g, k, axis=0), k, axis=1)
             tex = cv2.sepFilter2D(tex, -1, _box_kernel(wx), _box_kernel(wy), borderType=cv2.BORDER_REPLICATE)
-            if len(self._tex_cache) >= 8:
+            if len(self._tex_cache) >= _TEX_CACHE:
                 self._tex_cache.pop(next(iter(self._tex_cache)))
             self._tex_cache[key] = tex
         return tex, k
@@ -2030,11 +2074,18 @@ class Renderer:
         # Box pixel (i, j) → ray r = K⁻¹(u0 + i, v0 + j, 1) → plane point t·r, t = N·O / N·r → pattern
         # (x, y) = Rᵀ(t r − O): homogeneous rows (N·O) Rᵀ − (RᵀO) Nᵀ over Nᵀ.
         RtO = Rm.T @ O
-        Hq = np.empty((3, 3))  # rows: (N·O) Rᵀ[:2] − (RᵀO)[:2] Nᵀ, then Nᵀ (np.vstack's values)
-        # (RᵀO)[:2] Nᵀ as np.outer computes it — one product per entry — without its Python-level set-up.
-        np.subtract(NO * Rm.T[:2], RtO[:2, None] * N, out=Hq[:2])
-        Hq[2] = N
-        shift = np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
+        # Rows (N·O) Rᵀ[:2] − (RᵀO)[:2] Nᵀ, then Nᵀ (np.vstack's values): one product per term and one
+        # difference per entry, as numpy's elementwise arrays computed them, in plain floats.
+        r_rows, (t0, t1, _), n_row = Rm.T.tolist(), RtO.tolist(), N.tolist()
+        Hq = np.array(
+            [
+                [NO * r - t0 * n for r, n in zip(r_rows[0], n_row)],
+                [NO * r - t1 * n for r, n in zip(r_rows[1], n_row)],
+                n_row,
+            ]
+        )
+        shift = self._plate_shift  # the box's offset (u0, v0) as a translation (3, 3)
+        shift[0, 2], shift[1, 2] = u0, v0
         Hq = Hq @ self.model.K_inv @ shift
         # The pixel's footprint on the plate at its centre (as the general path, per pixel there):
         # |∂q/∂u| + |∂q/∂v| along the plate's x and y, from the homography, m.
@@ -2170,7 +2221,7 @@ class Renderer:
         if NO <= 0:
             return  # seen from behind or edge-on
         V = self._outline3 @ Rm.T + O  # (m, 3) camera frame
-        if np.any(V[:, 2] <= 1e-3):
+        if min(V[:, 2].tolist()) <= 1e-3:  # (np.any's Python-level set-up costs µs)
             return
         # A lens with distortion renders on its undistorted canvas (see _make_canvas): never here.
         self._draw_plate_undistorted(Rm, O, V, color, inv_depth, NO)
@@ -2467,13 +2518,18 @@ class Renderer:
         return e
 
     def expose(self, radiance: np.ndarray, rng: np.random.Generator, gain: float = 1.0) -> np.ndarray:
-        """Sensor: exposure ``gain``, read noise (σ = ``options.sensor_noise_dn``), rounding → (H, W) uint8."""
+        """Sensor: exposure ``gain``, read noise (σ = ``options.sensor_noise_dn``), rounding → (H, W) uint8.
+        The noise: a field of the noise bank at a random shift, or with ``options.independent_noise``
+        (H, W) fresh standard normals (float32) from ``rng``."""
         H, W = self.shape
         s = self.options.sensor_noise_dn
         if s > 0:
-            k = int(rng.integers(_NOISE_BANK))
-            oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
-            noise = self._noise_bank[k, oy : oy + H, ox : ox + W]
+            if self._banked_noise:
+                k = int(rng.integers(_NOISE_BANK))
+                oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, 2))
+                noise = self._noise_bank[k, oy : oy + H, ox : ox + W]
+            else:
+                noise = rng.standard_normal((H, W), dtype=np.float32)
             # One pass: gain, noise, rounding with saturation to [0, 255] (below 0 only noise on
             # near-black pixels) — OpenCV's saturate_cast, as the separate steps gave.
             return cv2.addWeighted(radiance, float(gain), noise, float(s), 0.0, dtype=cv2.CV_8U)
@@ -2514,14 +2570,15 @@ class Renderer:
         full-frame float passes. Away from what was drawn this frame (farther than the lens's reach) the
         radiance is the static background, so there the exposed frame at gain 1 is one of
         ``_EXPOSED_BANK`` pre-exposed background frames (chosen at random: the background's read noise
-        cycles through that many independent fields, each a proper draw — so the mean of many
-        frames keeps ≈ σ/√_EXPOSED_BANK = σ/4 of read noise there, see the module docstring); near
-        what was drawn it is
-        exposed with noise from the noise bank at a random shift, as :meth:`expose` does
-        (:func:`_expose_drawn`). Other gains take the general path."""
+        cycles through that many fields, each a proper draw — so the mean of many frames keeps at
+        least σ/√_EXPOSED_BANK = σ/4 of read noise there, see the module docstring); near what was
+        drawn it is exposed with noise from the noise bank at a random shift, as :meth:`expose` does
+        (:func:`_expose_drawn`). Other gains take the general path, and so does
+        ``options.independent_noise`` (the whole frame composed and exposed with fresh noise)."""
         buf, box = self._draw(base_T_platform, segments_base, occluded_legs)
         s = self.options.sensor_noise_dn
-        if gain != 1.0:
+        if gain != 1.0 or (s > 0 and not self._banked_noise):
+            # (Independent noise: a fresh full-frame draw, exposed over the whole frame.)
             return self.expose(self._compose(buf, box), rng, gain)
         if s > 0:
             out = self._new_frame(self._exposed_background(int(rng.integers(_EXPOSED_BANK))))

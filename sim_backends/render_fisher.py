@@ -6,8 +6,9 @@ pixels, and propagates it to the leg's direction u (paper 003 eq 8 estimates u f
 
 Observation model (what :meth:`Renderer.render` does at gain 1): pixel p reads
 y_p = clip(round(μ_p + σ n_p), 0, 255), μ the noise-free radiance after the lens
-(:meth:`Renderer.render_radiance`, float32 DN), n_p independent standard normals (the renderer's noise
-bank: i.i.d. within a frame), σ = ``RenderOptions.sensor_noise_dn``. The pixels are independent given
+(:meth:`Renderer.render_radiance`, float32 DN), n_p independent standard normals (i.i.d. within a
+frame; from frame to frame only with ``RenderOptions.independent_noise``), σ =
+``RenderOptions.sensor_noise_dn``. The pixels are independent given
 μ, so the Fisher information of the parameters θ is
 
     F = Σ_p I(μ_p) (∂μ_p/∂θ)(∂μ_p/∂θ)ᵀ,
@@ -478,9 +479,10 @@ class LegFisher:
             v = float(getattr(self.options, name))
             dv = 0.01 * max(abs(v), 1.0)
             return [(name, dv, lambda sgn: self._renderer(replace(quiet, **{name: v + sgn * dv})))]
-        # The renderer has no option for its light: its ``_light`` (unit (3,), camera frame, read when
-        # the first leg is drawn) is set on a renderer of our own before it draws anything.
-        L = np.asarray(self.renderer._light, dtype=float)
+        # The light's unit direction (3,), camera frame (RenderOptions.light_dir, normalised as the
+        # renderer does), turned by ±dv about two axes perpendicular to it.
+        L = np.asarray(self.options.light_dir, dtype=float)
+        L = L / np.linalg.norm(L)
         a1 = np.cross(L, [0.0, 1.0, 0.0])
         a1 /= np.linalg.norm(a1)
         a2 = np.cross(L, a1)
@@ -488,9 +490,9 @@ class LegFisher:
 
         def turned(axis: np.ndarray) -> Callable[[float], Renderer]:
             def make(sgn: float) -> Renderer:
-                r = self._renderer(quiet)
-                r._light = math.cos(dv) * L + sgn * math.sin(dv) * axis  # L turned by ±dv about L × axis
-                return r
+                turned_dir = math.cos(dv) * L + sgn * math.sin(dv) * axis  # L turned by ±dv about L × axis
+                x, y, z = (float(c) for c in turned_dir)
+                return self._renderer(replace(quiet, light_dir=(x, y, z)))
 
             return make
 
@@ -643,14 +645,19 @@ def expected_max(covs: list[np.ndarray]) -> float:
 
 
 def expose_independent(radiance_dn: np.ndarray, read_noise_dn: float, rng: np.random.Generator) -> np.ndarray:
-    """(H, W) uint8 clip(round(μ + σn), 0, 255) with a fresh standard normal n per pixel: the sensor
-    model of :meth:`Renderer.expose` with noise independent from frame to frame.
+    """(H, W) uint8 clip(round(μ + σn), 0, 255) with a fresh standard normal n (float64) per pixel: the
+    sensor model of :meth:`Renderer.expose` with noise independent from frame to frame, for any
+    radiance ``radiance_dn`` (H, W) DN and σ = ``read_noise_dn`` without a renderer of that σ.
 
-    Why not the renderer's own frames for a Monte Carlo over seeds: its read noise is one of 4 stored
-    fields shifted by < 64 px (cheap, and right within a frame), so two frames' noise are shifted
-    copies of each other; an estimate that averages along a leg 200+ px long (its depth DOF) is then
-    strongly correlated from frame to frame (measured, the oracle fit of a Par4 leg over 30 seeds of
-    ``Renderer.render``: a spurious 0.44 mrad mean error, 4 of its standard errors)."""
+    Why not the renderer's default frames for a Monte Carlo over seeds: their read noise is one of 4
+    stored fields shifted by < 64 px (cheap, and right within a frame), so two frames' noise are
+    shifted copies of each other with probability ≈ 1/4; an estimate that averages along a leg 200+ px
+    long (its depth DOF) is then correlated from frame to frame (measured, the oracle fit of a Par4 leg
+    over 30 seeds of ``Renderer.render``: a spurious 0.44 mrad mean error, 4 of its standard errors).
+    ``RenderOptions(independent_noise=True)`` makes the renderer's own frames independent (the same
+    model, float32 normals from the frame's generator); this function is kept for a radiance already
+    rendered and because the recorded Monte Carlo results (module docstring, its test) are of its
+    draws."""
     n = rng.standard_normal(radiance_dn.shape)
     return np.asarray(np.clip(np.rint(radiance_dn + read_noise_dn * n), 0.0, 255.0).astype(np.uint8))
 
