@@ -290,6 +290,27 @@ def test_effects_and_faults_from_config() -> None:
             sim_config_from_section(Section(bad, source="bad.toml", path="sim"))
 
 
+def test_render_options_from_config_and_their_refusals() -> None:
+    from jointfree.config import Section
+
+    cfg = sim_config_from_section(
+        Section(
+            {"mode": "rendered", "render": {"independent_noise": True, "light_dir": [0.0, 0.0, -2.0]}},
+            source="test.toml",
+            path="sim",
+        )
+    )
+    assert cfg.render.independent_noise is True and cfg.render.light_dir == (0.0, 0.0, -2.0)
+    assert sim_config_from_section(Section({}, source="t.toml", path="sim")).render.independent_noise is False
+    for bad, key in (
+        ({"light_dir": [0.0, 0.0, 0.0]}, "light_dir"),
+        ({"light_dir": [1.0, 2.0]}, "light_dir"),
+        ({"independent_noise": "yes"}, "independent_noise"),
+    ):
+        with pytest.raises(ConfigError, match=key):
+            sim_config_from_section(Section({"render": bad}, source="bad.toml", path="sim"))
+
+
 def test_shipped_camera_configs_load_and_run(tmp_path: Path) -> None:
     clock = VirtualClock()
     for name in ("default", "industrial_1024"):

@@ -138,7 +138,7 @@ def sim_config_from_section(sec: Section) -> SimCameraConfig:
     """Parse a ``[sim]`` table (keys as the :class:`SimCameraConfig` attributes without units:
     ``mode fps latency jitter drop_rate gain exposure_time blur_samples seed``, ``[noise]`` with
     ``pose_m pose_rad pixel_px border_round_px``, ``[render]`` with ``background background_dn
-    sensor_noise_dn ambient optics_blur_px``, and ``[[fault]]`` with ``kind start duration value leg``)."""
+    sensor_noise_dn ambient optics_blur_px independent_noise light_dir``, and ``[[fault]]`` with ``kind start duration value leg``)."""
     d = SimCameraConfig()
     noise = d.noise
     if sec.has("noise"):
@@ -153,6 +153,9 @@ def sim_config_from_section(sec: Section) -> SimCameraConfig:
     render = d.render
     if sec.has("render"):
         rs = sec.section("render")
+        light_dir = rs.vector("light_dir", 3, list(render.light_dir))
+        if not np.any(light_dir):
+            raise rs.error("light_dir", "must not be all zeros (it is the direction towards the light)")
         render = RenderOptions(
             background=rs.string("background", render.background, choices=("plain", "textured")),
             background_dn=rs.number("background_dn", render.background_dn, min_value=0.0, max_value=255.0),
@@ -161,6 +164,8 @@ def sim_config_from_section(sec: Section) -> SimCameraConfig:
             ),
             ambient=rs.number("ambient", render.ambient, min_value=0.0, max_value=1.0),
             optics_blur_px=rs.number("optics_blur_px", render.optics_blur_px, min_value=0.0, max_value=10.0),
+            independent_noise=rs.boolean("independent_noise", render.independent_noise),
+            light_dir=(float(light_dir[0]), float(light_dir[1]), float(light_dir[2])),
         )
         rs.finish()
     faults = []
