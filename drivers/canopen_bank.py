@@ -366,6 +366,9 @@ class CanopenBank:
         self.state_timeout_s = float(state_timeout_s)
         self._lock = threading.Lock()
         self._status_cond = threading.Condition()
+        # Threads waiting on it (_sync_and_wait, under its lock): a TPDO arriving every SYNC wakes
+        # nobody in the servo loop, and notify_all with no waiter still costs its lock dance.
+        self._status_waiting = 0
         self._enabled = False
         self._configured = False
         self._closed = False
@@ -629,7 +632,8 @@ class CanopenBank:
             rt.statusword = sw
             rt.status_count += 1
             rt.status_time_s = self.clock.now()
-            self._status_cond.notify_all()
+            if self._status_waiting:
+                self._status_cond.notify_all()
 
     def _state(self, rt: _AxisRuntime) -> State | None:
         return None if rt.statusword is None else _decode_state(rt.statusword)
@@ -818,11 +822,15 @@ class CanopenBank:
         step_timeout = max(0.05, 10 * self.sdo_timeout_s / 3)
         deadline = time.monotonic() + step_timeout
         with self._status_cond:
-            while not all(rt.status_count > b for rt, b in zip(self._axes, before)):
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                self._status_cond.wait(remaining)
+            self._status_waiting += 1
+            try:
+                while not all(rt.status_count > b for rt, b in zip(self._axes, before)):
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    self._status_cond.wait(remaining)
+            finally:
+                self._status_waiting -= 1
 
     def _steer(self, target: State) -> None:
         """Step every drive toward ``target`` (one command per SYNC) until all are there."""
