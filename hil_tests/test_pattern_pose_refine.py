@@ -225,3 +225,28 @@ def test_a_full_frame_detection_takes_the_prints_order(sequence, monkeypatch: py
     unknown = ChessboardTracker(pattern.cols, pattern.rows, first_square_black=None)
     got = unknown.detect(images[0])
     assert got is not None and np.max(np.abs(got - full[::-1])) < 1e-9
+
+
+def test_refinement_stop_leaves_the_corners_within_a_thousandth_of_a_pixel(  # type: ignore[no-untyped-def]
+    sequence, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The tracker's cornerSubPix stops at a step under _TRACK_SUBPIX_EPS_PX (1e-3 px, issue 11: ≈ 2
+    # fewer iterations); the same refinement run to a detection's 1e-4 px finds corners at most a
+    # couple of thousandths of a pixel away (cornerSubPix converges geometrically) — ≪ the corners'
+    # noise (the reprojection RMS, ≈ 0.03 px) — and the same pose to a few µm.
+    setup, pattern, _, images = sequence
+    assert pattern_pose._TRACK_SUBPIX_EPS_PX == 1e-3
+    runs = {}
+    for eps in (1e-3, 1e-4):
+        monkeypatch.setattr(pattern_pose, "_TRACK_SUBPIX_EPS_PX", eps)
+        tracker = ChessboardTracker(pattern.cols, pattern.rows)
+        runs[eps] = [estimate_pose(img, setup.model, pattern, tracker=tracker) for img in images]
+        assert tracker.refine_hits == len(images) - 1
+    rms = np.mean([p.reprojection_error_px for p in runs[1e-4]])
+    moved = 0.0
+    for loose, tight in zip(runs[1e-3], runs[1e-4]):
+        d = float(np.max(np.abs(loose.image_points - tight.image_points)))
+        moved = max(moved, d)
+        assert d < 3e-3
+        assert np.linalg.norm(loose.cam_T_pattern[:3, 3] - tight.cam_T_pattern[:3, 3]) < 2e-5
+    assert 0.0 < moved < 0.1 * rms  # (0: the stop would not have been exercised)
