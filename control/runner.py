@@ -855,6 +855,26 @@ class RenderedLegVision:
 
         self._as_f64 = as_f64
         self.last_result: Any = None  # the last frame's EdgeTrackResult (leg checks applied), for logs
+        # A distance-leg robot's per-frame geometry (leg segments, camera and plate transforms, the
+        # plate's hull) is one compiled call with numpy's arithmetic (edge_tracker.leg_frame_geometry):
+        # its arguments, once. Other robots (their own leg_segments) keep _segments_and_plate.
+        from jointfree.control.kinematics.distance_leg import DistanceLegRobot
+        from jointfree.vision.edge_tracker import leg_frame_geometry, plate_hull_order
+
+        self._geometry: tuple[Any, tuple[np.ndarray, ...]] | None = None
+        own_segments = type(robot).leg_segments is DistanceLegRobot.leg_segments  # not overridden
+        if isinstance(robot, DistanceLegRobot) and own_segments and self.platform_T_pattern.shape == (4, 4):
+            self._geometry = (
+                leg_frame_geometry,
+                (
+                    as_f64(robot.base_joints_m),
+                    as_f64(robot.platform_joints_m),
+                    as_f64(self.cam_T_base),
+                    as_f64(self.platform_T_pattern),
+                    as_f64(self.plate_pattern),
+                    plate_hull_order(self.plate_pattern),
+                ),
+            )
 
     def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Model limb normals (n, 2, 3), their normalized image extents (n, 2, 2, 2) and the leg axis
@@ -920,7 +940,12 @@ class RenderedLegVision:
         if tracker.frame_kernel_applies(frame.image):
             # The whole frame in one compiled call (prediction, visibility, tracking, leg checks,
             # features) unless an edge is to be re-acquired (then the prediction only: below).
-            seg_cam, plate_cam = self._segments_and_plate(T)
+            occluders = None
+            if self._geometry is not None:
+                geometry, args = self._geometry
+                seg_cam, plate_cam, occluders = geometry(T, *args)
+            else:
+                seg_cam, plate_cam = self._segments_and_plate(T)
             lf = tracker.track_leg_frame(
                 frame.image,
                 seg_cam,
@@ -929,6 +954,7 @@ class RenderedLegVision:
                 self.last,
                 self.last_valid,
                 self.legs.lonely_jump_px,
+                occluders,
             )
             if lf.result is not None:
                 assert lf.next_prediction is not None

@@ -12,7 +12,12 @@ kept between :meth:`EdgeTracker.sites_in_image` and :meth:`EdgeTracker.track` ar
 either; the loop vision's one call per frame (:meth:`EdgeTracker.track_leg_frame`,
 ``edge_kernels.loop_frame``) gives bit for bit what the kernels called one by one give (prediction,
 tracking, leg checks, features, learned polarities and blurs, the RANSAC draws left for the next
-frame), and frames it leaves to ``reacquire``/``track`` are tracked as before."""
+frame), and frames it leaves to ``reacquire``/``track`` are tracked as before; its per-frame geometry
+(``edge_kernels.frame_geometry``: leg segments, camera and plate transforms, the plate's hull without
+cv2) is numpy's (bit for bit where OpenBLAS fuses its products, as on this x86-64 with FMA; within an
+ulp elsewhere — the one-call comparison above is then exact only here) and hides the same sites, the
+plate seen from behind, edge-on or behind the camera included; and the reasons it words only when read
+are those of their own frame, read late, copied or pickled."""
 
 from __future__ import annotations
 
@@ -337,3 +342,113 @@ def test_draws_given_back_are_drawn_again_in_order() -> None:
     d = tracker._draws(6, 32)
     got = np.concatenate([b.ravel(), c.ravel(), d.ravel()])
     assert np.array_equal(got, ref[: got.size])
+
+
+# -- the loop vision's per-frame geometry and its lazily worded reasons (issue 11, session 5) -------
+
+
+def _numpy_geometry(vision: Any, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+    """What the loop vision computed before edge_kernels.frame_geometry: numpy and cv2.convexHull."""
+    seg_cam, plate_cam = vision._segments_and_plate(T)
+    return seg_cam, plate_cam, et._polygon_arrays([plate_cam])
+
+
+def _same_hull(a: np.ndarray, b: np.ndarray) -> bool:
+    """The same closed polygon, same orientation, from any start vertex (all visible() reads)."""
+    return len(a) == len(b) and (
+        len(a) == 0 or any(np.allclose(np.roll(a, r, axis=0), b, rtol=0, atol=1e-7) for r in range(len(a)))
+    )
+
+
+def test_frame_geometry_is_the_numpy_geometry_and_hides_the_same_sites(hexapod: Any, frames: Any) -> None:
+    robot, setup = hexapod
+    vision = RenderedLegVision(robot, setup, [], frames[0][0])
+    assert vision._geometry is not None  # a distance-leg robot: the compiled geometry
+    geometry, args = vision._geometry
+    start, target = default_start_target(robot)
+    rng = np.random.default_rng(5)
+    poses = [T for T, _ in frames] + [
+        robot.pose(target + rng.uniform(-1.5, 1.5) * (start - target) + rng.normal(0.0, 0.02, len(target)))
+        for _ in range(200)
+    ]
+    hidden = 0
+    for T in poses:
+        seg, plate, (hulls, starts, planes) = geometry(T, *args)
+        seg_ref, plate_ref, (hulls_ref, starts_ref, planes_ref) = _numpy_geometry(vision, T)
+        # numpy's arithmetic: bit for bit where OpenBLAS fuses its products (x86-64 with FMA), else
+        # within an ulp.
+        for got, ref in ((seg, seg_ref), (plate, plate_ref), (planes, planes_ref)):
+            np.testing.assert_allclose(got, ref, rtol=1e-15, atol=1e-15)
+        assert np.array_equal(starts, starts_ref) and _same_hull(hulls, hulls_ref)
+        normals, xy = et.model_limb_edges(seg_ref, vision.radius_m)
+        vis = et._kernel("visible")
+        got_m = vis(
+            normals, xy, seg_ref, vision.n_sites, 0.0, vision.visibility_margin, hulls, starts, planes
+        )
+        ref_m = vis(
+            normals,
+            xy,
+            seg_ref,
+            vision.n_sites,
+            0.0,
+            vision.visibility_margin,
+            hulls_ref,
+            starts_ref,
+            planes_ref,
+        )
+        assert np.array_equal(got_m[0], ref_m[0]) and np.array_equal(got_m[1], ref_m[1])
+        hidden += int(ref_m[1].sum())
+    assert hidden > 0  # the plate did hide sites
+
+
+def test_frame_geometry_plate_seen_from_behind_edge_on_or_behind_the_camera() -> None:
+    """The plate's hull in cv2's order when its projection is mirrored; cv2's own hull (or none) when
+    it is edge-on or not in front of the camera — as _polygon_arrays gives them."""
+    square = np.array(
+        [[-0.1, -0.1, 0.0], [0.1, -0.1, 0.0], [0.1, 0.1, 0.0], [-0.1, 0.1, 0.0], [0.0, 0.05, 0.0]]
+    )
+    order = et.plate_hull_order(square)
+    assert sorted(order.tolist()) == [0, 1, 2, 3]  # the inner vertex is not on the hull
+    joints = np.zeros((2, 3))
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])  # seen from its other side
+    edge_on = np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])  # the plane y = 0
+    cases = {"front": np.eye(4), "behind": flip, "edge_on": edge_on}
+    for name, R in cases.items():
+        for z in (1.0, -1.0):  # in front of the camera, behind it
+            cam_T_base = R.copy()
+            cam_T_base[2, 3] = z
+            _, plate, got = et.leg_frame_geometry(
+                np.eye(4), joints, joints, cam_T_base, np.eye(4), square, order
+            )
+            plate_ref = square @ cam_T_base[:3, :3].T + cam_T_base[:3, 3]
+            np.testing.assert_allclose(plate, plate_ref, rtol=1e-15, atol=1e-15)
+            ref = et._polygon_arrays([plate_ref])
+            assert np.array_equal(got[1], ref[1]) and np.array_equal(got[2], ref[2]), (name, z)
+            assert _same_hull(got[0], ref[0]), (name, z)
+            assert (len(ref[0]) == 4) == (z > 0 and name != "edge_on"), (name, z)
+
+
+def test_reasons_worded_when_read_are_those_of_their_frame(hexapod: Any, frames: Any) -> None:
+    robot, setup = hexapod
+    kept = RenderedLegVision(robot, setup, [], frames[0][0])
+    now = RenderedLegVision(robot, setup, [], frames[0][0])
+    results, words = [], []
+    for _, frame in frames * 2:
+        kept(frame)
+        now(frame)
+        results.append(kept.last_result)
+        words.append(list(now.last_result.reason))  # read at once
+    lazy = [r for r in results if isinstance(r, et._FrameTrackResult)]
+    assert lazy and any(any(w) for w in words)  # the one-call path, with lost edges to word
+    # Read after every later frame was tracked: each frame's own reasons.
+    assert [r.reason for r in results] == words
+    # A copy (pickle, deepcopy) carries the words; setting them replaces them.
+    import pickle
+
+    kept(frames[3][1])  # a result not yet read
+    r = kept.last_result
+    r2 = pickle.loads(pickle.dumps(r))
+    now(frames[3][1])
+    assert r2.reason == now.last_result.reason == copy.deepcopy(r).reason
+    r.reason = ["x"] * len(r.valid)
+    assert r.reason == ["x"] * len(r.valid)

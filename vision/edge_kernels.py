@@ -1432,3 +1432,107 @@ def loop_frame(
             i += 1
     out_i[i] = 1 if chose else 0
     return 0
+
+
+@intrinsic
+def _fma(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
+    """``_fma(a, b, c)``: a·b + c rounded once (``llvm.fma.f64``; float64 arguments). OpenBLAS's dgemm
+    kernels on x86-64 with FMA accumulate so (a₀b₀, then fma per term), hence :func:`_dot3`/:func:`_dot4`
+    give numpy's ``@`` of small float64 matrices bit for bit there (elsewhere within an ulp)."""
+    from numba.core import types
+
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+        return builder.fma(args[0], args[1], args[2])
+
+    return sig, codegen
+
+
+@njit_cached(error_model="numpy", inline="always")
+def _dot3(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> float:
+    """a·b of two 3-vectors, accumulated as numpy's ``@`` (OpenBLAS) does: a₀b₀, then fused terms."""
+    return _fma(a2, b2, _fma(a1, b1, a0 * b0))  # type: ignore[call-arg]  # (numba intrinsic)
+
+
+@njit_cached(error_model="numpy")
+def frame_geometry(
+    T: np.ndarray,
+    base_m: np.ndarray,
+    platform_m: np.ndarray,
+    cam_T_base: np.ndarray,
+    platform_T_pattern: np.ndarray,
+    plate_pattern: np.ndarray,
+    hull_idx: np.ndarray,
+    hull_sign: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """The loop vision's per-frame geometry at the pose estimate T (4, 4) base_T_platform, in the
+    arithmetic of the numpy it replaces (``RenderedLegVision``: the robot's ``leg_segments`` of a
+    distance-leg robot, the camera and plate transforms, ``edge_tracker._polygon_arrays`` of the plate).
+
+    base_m, platform_m (n, 3) the legs' joints (base, platform frames, m); cam_T_base, platform_T_pattern
+    (4, 4); plate_pattern (k, 3) the plate outline (pattern frame, z = 0, its first three vertices
+    not collinear); hull_idx (h,) int64 the vertices of its convex hull in the pattern plane, in order;
+    hull_sign ±1 the sign of a hull's signed area in cv2.convexHull's order (its convention). Returns seg_cam (n, 2, 3) the axis segments and plate_cam (k, 3), camera frame, m; the plate
+    as ``_polygon_arrays`` gives it — hulls (h, 2) normalized (float32-rounded, as cv2's), hull_start,
+    planes (1, 4) or none when the plate is not wholly in front of the camera; the hull in cv2's
+    orientation, from hull_idx[0] or hull_idx[-1] (:func:`visible` reads only its edges) — and ok:
+    False when the projected hull is (nearly) degenerate, an edge-on plate (then the caller runs
+    ``_polygon_arrays([plate_cam])`` itself)."""
+    n = base_m.shape[0]
+    seg = np.empty((n, 2, 3))
+    seg_cam = np.empty((n, 2, 3))
+    for i in range(n):
+        for j in range(3):
+            seg[i, 0, j] = base_m[i, j]
+            p = platform_m[i]
+            seg[i, 1, j] = _dot3(p[0], p[1], p[2], T[j, 0], T[j, 1], T[j, 2]) + T[j, 3]
+        for e in range(2):
+            for j in range(3):
+                c = cam_T_base[j]
+                seg_cam[i, e, j] = _dot3(seg[i, e, 0], seg[i, e, 1], seg[i, e, 2], c[0], c[1], c[2]) + c[3]
+    # cam_T_pattern = cam_T_base @ (T @ platform_T_pattern), each a 4-term accumulation.
+    M = np.empty((4, 4))
+    C = np.empty((4, 4))
+    for src, dst, rhs in ((T, M, platform_T_pattern), (cam_T_base, C, M)):
+        for i in range(4):
+            for j in range(4):
+                s = src[i, 0] * rhs[0, j]
+                for k in range(1, 4):
+                    s = _fma(src[i, k], rhs[k, j], s)  # type: ignore[call-arg]  # (numba intrinsic)
+                dst[i, j] = s
+    k_v = plate_pattern.shape[0]
+    plate_cam = np.empty((k_v, 3))
+    z_min = np.inf
+    for r in range(k_v):
+        q = plate_pattern[r]
+        for j in range(3):
+            plate_cam[r, j] = _dot3(q[0], q[1], q[2], C[j, 0], C[j, 1], C[j, 2]) + C[j, 3]
+        z_min = min(z_min, plate_cam[r, 2])
+    h = hull_idx.shape[0]
+    if not z_min > 1e-6 or h < 3:  # NaN fails too (not wholly in front: left out)
+        return seg_cam, plate_cam, np.zeros((0, 2)), np.zeros(1, np.int64), np.zeros((0, 4)), h >= 3
+    hulls = np.empty((h, 2))
+    for v in range(h):
+        r = hull_idx[v]
+        hulls[v, 0] = np.float64(np.float32(plate_cam[r, 0] / plate_cam[r, 2]))
+        hulls[v, 1] = np.float64(np.float32(plate_cam[r, 1] / plate_cam[r, 2]))
+    area2 = 0.0
+    for v in range(h):
+        w = v + 1 if v + 1 < h else 0
+        area2 += hulls[v, 0] * hulls[w, 1] - hulls[w, 0] * hulls[v, 1]
+    planes = np.empty((1, 4))
+    x0, y0, z0 = plate_cam[0, 0], plate_cam[0, 1], plate_cam[0, 2]
+    e1x, e1y, e1z = plate_cam[1, 0] - x0, plate_cam[1, 1] - y0, plate_cam[1, 2] - z0
+    e2x, e2y, e2z = plate_cam[2, 0] - x0, plate_cam[2, 1] - y0, plate_cam[2, 2] - z0
+    pnx = e1y * e2z - e1z * e2y
+    pny = e1z * e2x - e1x * e2z
+    pnz = e1x * e2y - e1y * e2x
+    planes[0, 0], planes[0, 1], planes[0, 2] = pnx, pny, pnz
+    planes[0, 3] = pnx * x0 + pny * y0 + pnz * z0
+    starts = np.zeros(2, np.int64)
+    starts[1] = h
+    if area2 * hull_sign < 0.0:  # seen from its other side: cv2's order is the reverse
+        hulls = hulls[::-1].copy()
+    # A plate (nearly) edge-on: cv2 may drop vertices it finds collinear; let it decide.
+    return seg_cam, plate_cam, hulls, starts, planes, abs(area2) > 1e-6

@@ -184,6 +184,33 @@ class EdgeTrackResult:
         }
 
 
+class _FrameTrackResult(EdgeTrackResult):
+    """The EdgeTrackResult of :meth:`EdgeTracker.track_leg_frame`: its ``reason`` list is written when
+    first read (or pickled), from the numbers the kernel gave — most frames nobody reads it, and
+    formatting it every frame cost ~25 µs of the loop's ~1 ms budget. Reading or setting it behaves as
+    the plain field does (the same strings; a list one may edit)."""
+
+    # The arguments of _frame_reasons (its own fresh arrays of that frame), until reason is read.
+    _reason_args: tuple[Any, ...] | None = None
+
+    @property  # the dataclass field, made on first read
+    def reason(self) -> list[str]:
+        args = self.__dict__.pop("_reason_args", None)
+        if args is not None:
+            self.__dict__["_reason"] = _frame_reasons(*args)
+        reasons: list[str] = self.__dict__["_reason"]
+        return reasons
+
+    @reason.setter
+    def reason(self, value: list[str]) -> None:
+        self.__dict__.pop("_reason_args", None)
+        self.__dict__["_reason"] = value
+
+    def __getstate__(self) -> dict[str, Any]:
+        self.reason  # noqa: B018  (made now: the state is plain data)
+        return self.__dict__
+
+
 @dataclass
 class LegFrame:
     """One frame of :meth:`EdgeTracker.track_leg_frame` for n legs (m = 2n edges, K sites each).
@@ -358,6 +385,10 @@ def _kernel(name: str) -> Any:
     return getattr(_kernels(), name)
 
 
+#: how many :meth:`EdgeTracker._draws` calls' worth of fresh draws one generator call makes
+_DRAW_BATCH = 8
+
+
 KERNEL_NAMES = (
     "sites",
     "sample_u8",
@@ -370,6 +401,7 @@ KERNEL_NAMES = (
     "predict",
     "leg_lines",
     "loop_frame",
+    "frame_geometry",
 )
 """Every kernel of :mod:`jointfree.vision.edge_kernels` the tracker calls on the loop's (uint8) images, for
 :func:`warm_kernels` and its tests (``ransac_line`` and ``refit_line`` are compiled into ``fit_judge``, ``limb_pairs`` into ``leg_checks``;
@@ -551,17 +583,16 @@ class EdgeTracker:
     def _draws(self, m: int, cols: int) -> np.ndarray:
         """(m, cols) the next uniform draws of the tracker's generator (the RANSAC pairs): the ones
         handed back by :meth:`_give_back` first, then fresh ones — the same stream either way
-        (``Generator.random`` draws one double after another)."""
-        back = self._drawn_back
-        if back is None:
-            return self._rng.random((m, cols))
-        self._drawn_back = None
+        (``Generator.random`` draws one double after another). Fresh ones are drawn
+        :data:`_DRAW_BATCH` calls' worth at a time (one generator call instead of eight: ~3 µs a frame
+        of the loop's vision); those not yet used wait with the ones given back."""
         need = m * cols
-        if back.size > need:
-            self._drawn_back = back[need:]
-        if back.size >= need:
-            return back[:need].reshape(m, cols)
-        return np.concatenate([back, self._rng.random(need - back.size)]).reshape(m, cols)
+        back = self._drawn_back
+        if back is None or back.size < need:
+            fresh = self._rng.random(need * _DRAW_BATCH)
+            back = fresh if back is None else np.concatenate([back, fresh])
+        self._drawn_back = back[need:] if back.size > need else None
+        return back[:need].reshape(m, cols)
 
     def _give_back(self, drawn: np.ndarray) -> None:
         """Return unused draws of :meth:`_draws` (the last ones taken): the next call takes them."""
@@ -1007,37 +1038,9 @@ class EdgeTracker:
         jump: np.ndarray,
     ) -> list[str]:
         """Why each edge (m,) is lost ("" when valid), from the numbers of :meth:`_judge`."""
-        p = self.params
-        reasons = [""] * len(valid)
-        lost = np.flatnonzero(~valid).tolist()
-        if not lost:
-            return reasons
-        # Python numbers (.tolist(), as .item() per value would give): indexing and formatting numpy
-        # scalars costs more than the rest of this.
-        have_l, sites_l, fitted_l, n_in_l = have.tolist(), n_sites.tolist(), fitted.tolist(), n_in.tolist()
-        ratio_l, extent_l, resid_l, jump_l = (
-            ratio.tolist(),
-            extent_ratio.tolist(),
-            resid.tolist(),
-            jump.tolist(),
+        return _loss_reasons(
+            self.params, valid, have, n_sites, fitted, n_in, ratio, extent_ratio, resid, jump
         )
-        for i in lost:
-            if not have_l[i]:
-                why = "no prediction"
-            elif sites_l[i] < p.min_inliers:
-                why = f"only {sites_l[i]} sites inside the image"
-            elif not fitted_l[i] or n_in_l[i] < p.min_inliers:
-                why = f"too few inliers ({n_in_l[i]} < {p.min_inliers})"
-            elif ratio_l[i] < p.min_inlier_ratio:
-                why = f"inlier ratio {ratio_l[i]:.2f} < {p.min_inlier_ratio}"
-            elif extent_l[i] < p.min_extent_ratio:
-                why = f"inliers span {extent_l[i]:.2f} of the edge < {p.min_extent_ratio}"
-            elif resid_l[i] > p.max_residual_px:
-                why = f"residual {resid_l[i]:.2f} px > {p.max_residual_px}"
-            else:
-                why = f"jumped {jump_l[i]:.1f} px > {p.max_jump_px}"
-            reasons[i] = why
-        return reasons
 
     def _judge_limits(self) -> np.ndarray:
         """(5,) the acceptance limits of :meth:`_judge` for the fit kernel, made once per params."""
@@ -1163,6 +1166,7 @@ class EdgeTracker:
         last: np.ndarray | None,
         last_valid: np.ndarray | None,
         lonely_jump_px: float,
+        occluder_arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ) -> LegFrame:
         """One frame of the loop's leg-edge vision (:class:`jointfree.control.runner.RenderedLegVision`)
         in one compiled call (``edge_kernels.loop_frame``), with the results :meth:`track` and
@@ -1178,6 +1182,9 @@ class EdgeTracker:
         the caller runs :meth:`reacquire` or :meth:`track` itself, then the leg checks. Otherwise
         the edges are tracked and the leg-level checks applied (``lonely_jump_px`` as
         :attr:`LegEdgeTracker.lonely_jump_px`), and the Measurement's features are made.
+
+        ``occluder_arrays``: the occluders already as :func:`_polygon_arrays` makes them (the loop's
+        vision has them from :func:`leg_frame_geometry`); then ``occluders_cam`` is not read.
 
         Only for a camera without distortion and the default search (see :meth:`_kernels_apply`) on
         a C-contiguous uint8 image of the camera's size: :meth:`frame_kernel_applies`."""
@@ -1199,7 +1206,7 @@ class EdgeTracker:
         # The RANSAC draws of this frame, as track() would draw them; given back when the frame is
         # left to track()/reacquire(), which then draw them.
         rand = self._draws(m, 2 * p.ransac_hypotheses)
-        hulls, starts, planes = _polygon_arrays(occluders_cam)
+        hulls, starts, planes = occluder_arrays or _polygon_arrays(occluders_cam)
         out_f = np.empty(lay.size_f)
         out_b = np.empty(lay.size_b, np.bool_)
         out_i = np.empty(lay.size_i, np.int64)
@@ -1248,40 +1255,20 @@ class EdgeTracker:
             self._blur_age += 1
         if p.learn_polarity:
             self._polarity = out_f[f["polarity"]].reshape(m, K)
-        valid_fit = out_b[b["valid_fit"]]
-        n_sites, n_in = out_i[i["n_sites"]], out_i[i["n_in"]]
-        ratio, resid, jump = out_f[f["ratio"]], out_f[f["resid"]], out_f[f["jump"]]
-        reasons = self._reasons(
-            valid_fit,
-            lay.all_rows,
-            n_sites,
-            out_b[b["fitted"]],
-            n_in,
-            ratio,
-            out_f[f["extent"]],
-            resid,
-            jump,
-        )
-        why = out_i[i["why"]]
-        if why.any():
-            seps, pseps = out_f[f["seps"]].reshape(n, 2), out_f[f["pseps"]].reshape(n, 2)
-            med = float(out_f[f["med"]][0])
-            resid_l = resid.tolist()
-            for k in np.flatnonzero(why).tolist():
-                reasons[k] = _check_reason(int(why[k]), k, resid_l[k], med, seps, pseps)
-        valid = out_b[b["valid"]]
-        res = EdgeTrackResult(
+        res = _FrameTrackResult(
             normals=out_f[f["normals"]].reshape(m, 3),
-            valid=valid,
-            n_sites=n_sites,
-            n_inliers=n_in,
-            inlier_ratio=ratio,
+            valid=out_b[b["valid"]],
+            n_sites=out_i[i["n_sites"]],
+            n_inliers=out_i[i["n_in"]],
+            inlier_ratio=out_f[f["ratio"]],
             residual_px=out_f[f["residual_px"]],
-            jump_px=jump,
-            reason=reasons,
+            jump_px=out_f[f["jump"]],
+            reason=[],
             inlier_mask=out_b[b["inlier"]].reshape(m, K, 1),
             candidates_px=out_f[f["cand_px"]].reshape(m, K, 1, 2),
         )
+        # The reasons, from this frame's own arrays (fresh outputs, never written again), when read.
+        res._reason_args = (p, lay, out_f, out_b, out_i)
         return LegFrame(
             pred,
             ext,
@@ -1480,6 +1467,54 @@ def _polygon_arrays(polygons: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         np.array(starts, dtype=np.int64),
         np.array(planes, dtype=float).reshape(-1, 4),
     )
+
+
+def plate_hull_order(outline_pattern: Any) -> np.ndarray:
+    """(h,) int64: the vertices of the convex hull of a planar outline (k, 3) (pattern frame, z = 0),
+    in order (``cv2.convexHull``), for :func:`leg_frame_geometry`."""
+    xy = np.asarray(outline_pattern, dtype=float)[:, :2].astype(np.float32)
+    return np.ascontiguousarray(cv2.convexHull(xy, returnPoints=False).reshape(-1), dtype=np.int64)
+
+
+_CV2_HULL_SIGN: list[float] = []
+
+
+def _cv2_hull_sign() -> float:
+    """±1: the sign of the signed area (Σ xᵢyᵢ₊₁ − xᵢ₊₁yᵢ) of a hull in ``cv2.convexHull``'s order."""
+    if not _CV2_HULL_SIGN:
+        h = cv2.convexHull(np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)).reshape(-1, 2)
+        area2 = sum(float(h[v, 0] * h[v - 3, 1] - h[v - 3, 0] * h[v, 1]) for v in range(4))
+        _CV2_HULL_SIGN.append(1.0 if area2 > 0 else -1.0)
+    return _CV2_HULL_SIGN[0]
+
+
+def leg_frame_geometry(
+    T: np.ndarray,
+    base_m: np.ndarray,
+    platform_m: np.ndarray,
+    cam_T_base: np.ndarray,
+    platform_T_pattern: np.ndarray,
+    plate_pattern: np.ndarray,
+    hull_idx: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """One compiled call (``edge_kernels.frame_geometry``) for the loop vision's per-frame geometry of a
+    distance-leg robot at the pose estimate ``T`` (4, 4): the axis segments seg_cam (n, 2, 3) (the
+    robot's ``leg_segments(T)`` in the camera frame), the plate outline plate_cam (k, 3) (camera frame,
+    m) and the plate as :func:`_polygon_arrays` makes it (its hull from ``hull_idx``:
+    :func:`plate_hull_order`) — numpy's arithmetic (OpenBLAS's fused products: bit for bit on x86-64
+    with FMA, within an ulp elsewhere). base_m, platform_m (n, 3), cam_T_base, platform_T_pattern
+    (4, 4), plate_pattern (k, 3): C-contiguous float64 (:func:`as_f64`), hull_idx int64."""
+    seg_cam, plate_cam, hulls, starts, planes, ok = _kernel("frame_geometry")(
+        as_f64(T),
+        base_m,
+        platform_m,
+        cam_T_base,
+        platform_T_pattern,
+        plate_pattern,
+        hull_idx,
+        _cv2_hull_sign(),
+    )
+    return seg_cam, plate_cam, (hulls, starts, planes) if ok else _polygon_arrays([plate_cam])
 
 
 def visibility_margin(camera: CameraModel) -> float:
@@ -1879,6 +1914,83 @@ class LegEdgeTracker:
         )
 
 
+def _loss_reasons(
+    p: EdgeTrackerParams,
+    valid: np.ndarray,
+    have: np.ndarray,
+    n_sites: np.ndarray,
+    fitted: np.ndarray,
+    n_in: np.ndarray,
+    ratio: np.ndarray,
+    extent_ratio: np.ndarray,
+    resid: np.ndarray,
+    jump: np.ndarray,
+) -> list[str]:
+    """Why each edge (m,) is lost ("" when valid), from the numbers of :meth:`EdgeTracker._judge`
+    (tuning ``p``)."""
+    reasons = [""] * len(valid)
+    lost = np.flatnonzero(~valid).tolist()
+    if not lost:
+        return reasons
+    # Python numbers (.tolist(), as .item() per value would give): indexing and formatting numpy
+    # scalars costs more than the rest of this.
+    have_l, sites_l, fitted_l, n_in_l = have.tolist(), n_sites.tolist(), fitted.tolist(), n_in.tolist()
+    ratio_l, extent_l, resid_l, jump_l = (
+        ratio.tolist(),
+        extent_ratio.tolist(),
+        resid.tolist(),
+        jump.tolist(),
+    )
+    for i in lost:
+        if not have_l[i]:
+            why = "no prediction"
+        elif sites_l[i] < p.min_inliers:
+            why = f"only {sites_l[i]} sites inside the image"
+        elif not fitted_l[i] or n_in_l[i] < p.min_inliers:
+            why = f"too few inliers ({n_in_l[i]} < {p.min_inliers})"
+        elif ratio_l[i] < p.min_inlier_ratio:
+            why = f"inlier ratio {ratio_l[i]:.2f} < {p.min_inlier_ratio}"
+        elif extent_l[i] < p.min_extent_ratio:
+            why = f"inliers span {extent_l[i]:.2f} of the edge < {p.min_extent_ratio}"
+        elif resid_l[i] > p.max_residual_px:
+            why = f"residual {resid_l[i]:.2f} px > {p.max_residual_px}"
+        else:
+            why = f"jumped {jump_l[i]:.1f} px > {p.max_jump_px}"
+        reasons[i] = why
+    return reasons
+
+
+def _frame_reasons(
+    p: EdgeTrackerParams, lay: _FrameLayout, out_f: np.ndarray, out_b: np.ndarray, out_i: np.ndarray
+) -> list[str]:
+    """The reasons of one :meth:`EdgeTracker.track_leg_frame` (m edges), from its outputs out_f, out_b,
+    out_i (layout ``lay``, tuning ``p``): the fit's (:func:`_loss_reasons`), then those of the
+    leg-level checks (:func:`_check_reason`)."""
+    f, b, i = lay.f, lay.b, lay.i
+    resid = out_f[f["resid"]]
+    reasons = _loss_reasons(
+        p,
+        out_b[b["valid_fit"]],
+        lay.all_rows,
+        out_i[i["n_sites"]],
+        out_b[b["fitted"]],
+        out_i[i["n_in"]],
+        out_f[f["ratio"]],
+        out_f[f["extent"]],
+        resid,
+        out_f[f["jump"]],
+    )
+    why = out_i[i["why"]]
+    if why.any():
+        n = lay.n
+        seps, pseps = out_f[f["seps"]].reshape(n, 2), out_f[f["pseps"]].reshape(n, 2)
+        med = float(out_f[f["med"]][0])
+        resid_l = resid.tolist()
+        for k in np.flatnonzero(why).tolist():
+            reasons[k] = _check_reason(int(why[k]), k, resid_l[k], med, seps, pseps)
+    return reasons
+
+
 def _check_reason(code: int, k: int, residual_px: float, med: float, seps: Any, pseps: Any) -> str:
     """Why the leg-level check ``code`` (:func:`edge_kernels.leg_checks`: 1 residual, 2 limb pair,
     3/4 lonely edge) refused edge ``k`` (limb k % 2 of leg k // 2): its residual, px, the frame's
@@ -1967,6 +2079,11 @@ def warm_kernels(camera: CameraModel, n_legs: int) -> None:
     # and with a last measurement (the blank image tracks nothing: compiled all the same).
     for last, last_valid in ((None, None), (pred, valid)):
         tracker.track_leg_frame(image, seg_cam, radius_m, [plate_cam], last, last_valid, legs.lonely_jump_px)
+    # The vision's per-frame geometry of a distance-leg robot (its argument types: see leg_frame_geometry).
+    joints = np.zeros((n, 3))
+    leg_frame_geometry(
+        np.eye(4), joints, joints.copy(), np.eye(4), np.eye(4), plate_cam, plate_hull_order(plate_cam)
+    )
     tracker.reset()
     res = tracker.track(image, flat_pred, flat_ext, limit_px=3.0, site_mask=mask)
     tracker.reset()  # the blank image taught it nothing
