@@ -186,9 +186,9 @@ def test_rendered_leg_edges_are_accurate_and_none_is_silently_wrong(
 
 @pytest.mark.xfail(
     strict=True,
-    reason="tracker + shaded-cylinder refinement, default appearance: max 2.0 (hexapod) / 2.8 (Par4) mrad, "
-    "limited by the 1 DN read noise and the textured background (noise-free: max 1.1 / 2.0 mrad); no "
-    "1024×768 view with >= 2 whole legs in it meets 1 mrad for the Par4 (module docstring's table)",
+    reason="tracker + shaded-cylinder refinement, default appearance: max 2.0 (hexapod) / 2.8 (Par4) mrad. "
+    "Par4: below what the pixels hold — its Cramér–Rao bound at 1 DN is up to 1.08–1.16 mrad even with the "
+    "scene known (hil_tests/test_render_fisher.py); hexapod: bound ≤ 0.36 mrad, the refinement's own loss",
 )
 @pytest.mark.parametrize("name", ["gough_stewart", "par4"])
 def test_rendered_leg_directions_within_1_mrad(name: str) -> None:
