@@ -92,7 +92,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import lru_cache
 
-import cv2
 import numpy as np
 import scipy.integrate
 import scipy.special
@@ -100,7 +99,8 @@ import scipy.special
 from jointfree.sim_backends.camera_render import Renderer, RenderOptions
 from jointfree.vision.camera_model import CameraModel
 from jointfree.vision.camera_setup import CameraSetup
-from jointfree.vision.lines import limb_normals, limb_segments
+from jointfree.vision.limb_profile import leg_outline_px, polygon_mask
+from jointfree.vision.lines import limb_normals
 
 __all__ = [
     "LegBound",
@@ -177,29 +177,6 @@ def leg_dof_basis(P0: np.ndarray, P1: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return dirs, np.stack([hu, e]), A
 
 
-def _polygon_mask(shape: tuple[int, int], polys_px: list[np.ndarray], grow_px: float) -> np.ndarray:
-    """(H, W) bool: inside any convex polygon (k, 2) px, grown by ``grow_px`` (as limb_profile does)."""
-    m: np.ndarray = np.zeros(shape, np.uint8)
-    for poly in polys_px:
-        if len(poly) >= 3 and np.all(np.isfinite(poly)):
-            cv2.fillConvexPoly(m, np.round(poly * 16).astype(np.int32), 1, lineType=cv2.LINE_8, shift=4)
-    if grow_px > 0 and m.any():
-        r = math.ceil(grow_px)
-        m = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)))
-    return m.astype(bool)
-
-
-def _outline_px(camera: CameraModel, axis_cam: np.ndarray, radius_m: float) -> np.ndarray | None:
-    """(4, 2) px silhouette quadrilateral of a leg (its limb segments, ends grown by R), or None."""
-    a, b = axis_cam
-    u = (b - a) / max(float(np.linalg.norm(b - a)), 1e-12)
-    lim = limb_segments((a - radius_m * u)[None], (b + radius_m * u)[None], radius_m)[0]
-    if not np.all(np.isfinite(lim)) or np.any(lim[..., 2] <= 1e-6):
-        return None
-    px = camera.project(lim.reshape(-1, 3)).reshape(2, 2, 2)
-    return np.array([px[0, 0], px[0, 1], px[1, 1], px[1, 0]])
-
-
 @dataclass(frozen=True)
 class LegGeometry:
     """A leg's image geometry: ``width_px`` between the limbs at the axis midpoint, ``length_px`` of
@@ -263,13 +240,15 @@ def refinement_mask(
     use &= (np.abs(U - 0.5 * (W - 1)) <= 0.5 * (W - 1) - border_px) & (
         np.abs(V - 0.5 * (H - 1)) <= 0.5 * (H - 1) - border_px
     )
-    others = [_outline_px(camera, seg[j], radius_m) for j in range(len(seg)) if j != leg and exclude_others]
+    others = [
+        leg_outline_px(camera, seg[j], radius_m) for j in range(len(seg)) if j != leg and exclude_others
+    ]
     polys = [o for o in others if o is not None]
     for poly in (occluders_cam or []) if exclude_others else []:
         P = np.asarray(poly, dtype=float)
         if np.all(P[:, 2] > 1e-6):
             polys.append(camera.project(P))
-    use &= ~_polygon_mask((H, W), polys, occlusion_margin_px)
+    use &= ~polygon_mask((H, W), polys, occlusion_margin_px)
     # The image border as the fit's box sees it (the PSF's radius inside the frame).
     r = psf_radius_px
     use[:r], use[H - r :], use[:, :r], use[:, W - r :] = False, False, False, False

@@ -75,7 +75,16 @@ import scipy.sparse
 from jointfree.vision.camera_model import CameraModel
 from jointfree.vision.lines import limb_segments
 
-__all__ = ["LegRefinement", "LimbFitParams", "box_coverage", "profile_model", "refine_leg", "refine_legs"]
+__all__ = [
+    "LegRefinement",
+    "LimbFitParams",
+    "box_coverage",
+    "leg_outline_px",
+    "polygon_mask",
+    "profile_model",
+    "refine_leg",
+    "refine_legs",
+]
 
 
 @dataclass(frozen=True)
@@ -408,7 +417,7 @@ def _unrefined(edges: np.ndarray, reason: str, rms: float = math.nan) -> LegRefi
     )
 
 
-def _polygon_mask(shape: tuple[int, int], polys_px: list[np.ndarray], grow_px: float) -> np.ndarray:
+def polygon_mask(shape: tuple[int, int], polys_px: list[np.ndarray], grow_px: float) -> np.ndarray:
     """(h, w) bool: pixels inside any of the convex polygons (k, 2) px, grown by ``grow_px``."""
     m: np.ndarray = np.zeros(shape, np.uint8)
     for poly in polys_px:
@@ -420,7 +429,7 @@ def _polygon_mask(shape: tuple[int, int], polys_px: list[np.ndarray], grow_px: f
     return m.astype(bool)
 
 
-def _leg_outline_px(camera: CameraModel, axis_cam: np.ndarray, radius_m: float) -> np.ndarray | None:
+def leg_outline_px(camera: CameraModel, axis_cam: np.ndarray, radius_m: float) -> np.ndarray | None:
     """(4, 2) px quadrilateral of a leg's silhouette (its two limb segments) from its axis end points
     (2, 3), camera frame, or None when it cannot be projected."""
     a, b = axis_cam
@@ -715,13 +724,13 @@ def refine_legs(
     n = len(edges)
     H, W = image.shape[:2]
     seg = np.asarray(segments_cam, dtype=float)
-    outlines = [_leg_outline_px(camera, seg[i], radius_m) for i in range(n)]
+    outlines = [leg_outline_px(camera, seg[i], radius_m) for i in range(n)]
     polys = []
     for poly in occluders_cam or []:
         P = np.asarray(poly, dtype=float)
         if np.all(P[:, 2] > 1e-6):
             polys.append(camera.project(P))
-    base = _polygon_mask((H, W), polys, p_.occlusion_margin_px)
+    base = polygon_mask((H, W), polys, p_.occlusion_margin_px)
     out_edges = np.array(edges, dtype=float)
     refined = np.zeros(n, bool)
     sigma = np.full((n, 2), np.nan)
@@ -735,7 +744,7 @@ def refine_legs(
             reasons.append("limb not measured")
             continue
         others = [o for j, o in enumerate(outlines) if j != i and o is not None]
-        excl = base | _polygon_mask((H, W), others, p_.occlusion_margin_px)
+        excl = base | polygon_mask((H, W), others, p_.occlusion_margin_px)
         res = refine_leg(image, camera, edges[i], seg[i], radius_m, excluded=excl, params=p_)
         out_edges[i] = res.edges
         refined[i] = bool(res.refined)
