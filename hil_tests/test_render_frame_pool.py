@@ -64,3 +64,18 @@ def test_recycled_frames_equal_fresh_ones(keep: int) -> None:
         assert a.dtype == np.uint8 and a.flags.c_contiguous and a.flags.writeable
         kept.append(a)
         del kept[: max(len(kept) - keep, 0)]
+
+
+def test_a_frame_made_read_only_then_dropped_is_recycled_without_error() -> None:
+    """A consumer guarding a frame (``flags.writeable = False``) and then dropping it: the next frames
+    render (the pool owns the memory) and equal a fresh renderer's."""
+    renderer, poses, segs = _renderer()
+    fresh, _, _ = _renderer()
+    rng, rng_fresh = np.random.default_rng(3), np.random.default_rng(3)
+    for i in range(6):
+        k = i % len(poses)
+        out = renderer.render(poses[k], segs[k], rng)
+        want = fresh.render(poses[k], segs[k], rng_fresh).copy()
+        assert np.array_equal(out, want)
+        out.flags.writeable = False
+        del out

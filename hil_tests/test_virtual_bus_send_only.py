@@ -50,3 +50,22 @@ def test_a_send_only_bus_outliving_every_receiver_shuts_down_cleanly() -> None:
         assert channels[channel] == [fresh.queue]
     finally:
         fresh.shutdown()
+
+
+def test_a_send_only_bus_reaches_receivers_opened_after_the_channel_was_dropped() -> None:
+    """A simulator restarting its bus (every receiver shut down, python-can drops the channel, a new bus
+    opens under the name): the marker frames must reach the new receiver, not an orphaned list."""
+    channel = f"send-only-{uuid.uuid4().hex[:8]}"
+    marker = SendOnlyVirtualBus(channel)
+    first = VirtualChannelBus(channel=channel, receive_own_messages=False)
+    first.shutdown()
+    assert channel not in channels
+    second = VirtualChannelBus(channel=channel, receive_own_messages=False)
+    try:
+        marker.send(_msg(0x7F1))
+        got = second.recv(1.0)
+        assert got is not None and got.arbitration_id == 0x7F1
+    finally:
+        second.shutdown()
+        marker.shutdown()
+    assert channel not in channels

@@ -2541,7 +2541,8 @@ class Renderer:
         """A copy of ``src`` (H, W) uint8 that the caller owns: one of the frames this renderer handed out
         before when nothing references it any more (no frame, view or buffer of it is alive elsewhere:
         its reference count is the pool's own), else a new array (kept in the pool, up to
-        ``_FRAME_POOL``). A frame a caller still holds is never written again. Why: a fresh 768 kB
+        ``_FRAME_POOL``). A frame a caller still holds (the array, a view, a memoryview, a buffer) is never
+        written again; a weak reference or a raw data pointer does not hold it (CPython's reference count). Why: a fresh 768 kB
         array per frame costs its page faults (the allocator returns freed blocks of this size to the
         system), ≈ 40 µs a frame more than a copy into memory already mapped."""
         # An object that only a list holds, counted the same way: the interpreter's own references
@@ -2550,6 +2551,8 @@ class Renderer:
         for i in range(len(self._frames)):
             if sys.getrefcount(self._frames[i]) == unreferenced:
                 frame = self._frames[i]
+                # A caller may have made it read-only before dropping it; the pool owns its data.
+                frame.flags.writeable = True
                 np.copyto(frame, src)
                 return frame
         frame = src.copy()

@@ -76,6 +76,14 @@ class SendOnlyVirtualBus(VirtualChannelBus):
         with channels_lock:
             self.channel.remove(self.queue)
 
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        # Holding no queue on the channel, this bus does not keep it alive: once every receiver has shut
+        # down python-can drops the channel, and buses opened later under the name get a new one. Follow it.
+        if channels.get(self.channel_id) is not self.channel:
+            with channels_lock:
+                self.channel = channels.setdefault(self.channel_id, [])
+        super().send(msg, timeout)
+
     def shutdown(self) -> None:
         # VirtualBus.shutdown removes the queue from the channel (and the channel once empty): put it
         # back so that it can, unless the channel is gone already (every receiving bus shut down).

@@ -399,8 +399,8 @@ class Law(ABC):
         """The cycle's (e, ‖e‖, T̂, D_inv(T̂), N⁺e, cond(N), cond(D_inv)) in one compiled call, or None:
         then the finiteness check, :meth:`_step` and the separate calls run (default). Must give the
         same numbers as those, check the measurement's finiteness as :meth:`compute` does, and change
-        no state unless it returns a result (an exception it raises is dropped: the general path
-        then runs and decides)."""
+        no state unless it returns a result (a StepFailure or KinematicsError it raises is dropped:
+        the general path then runs and decides; any other exception is a bug and propagates)."""
         return None
 
     @abstractmethod
