@@ -190,7 +190,9 @@ class _FrameTrackResult(EdgeTrackResult):
     formatting it every frame cost ~25 µs of the loop's ~1 ms budget. Reading or setting it behaves as
     the plain field does (the same strings; a list one may edit)."""
 
-    # The arguments of _frame_reasons (its own fresh arrays of that frame), until reason is read.
+    # The arguments of _frame_reasons (its own fresh arrays of that frame), until reason is read. Code
+    # that edits those arrays in place (n_sites, n_inliers, inlier_ratio, jump_px…) must read
+    # ``reason`` first, as _copy_row does: the reasons are made from whatever the arrays hold then.
     _reason_args: tuple[Any, ...] | None = None
 
     @property  # the dataclass field, made on first read
@@ -2016,11 +2018,12 @@ def _invalidate(res: EdgeTrackResult, i: int, why: str) -> None:
 
 
 def _copy_row(dst: EdgeTrackResult, src: EdgeTrackResult, i: int) -> None:
+    reasons = dst.reason  # read before the counts change (a _FrameTrackResult makes them on first read)
     for name in ("normals", "valid", "n_sites", "n_inliers", "inlier_ratio", "residual_px", "jump_px"):
         getattr(dst, name)[i] = getattr(src, name)[i]
     dst.inlier_mask[i] = src.inlier_mask[i]
     dst.candidates_px[i] = src.candidates_px[i]
-    dst.reason[i] = ""
+    reasons[i] = ""
 
 
 def extrapolate_normals(n_older: Any, n_last: Any) -> np.ndarray:
