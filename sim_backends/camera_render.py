@@ -705,6 +705,30 @@ def _reflect_row(i: int, n: int) -> int:
     return i
 
 
+def _blur5_vertical(
+    buf: np.ndarray, H: int, W: int, r: int, lo: int, n: int, wts: np.ndarray, col: np.ndarray
+) -> None:
+    """The vertical pass of the 5-tap lens blur: ``col[i]`` = Σₜ wts[t]·buf[row r − 2 + t, column lo + i]
+    for i < n (float32, the taps summed in order; rows past the image reflected), every read inside the
+    image rows (the caller's contract). One loop over the interval with the five row offsets as
+    scalars (no array: an allocation per interval costs more than its pixels). Shared by
+    :func:`_blur_row` and :func:`_blur5_expose_padded`; inlined."""
+    p0 = np.uint64(_reflect_row(r - 2, H) * W + lo)
+    p1 = np.uint64(_reflect_row(r - 1, H) * W + lo)
+    p2 = np.uint64(r * W + lo)
+    p3 = np.uint64(_reflect_row(r + 1, H) * W + lo)
+    p4 = np.uint64(_reflect_row(r + 2, H) * W + lo)
+    w0, w1, w2, w3, w4 = wts[0], wts[1], wts[2], wts[3], wts[4]
+    for i in range(n):
+        u = np.uint64(i)
+        acc = w0 * buf[p0 + u]
+        acc += w1 * buf[p1 + u]
+        acc += w2 * buf[p2 + u]
+        acc += w3 * buf[p3 + u]
+        acc += w4 * buf[p4 + u]
+        col[i] = acc
+
+
 def _blur_row(
     buf: np.ndarray, H: int, W: int, r: int, a: int, b: int, wts: np.ndarray, col: np.ndarray, out: np.ndarray
 ) -> None:
@@ -728,20 +752,8 @@ def _blur_row(
         # The default lens (σ 0.7 px): both passes as one loop each over the interval (the general
         # loops below, one per tap, cost more in loop overhead than in arithmetic on intervals of a
         # few tens of pixels) — the same operations in the same order, so the same values.
-        p0 = np.uint64(_reflect_row(r - 2, H) * W + lo)  # no array: an allocation per interval costs
-        p1 = np.uint64(_reflect_row(r - 1, H) * W + lo)  # more than its pixels
-        p2 = np.uint64(r * W + lo)
-        p3 = np.uint64(_reflect_row(r + 1, H) * W + lo)
-        p4 = np.uint64(_reflect_row(r + 2, H) * W + lo)
+        _blur5_vertical(buf, H, W, r, lo, n, wts, col)
         w0, w1, w2, w3, w4 = wts[0], wts[1], wts[2], wts[3], wts[4]
-        for i in range(n):
-            u = np.uint64(i)
-            acc = w0 * buf[p0 + u]
-            acc += w1 * buf[p1 + u]
-            acc += w2 * buf[p2 + u]
-            acc += w3 * buf[p3 + u]
-            acc += w4 * buf[p4 + u]
-            col[i] = acc
         for i in range(b - a + 1):
             acc = w0 * col[i]
             acc += w1 * col[i + 1]
@@ -814,20 +826,8 @@ def _blur5_expose_padded(
     lo = a - 2
     m8 = (b - a + 1 + 7) // 8 * 8
     n8 = (m8 + 4 + 7) // 8 * 8
-    p0 = np.uint64(_reflect_row(r - 2, H) * W + lo)
-    p1 = np.uint64(_reflect_row(r - 1, H) * W + lo)
-    p2 = np.uint64(r * W + lo)
-    p3 = np.uint64(_reflect_row(r + 1, H) * W + lo)
-    p4 = np.uint64(_reflect_row(r + 2, H) * W + lo)
+    _blur5_vertical(buf, H, W, r, lo, n8, wts, col)
     w0, w1, w2, w3, w4 = wts[0], wts[1], wts[2], wts[3], wts[4]
-    for i in range(n8):
-        u = np.uint64(i)
-        acc = w0 * buf[p0 + u]
-        acc += w1 * buf[p1 + u]
-        acc += w2 * buf[p2 + u]
-        acc += w3 * buf[p3 + u]
-        acc += w4 * buf[p4 + u]
-        col[i] = acc
     one = np.float32(1.0)
     for i in range(m8):
         acc = w0 * col[i]
@@ -1333,6 +1333,9 @@ def _kernel(name: str) -> Any:
         global _reflect_row
         if not isinstance(_reflect_row, numba.core.registry.CPUDispatcher):
             _reflect_row = njit_cached(inline="always", error_model="numpy")(_reflect_row)
+        global _blur5_vertical
+        if not isinstance(_blur5_vertical, numba.core.registry.CPUDispatcher):
+            _blur5_vertical = njit_cached(inline="always", error_model="numpy")(_blur5_vertical)
         if not isinstance(_blur_row, numba.core.registry.CPUDispatcher):
             _blur_row = njit_cached(inline="always", error_model="numpy")(_blur_row)
         global _blur5_expose_padded
