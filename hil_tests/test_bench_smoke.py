@@ -120,3 +120,17 @@ def test_full_frame_matcher_fits_the_segments_near_the_prediction() -> None:
     d = np.abs(on_line @ n[0, :2] + n[0, 2]) / np.hypot(n[0, 0], n[0, 1]) * cam.pixel_scale
     assert np.all(d < 1e-6)
     assert n[0] @ pred[0] > 0
+
+
+def test_machine_reference_reports_a_bandwidth_and_an_interpreter_time() -> None:
+    out = BENCHMARKS["machine_reference"](True)
+    # 32 MiB copied: any real machine lies between a slow VM (≈ 1 GB/s) and a workstation (tens).
+    assert 0.05 < out["machine_memcopy_gb_per_s"] < 1000.0
+    assert 1e-4 < out["machine_python_loop_s"] < 10.0
+
+
+def test_a_rate_is_printed_as_a_number_not_as_seconds() -> None:
+    from jointfree.bench import _fmt
+
+    assert _fmt("machine_memcopy_gb_per_s", 3.4567) == "3.46"
+    assert _fmt("machine_python_loop_s", 0.0172) == "17.20 ms"

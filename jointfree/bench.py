@@ -137,6 +137,33 @@ def bench_bus_load(quick: bool) -> dict[str, Any]:
     return out
 
 
+@benchmark("machine_reference")
+def bench_machine_reference(quick: bool) -> dict[str, Any]:
+    """Yardsticks of the machine's state, unrelated to this project's code, to compare runs made on
+    different days: the VM's speed swings (its memory bandwidth more than its arithmetic — the renderer
+    ran twice as fast on one day as on another, OpenCV's LSD 1.26×). ``machine_memcopy_gb_per_s``: the
+    median bandwidth of copying a 32 MiB array (read + write counted once, GB/s); ``machine_python_loop_s``:
+    the median time of a fixed pure-Python loop (10⁵ multiply-adds), the interpreter's speed, which bounds
+    the glue of every per-frame pipeline."""
+    n_bytes = 32 * 2**20
+    repeats = 10 if quick else 40
+    src = np.ones(n_bytes, dtype=np.uint8)
+    dst = np.empty_like(src)
+    copy = time_call(lambda: np.copyto(dst, src), n=repeats)
+
+    def python_loop() -> float:
+        acc = 0.0
+        for i in range(100_000):
+            acc += i * 1e-9
+        return acc
+
+    loop = time_call(python_loop, n=repeats)
+    return {
+        "machine_memcopy_gb_per_s": n_bytes / copy.median_s / 1e9,
+        "machine_python_loop_s": loop.median_s,
+    }
+
+
 def _pin_one_core() -> str:
     """Pin this thread to one CPU and keep BLAS and OpenCV single-threaded: their worker threads were
     started at import with the old affinity, so pinning alone would let them run on another core (a
@@ -220,6 +247,8 @@ def run_benchmarks(*, quick: bool, as_json: bool, only: list[str]) -> int:
 
 def _fmt(key: str, value: Any) -> str:
     if isinstance(value, float):
+        if key.endswith("_per_s"):  # a rate, not a time
+            return f"{value:.3g}"
         if key.endswith("_s") or "_s_" in key:
             if value != value:  # NaN
                 return "—"
