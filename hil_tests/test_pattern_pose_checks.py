@@ -1,4 +1,4 @@
-"""The chessboard refinement's checks compiled (vision.pattern_pose._squares_jit / _ring_jit, issue 11)
+"""The chessboard refinement's checks compiled (vision.pattern_pose._board_checks_jit, issue 11)
 decide as the numpy methods they replaced (``ChessboardTracker._reference_checks``): the same phase
 and fraction of alternating squares, bit for bit, and the same ring-and-corners verdict — on the
 board's corners, on grids shifted by a fraction of a square and by whole squares (the refusals),

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeAlias
 
@@ -31,6 +32,7 @@ import cv2
 import numpy as np
 
 from jointfree.errors import CameraError, TrackingLost
+from jointfree.numba_kernels import as_f64
 from jointfree.vision.camera_model import CameraModel
 from jointfree.vision.features import Measurement
 
@@ -148,7 +150,9 @@ class PatternPose:
     def to_measurement(self, timestamp_s: float) -> Measurement:
         q = {"pattern_points": float(self.n_points), "pattern_rms_px": self.reprojection_error_px}
         if self.covariance is not None:
-            q["pattern_pos_std_m"] = float(np.sqrt(np.trace(self.covariance[3:, 3:])))
+            c = self.covariance
+            # np.trace(c[3:, 3:]) summed as numpy does (from 0, in order), without its cost.
+            q["pattern_pos_std_m"] = math.sqrt(0.0 + float(c[3, 3]) + float(c[4, 4]) + float(c[5, 5]))
         return Measurement(
             timestamp_s=float(timestamp_s),
             cam_T_pattern=self.cam_T_pattern.copy(),
@@ -410,81 +414,197 @@ def _ring_tables(rows: int, cols: int) -> tuple[tuple[np.ndarray, ...], np.ndarr
     return ring, np.where((ci + cj) % 2 == 0, 1.0, -1.0)
 
 
-# -- the refinement's checks, compiled ---------------------------------------------------------
-def _squares_jit(img: np.ndarray, pts: np.ndarray, rows: int, cols: int, thr: float) -> tuple[float, float]:
-    """:meth:`ChessboardTracker._squares` compiled (numba: its ≈ 15 numpy calls on 28 squares cost more
-    than their arithmetic): ``img`` (H, W) uint8, ``pts`` (rows·cols, 2) float64 px, ``thr`` = half the
-    least contrast → (phase, fraction). The same float64 operations in the same order (the centres'
-    four corners summed left to right, the neighbours up, down, left, right), so the same values."""
-    h, w = img.shape
-    R, C = rows - 1, cols - 1
-    if R < 2 or C < 2:
-        return 0.0, 0.0
-    v = np.empty((R, C))
-    for i in range(R):
-        for j in range(C):
-            a, b = i * cols + j, (i + 1) * cols + j
-            cx = 0.25 * (((pts[a, 0] + pts[b, 0]) + pts[a + 1, 0]) + pts[b + 1, 0])
-            cy = 0.25 * (((pts[a, 1] + pts[b, 1]) + pts[a + 1, 1]) + pts[b + 1, 1])
-            if not (np.isfinite(cx) and np.isfinite(cy)):
-                return 0.0, 0.0
-            x = min(max(np.int64(np.rint(cx)), 0), w - 1)
-            y = min(max(np.int64(np.rint(cy)), 0), h - 1)
-            v[i, j] = np.float64(img[y, x])
-    signed = np.empty(R * C)
-    for i in range(R):
-        for j in range(C):
-            nb, n = 0.0, 0.0
-            if i > 0:
-                nb, n = nb + v[i - 1, j], n + 1.0
-            if i < R - 1:
-                nb, n = nb + v[i + 1, j], n + 1.0
-            if j > 0:
-                nb, n = nb + v[i, j - 1], n + 1.0
-            if j < C - 1:
-                nb, n = nb + v[i, j + 1], n + 1.0
-            parity = 1.0 if (i + j) % 2 == 0 else -1.0
-            signed[i * C + j] = (v[i, j] - nb / n) * parity
-    # Sorted by insertion (a few tens of values; numba's np.sort costs seconds of compile), for the median.
-    m = signed.size
-    srt = signed.copy()
-    for k in range(1, m):
-        x = srt[k]
-        i = k
-        while i > 0 and srt[i - 1] > x:
-            srt[i] = srt[i - 1]
-            i -= 1
-        srt[i] = x
-    med = srt[m // 2] if m % 2 else (srt[m // 2 - 1] + srt[m // 2]) / 2.0
-    sign = 1.0 if med > 0 else -1.0 if med < 0 else 0.0
-    good = 0
-    for k in range(m):
-        if signed[k] * sign > thr:
-            good += 1
-    return sign, good / m
+def _packed_ring_tables(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_ring_tables` for the compiled checks, in two arrays (fewer arguments to pass each
+    frame): the ring as one (5, m) int64 table — square, neighbour before, neighbour after, parity
+    (±1), side — and the corners' parities (rows·cols,) float64."""
+    ring, corner_light = _ring_tables(rows, cols)
+    sq, before, after, parity, side = ring
+    table = np.stack([sq, before, after, parity.astype(np.int64), side]).astype(np.int64)
+    return np.ascontiguousarray(table), np.ascontiguousarray(corner_light, dtype=np.float64)
 
 
-def _ring_jit(
+# -- the tracking path's kernels, compiled ------------------------------------------------------
+# Three small kernels (numba, compiled on first use through jointfree.numba_kernels.njit_cached): on
+# the tracking path a frame's own arithmetic is a few hundred operations on 40–80 corners, where each
+# numpy call costs more than its arithmetic (≈ 60 numpy calls a frame before). Each computes the same
+# float64 operations in the same order as the numpy lines it replaced, so the same values bit for bit
+# (hil_tests/test_pattern_pose_fast_path.py runs the numpy path against it).
+# Codes of _board_checks_jit (mode 2) and of _prediction_jit: why a refinement is refused.
+_OK, _NOT_FINITE, _TOO_FAR, _SQUARES, _RING = 0, 1, 2, 3, 4
+
+
+def _prediction_jit(
+    prev: np.ndarray,
+    motion: np.ndarray,
+    scale: float,
+    moving: bool,
+    rows: int,
+    cols: int,
+    width: int,
+    height: int,
+    pred: np.ndarray,
+    pred32: np.ndarray,
+) -> tuple[float, int, int]:
+    """The refinement's prediction and window (step 1 of :class:`ChessboardTracker` before its
+    ``cornerSubPix``): ``prev`` (rows·cols, 2) float64 px, moved on by ``scale`` × ``motion`` (same
+    shape) when ``moving``, written to ``pred`` (float64) and ``pred32`` (float32, cornerSubPix's
+    input), both (rows·cols, 2) → (spacing px — :func:`_grid_spacing`'s value —, cornerSubPix's half
+    window :func:`_subpix_half`, code): ``_OK``; ``_TOO_FAR`` the squares too small to check (spacing
+    < 4 px) or the window leaving the ``width`` × ``height`` image; ``_NOT_FINITE`` a corner not finite
+    or a grid under 2 × 2 (the caller then runs the numpy lines, which decide — or raise — as before).
+    The medians by insertion sort (a few tens of values; numba's np.sort costs seconds of compile)."""
+    n = rows * cols
+    finite = rows >= 2 and cols >= 2
+    for k in range(n):
+        for d in range(2):
+            v = prev[k, d] + scale * motion[k, d] if moving else prev[k, d]
+            pred[k, d] = v
+            pred32[k, d] = np.float32(v)
+            if not np.isfinite(v):
+                finite = False
+    if not finite:
+        return 0.0, 0, _NOT_FINITE
+    spacing = 0.0
+    for axis in range(2):
+        # axis 0: along the rows (corner (i, j+1) − (i, j)); 1: across them ((i+1, j) − (i, j)).
+        m = rows * (cols - 1) if axis == 0 else (rows - 1) * cols
+        dist = np.empty(m)
+        k = 0
+        for i in range(rows if axis == 0 else rows - 1):
+            for j in range(cols - 1 if axis == 0 else cols):
+                a = i * cols + j
+                b = a + 1 if axis == 0 else a + cols
+                dx = pred[b, 0] - pred[a, 0]
+                dy = pred[b, 1] - pred[a, 1]
+                x = np.sqrt(dx * dx + dy * dy)
+                # insertion into the sorted prefix
+                q = k
+                while q > 0 and dist[q - 1] > x:
+                    dist[q] = dist[q - 1]
+                    q -= 1
+                dist[q] = x
+                k += 1
+        med = dist[m // 2] if m % 2 else (dist[m // 2 - 1] + dist[m // 2]) / 2.0
+        if axis == 0 or med < spacing:  # min(along, across): the first unless the second is smaller
+            spacing = med
+    half = int(min(max(np.floor(0.4 * spacing), 2.0), 11.0))
+    lo_x, lo_y, hi_x, hi_y = pred[0, 0], pred[0, 1], pred[0, 0], pred[0, 1]
+    for k in range(1, n):
+        lo_x, hi_x = min(lo_x, pred[k, 0]), max(hi_x, pred[k, 0])
+        lo_y, hi_y = min(lo_y, pred[k, 1]), max(hi_y, pred[k, 1])
+    if (
+        spacing < 4.0
+        or lo_x < half + 1
+        or lo_y < half + 1
+        or hi_x > width - half - 2
+        or hi_y > height - half - 2
+    ):
+        return spacing, half, _TOO_FAR
+    return spacing, half, _OK
+
+
+def _board_checks_jit(
+    mode: int,
     img: np.ndarray,
     pts: np.ndarray,
+    pred: np.ndarray,
     rows: int,
     cols: int,
     phase: float,
     thr: float,
-    ring_sq: np.ndarray,
-    ring_before: np.ndarray,
-    ring_after: np.ndarray,
-    ring_parity: np.ndarray,
-    ring_side: np.ndarray,
+    max_step_px: float,
+    ring: np.ndarray,
     corner_light: np.ndarray,
-) -> bool:
-    """:meth:`ChessboardTracker._ring_and_corners_agree` compiled (numba; ≈ 35 numpy calls a frame):
-    ``img`` (H, W) uint8, ``pts`` (rows·cols, 2) float64 px, the tracked ``phase`` (±1), ``thr`` = half
-    the least contrast, the ring tables of :func:`_ring_tables` (int64 and float64 arrays) → bool. The
-    same float64 operations in the same order as the numpy method (the extrapolated grid, the squares'
-    and quadrants' samples, the bilinear grey levels, the signed differences), so the same decision."""
-    R, C = rows, cols
+) -> tuple[int, float, float]:
+    """The refinement's checks compiled (numba; ≈ 50 numpy calls a frame as numpy): ``img`` (H, W)
+    uint8, ``pts`` (rows·cols, 2) float64 px, ``thr`` = half the least contrast, ``ring`` and
+    ``corner_light`` the tables of :func:`_packed_ring_tables`. By ``mode``:
+
+    * 0 — :meth:`ChessboardTracker._squares`: → (0, phase, fraction) of the inner squares;
+    * 1 — :meth:`ChessboardTracker._ring_and_corners_agree` with the given ``phase`` (±1): → (``_OK``
+      or ``_RING``, phase, 0);
+    * 2 — step 1's verdict on refined corners ``pts`` from ``pred`` (same shape) against the tracked
+      ``phase``: → (code, squares' phase, fraction): ``_NOT_FINITE`` a corner not finite,
+      ``_TOO_FAR`` one moved more than ``max_step_px`` from its prediction, ``_SQUARES`` the squares'
+      phase not the tracked one or under 90 % of them alternating, ``_RING`` the ring or a corner's
+      quadrants disagree, else ``_OK``.
+
+    The same float64 operations in the same order as the numpy methods (the squares' centres' four
+    corners summed left to right, their neighbours up, down, left, right; the extrapolated grid, the
+    ring's and quadrants' samples, the bilinear grey levels, the signed differences), so the same
+    values and decisions."""
     h, w = img.shape
+    n = rows * cols
+    if mode == 2:
+        step2 = 0.0
+        for k in range(n):
+            if not (np.isfinite(pts[k, 0]) and np.isfinite(pts[k, 1])):
+                return _NOT_FINITE, 0.0, 0.0
+            dx, dy = pts[k, 0] - pred[k, 0], pts[k, 1] - pred[k, 1]
+            d2 = dx * dx + dy * dy
+            if k == 0 or d2 > step2:
+                step2 = d2
+        if np.sqrt(step2) > max_step_px:
+            return _TOO_FAR, 0.0, 0.0
+    sq_phase, sq_good = 0.0, 0.0
+    if mode != 1:
+        # -- the inner squares alternate (ChessboardTracker._squares) --
+        R, C = rows - 1, cols - 1
+        usable = R >= 2 and C >= 2
+        v = np.empty((max(R, 0), max(C, 0)))
+        if usable:
+            for i in range(R):
+                for j in range(C):
+                    a, b = i * cols + j, (i + 1) * cols + j
+                    cx = 0.25 * (((pts[a, 0] + pts[b, 0]) + pts[a + 1, 0]) + pts[b + 1, 0])
+                    cy = 0.25 * (((pts[a, 1] + pts[b, 1]) + pts[a + 1, 1]) + pts[b + 1, 1])
+                    if not (np.isfinite(cx) and np.isfinite(cy)):
+                        usable = False
+                        break
+                    x = min(max(np.int64(np.rint(cx)), 0), w - 1)
+                    y = min(max(np.int64(np.rint(cy)), 0), h - 1)
+                    v[i, j] = np.float64(img[y, x])
+                if not usable:
+                    break
+        if usable:
+            m = R * C
+            signed = np.empty(m)
+            for i in range(R):
+                for j in range(C):
+                    nb, cnt = 0.0, 0.0
+                    if i > 0:
+                        nb, cnt = nb + v[i - 1, j], cnt + 1.0
+                    if i < R - 1:
+                        nb, cnt = nb + v[i + 1, j], cnt + 1.0
+                    if j > 0:
+                        nb, cnt = nb + v[i, j - 1], cnt + 1.0
+                    if j < C - 1:
+                        nb, cnt = nb + v[i, j + 1], cnt + 1.0
+                    par = 1.0 if (i + j) % 2 == 0 else -1.0
+                    signed[i * C + j] = (v[i, j] - nb / cnt) * par
+            # Sorted by insertion (a few tens of values; numba's np.sort costs seconds of compile).
+            srt = signed.copy()
+            for k in range(1, m):
+                x = srt[k]
+                q = k
+                while q > 0 and srt[q - 1] > x:
+                    srt[q] = srt[q - 1]
+                    q -= 1
+                srt[q] = x
+            med = srt[m // 2] if m % 2 else (srt[m // 2 - 1] + srt[m // 2]) / 2.0
+            sq_phase = 1.0 if med > 0 else -1.0 if med < 0 else 0.0
+            good = 0
+            for k in range(m):
+                if signed[k] * sq_phase > thr:
+                    good += 1
+            sq_good = good / m
+        if mode == 0:
+            return _OK, sq_phase, sq_good
+        if sq_phase == 0.0 or sq_phase != phase or sq_good < 0.9:
+            return _SQUARES, sq_phase, sq_good
+    # -- the ring and every corner's quadrants (ChessboardTracker._ring_and_corners_agree) --
+    R, C = rows, cols
     e = np.empty((R + 2, C + 2, 2))
     gp = np.empty((R + 2, C + 2, 2))
     for i in range(R):
@@ -519,21 +639,21 @@ def _ring_jit(
             for d in range(2):
                 q = ((gp[i, j, d] + gp[i + 1, j, d]) + gp[i, j + 1, d]) + gp[i + 1, j + 1, d]
                 samples[i * (C + 1) + j, d] = ((q * 0.25) + centres[i, j, d]) * 0.5
-    for n in range(4):
-        di, dj = n // 2, n % 2
+    for quad in range(4):
+        di, dj = quad // 2, quad % 2
         for i in range(R):
             for j in range(C):
                 for d in range(2):
-                    samples[n_sq + (n * R + i) * C + j, d] = (
+                    samples[n_sq + (quad * R + i) * C + j, d] = (
                         pts[i * C + j, d] + centres[i + di, j + dj, d]
                     ) * 0.5
-    # _bilinear: every sample finite and inside the image, else no decision (False).
+    # _bilinear: every sample finite and inside the image, else no decision (refused).
     for k in range(ns):
         x, y = samples[k, 0], samples[k, 1]
         if not (np.isfinite(x) and np.isfinite(y)):
-            return False
+            return _RING, sq_phase, sq_good
         if x < 0 or y < 0 or x > w - 1 or y > h - 1:
-            return False
+            return _RING, sq_phase, sq_good
     s = np.empty(ns)
     for k in range(ns):
         x, y = samples[k, 0], samples[k, 1]
@@ -545,52 +665,149 @@ def _ring_jit(
         s[k] = top * (1.0 - fy) + bottom * fy
     agree = np.zeros(4)
     count = np.zeros(4)
-    for k in range(ring_sq.shape[0]):
-        signed = (s[ring_sq[k]] - 0.5 * (s[ring_before[k]] + s[ring_after[k]])) * (phase * ring_parity[k])
-        side = ring_side[k]
+    for k in range(ring.shape[1]):
+        sgn = (s[ring[0, k]] - 0.5 * (s[ring[1, k]] + s[ring[2, k]])) * (phase * ring[3, k])
+        side = ring[4, k]
         count[side] += 1.0
-        if signed > thr:
+        if sgn > thr:
             agree[side] += 1.0
     for side in range(4):
         if agree[side] < 0.5 * count[side]:
-            return False
+            return _RING, sq_phase, sq_good
     rc = R * C
     for k in range(rc):
         f = phase * corner_light[k]
         q0, q1 = s[n_sq + k] * f, s[n_sq + rc + k] * f
         q2, q3 = s[n_sq + 2 * rc + k] * f, s[n_sq + 3 * rc + k] * f
         if not (min(q0, q3) - max(q1, q2) > thr):
-            return False
-    return True
+            return _RING, sq_phase, sq_good
+    return _OK, sq_phase, sq_good
 
 
-_CHECKS: dict[str, Any] = {}
+# The largest sum _residuals_jit adds as numpy does (one block of numpy's pairwise summation, 128
+# values: 2 × 64 residual components); more points are left to numpy.
+_RESIDUALS_MAX_POINTS = 64
+
+
+def _residuals_jit(
+    proj: np.ndarray,
+    img: np.ndarray,
+    reject: bool,
+    rot: np.ndarray,
+    tvec: np.ndarray,
+    bad: np.ndarray,
+    T: np.ndarray,
+) -> tuple[int, float, float, bool]:
+    """:func:`solve_pose`'s residual statistics and pose matrix: ``proj`` (k, 1, 2) reprojected and
+    ``img`` (k, 2) detected points, float64 px; ``rot`` (3, 3) and ``tvec`` (3, 1) the pose (from
+    ``cv2.Rodrigues`` and the solver) → (code, Σ r², Σ of the squared residual components, finite),
+    with ``T`` (4, 4) filled with the pose matrix ([R t; 0 0 0 1]; finite: every entry finite) and ``bad`` (k,) bool with the outliers: ``reject``, the points beyond 3 σ (σ = 1.4826 ×
+    the median residual) and 0.5 px. code: the outliers' count, or −1 when a residual is not finite
+    or k > ``_RESIDUALS_MAX_POINTS`` (the caller then runs the numpy lines; ``T`` is filled anyway).
+    The sums as numpy adds ≤ 128 float64 (``r2.sum()``, ``np.sum(res**2)``: eight partial sums, then
+    the rest in order), so the same values bit for bit."""
+    finite = True
+    for i in range(4):
+        for j in range(4):
+            if i == 3:
+                T[i, j] = 1.0 if j == 3 else 0.0
+            else:
+                T[i, j] = rot[i, j] if j < 3 else tvec[i, 0]
+                if not np.isfinite(T[i, j]):
+                    finite = False
+    k = img.shape[0]
+    r2 = np.empty(k)
+    sq = np.empty(2 * k)
+    for i in range(k):
+        bad[i] = False
+    if k > _RESIDUALS_MAX_POINTS:
+        return -1, 0.0, 0.0, finite
+    for i in range(k):
+        rx = proj[i, 0, 0] - img[i, 0]
+        ry = proj[i, 0, 1] - img[i, 1]
+        sq[2 * i] = rx * rx
+        sq[2 * i + 1] = ry * ry
+        r2[i] = rx * rx + ry * ry
+        if not np.isfinite(r2[i]):
+            return -1, 0.0, 0.0, finite
+    n_bad = 0
+    if reject:
+        r = np.sqrt(r2)
+        srt = r.copy()
+        for i in range(1, k):
+            x = srt[i]
+            q = i
+            while q > 0 and srt[q - 1] > x:
+                srt[q] = srt[q - 1]
+                q -= 1
+            srt[q] = x
+        med = srt[k // 2] if k % 2 else (srt[k // 2 - 1] + srt[k // 2]) / 2.0
+        t = 3.0 * 1.4826 * med
+        limit = t if t > 0.5 else 0.5  # max(0.5, t)
+        for i in range(k):
+            if r[i] > limit:
+                bad[i] = True
+                n_bad += 1
+    sums = np.zeros(2)
+    for which in range(2):
+        a = r2 if which == 0 else sq
+        n = k if which == 0 else 2 * k
+        if n < 8:
+            res = 0.0
+            for i in range(n):
+                res += a[i]
+        else:
+            r0, r1, r2_, r3 = a[0], a[1], a[2], a[3]
+            r4, r5, r6, r7 = a[4], a[5], a[6], a[7]
+            i = 8
+            while i < n - (n % 8):
+                r0, r1, r2_, r3 = r0 + a[i], r1 + a[i + 1], r2_ + a[i + 2], r3 + a[i + 3]
+                r4, r5, r6, r7 = r4 + a[i + 4], r5 + a[i + 5], r6 + a[i + 6], r7 + a[i + 7]
+                i += 8
+            res = ((r0 + r1) + (r2_ + r3)) + ((r4 + r5) + (r6 + r7))
+            while i < n:
+                res += a[i]
+                i += 1
+        sums[which] = res
+    return n_bad, sums[0], sums[1], finite
+
+
+_KERNELS: dict[str, Any] = {}
+_KERNEL_SOURCES: dict[str, Callable[..., Any]] = {
+    "prediction": _prediction_jit,
+    "checks": _board_checks_jit,
+    "residuals": _residuals_jit,
+}
 
 
 def warm_tracking_kernels() -> None:
-    """Compile (or load from numba's cache: ≈ 10 ms each) the refinement's two checks and run them once
-    on a tiny input — idempotent. Called when a :class:`ChessboardTracker` is made; a loop that makes
-    its tracker within its first frame (:func:`measure_pattern`) calls this before it starts (the
-    simulated camera does, for the frames it renders), so that no frame pays it."""
-    if len(_CHECKS) == 2:
+    """Compile (or load from numba's cache: ≈ 10 ms each) the tracking path's three kernels and run
+    them once on a tiny input — idempotent. Called when a :class:`ChessboardTracker` is made; a loop
+    that makes its tracker within its first frame (:func:`measure_pattern`) calls this before it starts
+    (the simulated camera does, for the frames it renders), so that no frame pays it."""
+    if len(_KERNELS) == len(_KERNEL_SOURCES):
         return
     img = np.zeros((8, 8), np.uint8)
     pts = np.zeros((9, 2))
-    _checks("squares")(img, pts, 3, 3, 10.0)
-    ring, corner_light = _ring_tables(3, 3)
-    _checks("ring")(img, pts, 3, 3, 1.0, 10.0, *ring, corner_light)
+    ring, corner_light = _packed_ring_tables(3, 3)
+    _kernel("checks")(0, img, pts, pts, 3, 3, 1.0, 10.0, 1.0, ring, corner_light)
+    _kernel("prediction")(pts, pts, 1.0, True, 3, 3, 8, 8, np.empty((9, 2)), np.empty((9, 2), np.float32))
+    _kernel("residuals")(
+        np.zeros((9, 1, 2)), pts, True, np.eye(3), np.zeros((3, 1)), np.empty(9, np.bool_), np.empty((4, 4))
+    )
 
 
-def _checks(name: str) -> Any:
-    """The compiled check ``squares`` (:func:`_squares_jit`) or ``ring`` (:func:`_ring_jit`), through
-    :func:`jointfree.numba_kernels.njit_cached` on first use (numba imported then: only a tracker's
-    refinement needs it)."""
-    fn = _CHECKS.get(name)
+def _kernel(name: str) -> Any:
+    """The compiled kernel ``prediction`` (:func:`_prediction_jit`), ``checks``
+    (:func:`_board_checks_jit`) or ``residuals`` (:func:`_residuals_jit`), through
+    :func:`jointfree.numba_kernels.njit_cached` on first use (numba imported then: only the tracking
+    path needs it)."""
+    fn = _KERNELS.get(name)
     if fn is None:
         from jointfree.numba_kernels import njit_cached
 
-        fn = njit_cached(error_model="numpy")(_squares_jit if name == "squares" else _ring_jit)
-        _CHECKS[name] = fn
+        fn = njit_cached(error_model="numpy")(_KERNEL_SOURCES[name])
+        _KERNELS[name] = fn
     return fn
 
 
@@ -692,6 +909,7 @@ class ChessboardTracker:
         self._phase = 0.0
         # The numpy checks instead of the compiled ones (the equivalence test only).
         self._reference_checks = False
+        self._ring_tables = _packed_ring_tables(self.rows, self.cols)  # the compiled checks' tables
         warm_tracking_kernels()
 
     def reset(self) -> None:
@@ -742,33 +960,56 @@ class ChessboardTracker:
             return pts[::-1].copy()
         return pts
 
-    def _prediction(self, prev: np.ndarray, t: float | None) -> np.ndarray:
-        """Where the corners ``prev`` should be at ``t``: moved on by their last motion, scaled by the
-        ratio of this frame interval to that motion's (1 without timestamps)."""
+    def _motion_scale(self, prev: np.ndarray, t: float | None) -> tuple[np.ndarray | None, float]:
+        """The corners' last motion (cols·rows, 2) px and its scale to this frame (the ratio of this
+        frame interval to that motion's, 1 without timestamps) — (None, 1) when ``prev`` was not
+        tracked (no motion to extrapolate)."""
         if self._motion is None or self._motion[1] is not prev:
-            return prev
+            return None, 1.0
         motion, _, dt_prev = self._motion
         scale = 1.0
         if t is not None and self._last_t is not None and dt_prev is not None and dt_prev > 0.0:
             scale = min(max((t - self._last_t) / dt_prev, 0.0), self._MAX_DT_RATIO)  # np.clip's value
-        return prev + scale * motion
+        return motion, scale
+
+    def _prediction(self, prev: np.ndarray, t: float | None) -> np.ndarray:
+        """Where the corners ``prev`` should be at ``t``: moved on by their last motion, scaled by the
+        ratio of this frame interval to that motion's (1 without timestamps)."""
+        motion, scale = self._motion_scale(prev, t)
+        return prev if motion is None else prev + scale * motion
 
     def _refine_prediction(
         self, img: np.ndarray, prev: np.ndarray, t: float | None = None
     ) -> np.ndarray | None:
-        """Step 1: cornerSubPix from the constant-velocity prediction, checked (see the class)."""
-        pred = self._prediction(prev, t)
+        """Step 1: cornerSubPix from the constant-velocity prediction, checked (see the class). The
+        prediction, its window and the checks compiled (:func:`_prediction_jit`,
+        :func:`_board_checks_jit`: the same values as the numpy lines they replaced)."""
+        motion, scale = self._motion_scale(prev, t)
         h, w = img.shape
-        spacing = _grid_spacing(pred, self.cols, self.rows)
-        half = _subpix_half(spacing)
-        lo, hi = pred.min(axis=0).tolist(), pred.max(axis=0).tolist()
-        if (
-            spacing < 4.0
-            or lo[0] < half + 1
-            or lo[1] < half + 1
-            or hi[0] > w - half - 2
-            or hi[1] > h - half - 2
-        ):
+        n = self.rows * self.cols
+        prev = as_f64(prev)
+        pred = np.empty((n, 2))
+        pred32 = np.empty((n, 2), np.float32)  # cornerSubPix's input (and output: it refines in place)
+        spacing, half, code = _kernel("prediction")(
+            prev,
+            prev if motion is None else as_f64(motion),
+            scale,
+            motion is not None,
+            self.rows,
+            self.cols,
+            w,
+            h,
+            pred,
+            pred32,
+        )
+        if code == _NOT_FINITE:
+            # A corner not finite (or a grid under 2 × 2): the numpy lines decide, or raise, as before.
+            spacing = _grid_spacing(pred, self.cols, self.rows)
+            half = _subpix_half(spacing)
+            lo, hi = pred.min(axis=0).tolist(), pred.max(axis=0).tolist()
+            far = lo[0] < half + 1 or lo[1] < half + 1 or hi[0] > w - half - 2 or hi[1] > h - half - 2
+            code = _TOO_FAR if spacing < 4.0 or far else _OK
+        if code != _OK:
             return None  # squares too small to check, or a window leaving the image
         # Stop at a step under 1e-3 px (a detection's refinement: 1e-4): cornerSubPix converges
         # geometrically (each step ≈ a third of the last on the simulator's boards), so this leaves
@@ -776,40 +1017,46 @@ class ChessboardTracker:
         # ≈ 3 % of its 0.035 px reprojection RMS (the pose ≤ 8 µm apart, its σ ≈ 130 µm; the errors
         # against the truth not larger) — for ≈ 2 fewer of its ≈ 7 iterations (≈ 50 µs a frame).
         criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, _TRACK_SUBPIX_EPS_PX)
-        got = cv2.cornerSubPix(img, pred.astype(np.float32), (half, half), (-1, -1), criteria)
-        pts = np.asarray(got, dtype=float).reshape(-1, 2)
-        if not np.isfinite(pts).all():
-            return None
-        d = pts - pred
-        step = math.sqrt(float((d[:, 0] ** 2 + d[:, 1] ** 2).max()))  # np.sum over axis 1 of 2 terms
-        if step > self.max_step * spacing:
-            return None
-        phase, good = self._squares(img, pts)
-        if phase == 0.0 or phase != self._phase or good < 0.9:
-            return None
-        if not self._ring_and_corners_agree(img, pts, phase):
-            return None
-        return pts
+        got = cv2.cornerSubPix(img, pred32, (half, half), (-1, -1), criteria)
+        pts = got.reshape(-1, 2).astype(np.float64)
+        ring, corner_light = self._ring_tables
+        verdict, _, _ = _kernel("checks")(
+            2,
+            np.ascontiguousarray(img),
+            pts,
+            pred,
+            self.rows,
+            self.cols,
+            self._phase,
+            0.5 * self.min_contrast_dn,
+            self.max_step * spacing,
+            ring,
+            corner_light,
+        )
+        return pts if verdict == _OK else None
 
     def _ring_and_corners_agree(self, img: np.ndarray, pts: np.ndarray, phase: float) -> bool:
         """The ring and per-corner checks of step 1 (see the class) for corners ``pts`` (cols·rows, 2)
         px and the tracked ``phase`` (±1). False at any doubt (a sample off the image). Compiled
-        (:func:`_ring_jit`); ``_reference_checks``: the numpy method it replaced."""
+        (:func:`_board_checks_jit`, mode 1); ``_reference_checks``: the numpy method it replaced."""
         if self._reference_checks:
             return self._ring_and_corners_agree_reference(img, pts, phase)
-        ring, corner_light = _ring_tables(self.rows, self.cols)
-        return bool(
-            _checks("ring")(
-                np.ascontiguousarray(img),
-                np.ascontiguousarray(pts, dtype=np.float64),
-                self.rows,
-                self.cols,
-                float(phase),
-                0.5 * self.min_contrast_dn,
-                *ring,
-                corner_light,
-            )
+        ring, corner_light = self._ring_tables
+        pts = as_f64(pts)  # the kernel's one layout (a read-only array would compile another variant)
+        verdict, _, _ = _kernel("checks")(
+            1,
+            np.ascontiguousarray(img),
+            pts,
+            pts,
+            self.rows,
+            self.cols,
+            float(phase),
+            0.5 * self.min_contrast_dn,
+            0.0,
+            ring,
+            corner_light,
         )
+        return bool(verdict == _OK)
 
     def _ring_and_corners_agree_reference(self, img: np.ndarray, pts: np.ndarray, phase: float) -> bool:
         """:meth:`_ring_and_corners_agree` in numpy (the reference of the compiled check's test)."""
@@ -873,15 +1120,23 @@ class ChessboardTracker:
         the mean of its neighbours', times (−1)^(i + j) for square (i, j) in corner order, has one sign
         on a chessboard — the phase, ±1 (0: undetermined) — and is at least ``min_contrast_dn`` / 2 in
         magnitude; fraction: the squares where both hold (legs crossing the plate may spoil a few).
-        Compiled (:func:`_squares_jit`); ``_reference_checks``: the numpy method it replaced."""
+        Compiled (:func:`_board_checks_jit`, mode 0); ``_reference_checks``: the numpy method it replaced."""
         if self._reference_checks:
             return self._squares_reference(img, pts)
-        phase, good = _checks("squares")(
+        ring, corner_light = self._ring_tables
+        pts = as_f64(pts)  # the kernel's one layout (a read-only array would compile another variant)
+        _, phase, good = _kernel("checks")(
+            0,
             np.ascontiguousarray(img),
-            np.ascontiguousarray(pts, dtype=np.float64),
+            pts,
+            pts,
             self.rows,
             self.cols,
+            0.0,
             0.5 * self.min_contrast_dn,
+            0.0,
+            ring,
+            corner_light,
         )
         return float(phase), float(good)
 
@@ -987,11 +1242,18 @@ def detect_apriltags(image: Any, family: str = "DICT_APRILTAG_36h11") -> dict[in
 
 
 # -- pose -------------------------------------------------------------------------------------
-def _pose_matrix(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=float).reshape(3))[0]
-    T[:3, 3] = np.asarray(tvec, dtype=float).reshape(3)
-    return T
+def _residuals_numpy(proj: np.ndarray, img: np.ndarray, reject: bool) -> tuple[int, float, float, np.ndarray]:
+    """:func:`_residuals_jit` in numpy (its fallback: residuals not finite, or more than
+    ``_RESIDUALS_MAX_POINTS`` points) → (outliers' count, Σ r², Σ of the squared residual
+    components, outliers (k,) bool)."""
+    res = proj.reshape(-1, 2) - img
+    # Squared residual per point: np.sum(res**2, axis=1)'s values (a sum of two terms).
+    r2 = res[:, 0] ** 2 + res[:, 1] ** 2
+    bad = np.zeros(len(r2), dtype=bool)
+    if reject:
+        r = np.sqrt(r2)  # np.linalg.norm(res, axis=1)'s values
+        bad = r > max(0.5, 3.0 * 1.4826 * _median(r))
+    return int(np.count_nonzero(bad)), float(r2.sum()), float(np.sum(res**2)), bad
 
 
 def solve_pose(
@@ -1011,7 +1273,8 @@ def solve_pose(
     Raises :class:`TrackingLost` when the points are too few or the solver fails.
     """
     obj = np.asarray(object_points, dtype=float).reshape(-1, 3)
-    img = np.asarray(image_points, dtype=float).reshape(-1, 2)
+    # C-contiguous and writable (as_f64): the residuals' kernel's one layout (no second compile).
+    img = as_f64(np.asarray(image_points, dtype=float).reshape(-1, 2))
     if len(obj) != len(img):
         raise ValueError(f"solve_pose: {len(obj)} object points but {len(img)} image points")
     if len(obj) < 4:
@@ -1027,26 +1290,30 @@ def solve_pose(
         raise TrackingLost("pattern pose: cv2.solvePnP found no solution")
     rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
     proj, jac = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
-    res = proj.reshape(-1, 2) - img
-    # Squared residual per point: np.sum(res**2, axis=1)'s values (a sum of two terms).
-    r2 = res[:, 0] ** 2 + res[:, 1] ** 2
-    if reject_outliers and len(obj) > 8:
+    reject = reject_outliers and len(obj) > 8
+    # The pose matrix now (cv2.Rodrigues has no failure to raise; the checks on it come last, as before).
+    rot = cv2.Rodrigues(rvec)[0]
+    bad = np.empty(len(obj), dtype=bool)
+    T = np.empty((4, 4))
+    n_bad, sum_r2, sum_res2, finite = _kernel("residuals")(proj, img, reject, rot, tvec, bad, T)
+    if n_bad < 0:
+        # A residual not finite, or more points than the kernel adds as numpy does: the numpy lines.
+        n_bad, sum_r2, sum_res2, bad = _residuals_numpy(proj, img, reject)
+    if n_bad:
         # Corners displaced by something in front of the pattern (a leg crossing the plate) fit
         # badly: drop points beyond 3 σ (σ from the median residual) and 0.5 px, then solve again.
-        r = np.sqrt(r2)  # np.linalg.norm(res, axis=1)'s values
-        bad = r > max(0.5, 3.0 * 1.4826 * _median(r))
-        if bad.any():
-            if np.count_nonzero(~bad) < max(4, len(obj) // 2):
-                raise TrackingLost(
-                    f"pattern pose: {np.count_nonzero(bad)} of {len(obj)} points disagree with any pose (occluded?)"
-                )
-            return solve_pose(camera, obj[~bad], img[~bad], method=method, ids=ids, reject_outliers=False)
-    rms = math.sqrt(float(r2.sum()) / len(r2))  # np.sqrt(np.mean(r2))'s value, without np.mean's cost
+        if len(obj) - n_bad < max(4, len(obj) // 2):
+            raise TrackingLost(
+                f"pattern pose: {n_bad} of {len(obj)} points disagree with any pose (occluded?)"
+            )
+        keep = ~bad
+        return solve_pose(camera, obj[keep], img[keep], method=method, ids=ids, reject_outliers=False)
+    rms = math.sqrt(sum_r2 / len(obj))  # np.sqrt(np.mean(r2))'s value, without np.mean's cost
     cov = None
     dof = 2 * len(obj) - 6
     if dof > 0:
         J = jac[:, :6]  # d(projection)/d(rvec, tvec)
-        sigma2 = float(np.sum(res**2)) / dof
+        sigma2 = sum_res2 / dof
         JtJ = J.T @ J
         # One SVD of the 6×6 JtJ for both its conditioning and its inverse: cv2.invert's DECOMP_SVD
         # returns the smallest singular value over the largest (1 / np.linalg.cond(JtJ), 0 when
@@ -1054,9 +1321,9 @@ def solve_pose(
         # rounding (≈ 1e-16 relative × the condition number), a third of their cost (≈ 10 µs, not 33).
         inv_cond, JtJ_inv = cv2.invert(JtJ, flags=cv2.DECOMP_SVD)
         if inv_cond > 1e-12:
-            cov = JtJ_inv * sigma2
-    T = _pose_matrix(rvec, tvec)
-    if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
+            JtJ_inv *= sigma2  # in place (cv2.invert's own output): JtJ_inv * sigma2's values
+            cov = JtJ_inv
+    if not finite or T[2, 3] <= 0:
         raise TrackingLost("pattern pose: the solution puts the pattern behind the camera")
     return PatternPose(T, rms, len(obj), img, obj, cov, list(ids or []))
 
