@@ -185,6 +185,7 @@ def test_fast_leg_path_matches_the_general_per_pixel_path(name: str) -> None:
     fast = _renderer(robot, setup, FLAT)
     general = _renderer(robot, setup, FLAT)
     general._draw_leg_undistorted = lambda *a, **k: False
+    general._reference_kernels = True  # the per-leg Python path (else the compiled frame draws every leg)
     for r in (fast, general):
         r._draw_plate = lambda *a, **k: None  # legs only
     a = fast.render_radiance(T, seg)

@@ -64,12 +64,13 @@ front hides the one behind (paper 001 §8).
   only its sensor noise is new. The drawing buffer and the z-buffer are reset only where the last frame
   wrote (a leg's grid rows, the plate's and the cards' boxes).
 * Compiled kernels (numba, ``cache=True``, compiled or loaded once per process when the first renderer
-  is built): a whole leg on an undistorted camera (:func:`_draw_leg_compiled`: its set-up, then its row
-  spans, :func:`_span_rows`, and its pixels, :func:`_leg_pixels`: limb coverage, end ramps, shading,
-  z-buffered composite), the plate's outline coverage and composite (:func:`_plate_draw`; the
-  composite alone, :func:`_plate_pixels`, after the dense coverage of an outline with a sharp corner),
-  the lens blur and exposure (:func:`_expose_drawn`), the blur of a box (:func:`_blur_box_kernel`) and
-  the buffers' reset (:func:`_reset_rows`). Each does the
+  is built): a frame's drawing on an undistorted camera in one call (:func:`_draw_frame_compiled`: the
+  buffers' reset, :func:`_reset_rows`, then the legs and the plate in depth order), each leg
+  :func:`_draw_leg_compiled` (its set-up, then its row spans, :func:`_span_rows`, and its pixels,
+  :func:`_leg_pixels`: limb coverage, end ramps, shading, z-buffered composite), the plate's outline
+  coverage and composite (:func:`_plate_draw`; the composite alone, :func:`_plate_pixels`, after the
+  dense coverage of an outline with a sharp corner), the lens blur and exposure
+  (:func:`_expose_drawn`) and the blur of a box (:func:`_blur_box_kernel`). Each does the
   float operations of the numpy code it replaced in the same order — but for the legs' float64 set-up,
   where numpy's small products (BLAS) and Python's ``math.hypot`` may round the last bit differently:
   ``hil_tests/test_render_kernels.py`` checks the radiance to 1e-6 relative and the uint8 frames to
@@ -87,7 +88,11 @@ over the exposed pixels only (≈ 105k of the hexapod's ≈ 250k-pixel drawn box
 (≈ 3 ns a pixel, mostly per-interval loop overhead on row intervals of a few tens of pixels); its
 passes over whole 8-lane vectors (:func:`_blur5_expose_padded`, the same values): the kernel alone on
 warm data 0.56 → 0.33 ms, in the render ≈ −0.07 ms a hexapod frame (there its noise-bank and buffer
-reads miss the cache).
+reads miss the cache). With the next row's noise and buffer lines prefetched (:func:`_prefetch`: image
+rows are 4 kB apart, which the hardware prefetchers do not follow) the exposure in the render
+0.41 → 0.32 ms a hexapod frame; the same prefetch in the legs, the plate and the reset paid nothing
+(±1–3 %, dropped). The legs, the plate and the reset in one compiled call instead of eight calls and
+the Python bookkeeping between them: ≈ −0.1 ms a frame (the drawing itself costs the same).
 """
 
 from __future__ import annotations
@@ -95,7 +100,7 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
@@ -348,6 +353,26 @@ def _box_coverage_1(d: Any, ca: Any, cb: Any) -> Any:
     return acc * (np.float32(0.5) / (a * b))
 
 
+def _box_coverage_consts(ca: Any, cb: Any) -> tuple[Any, Any, Any]:
+    """The per-line part of :func:`_box_coverage_1` (float32 |components| ``ca``, ``cb``): its
+    (a + b)/2, (a − b)/2 and ½/(ab), in its float32 operations; inlined."""
+    a = max(ca, cb)
+    b = max(min(ca, cb), np.float32(0.005))
+    return np.float32(0.5) * (a + b), np.float32(0.5) * (a - b), np.float32(0.5) / (a * b)
+
+
+def _box_coverage_pre(d: Any, full: Any, lin: Any, scale: Any) -> Any:
+    """:func:`_box_coverage_1` at ``d`` from its per-line constants (:func:`_box_coverage_consts`):
+    the same float32 operations in the same order, so the same value; inlined."""
+    dc = min(max(d, -full), full)
+    acc = (dc + full) * (dc + full)
+    t = max(dc + lin, np.float32(0.0))
+    acc -= t * t
+    t = max(dc - lin, np.float32(0.0))
+    acc -= t * t
+    return acc * scale
+
+
 def _leg_pixels(
     color: np.ndarray,
     inv_depth: np.ndarray,
@@ -388,6 +413,11 @@ def _leg_pixels(
     cov_row = np.zeros(K + 8, np.float32)  # finite past the spans too
     iz_row = np.empty(K + 8, np.float32)
     shade_row = np.empty(K + 8, np.float32)
+    # The band lines' box-filter constants, once per line rather than per row (the same float32
+    # operations as _box_coverage_1's, so the same values): (a + b)/2, (a − b)/2, ½/(ab).
+    bc = np.empty((band_lines.shape[0], 3), np.float32)
+    for m in range(band_lines.shape[0]):
+        bc[m, 0], bc[m, 1], bc[m, 2] = _box_coverage_consts(abs(band_lines[m, 0]), abs(band_lines[m, 1]))
     s0, s1, s2, s3, s4 = q_slope[0], q_slope[1], q_slope[2], q_slope[3], q_slope[4]
     w_l, h_l, s_mul, s_add = shading[0], shading[1], shading[2], shading[3]
     for j in range(row_start.shape[0]):
@@ -401,11 +431,11 @@ def _leg_pixels(
                 cov_row[k] = one
             for k in range(min(kb_l, k_end)):
                 d = np.float32(k) * band_lines[k, 0] + band_base[j, k]
-                cov_row[k] *= _box_coverage_1(d, abs(band_lines[k, 0]), abs(band_lines[k, 1]))
+                cov_row[k] *= _box_coverage_pre(d, bc[k, 0], bc[k, 1], bc[k, 2])
             for m in range(min(kb_r, k_end)):
                 mm = kb_l + m
                 d = (cnt - one - np.float32(m)) * band_lines[mm, 0] + band_base[j, mm]
-                cov_row[k_end - 1 - m] *= _box_coverage_1(d, abs(band_lines[mm, 0]), abs(band_lines[mm, 1]))
+                cov_row[k_end - 1 - m] *= _box_coverage_pre(d, bc[mm, 0], bc[mm, 1], bc[mm, 2])
         else:
             k_end = K
             s5, b5, s6, b6 = q_slope[5], q_base[5, j], q_slope[6], q_base[6, j]
@@ -695,6 +725,54 @@ def _plate_draw(
     return True
 
 
+def _prefetch(arr: np.ndarray, i: int) -> None:
+    """Hint the CPU to fetch element ``i`` of the 1-D array ``arr`` into its caches (no effect on any
+    value). In Python a no-op; in the compiled kernels LLVM's ``llvm.prefetch`` (read, all cache
+    levels), made by :func:`_prefetch_intrinsic` — the kernels read image rows 4 kB apart (another
+    page each row), which the hardware prefetchers do not follow."""
+
+
+def _prefetch_intrinsic() -> Any:
+    """:func:`_prefetch` as a numba intrinsic (``numba.extending.intrinsic``: one ``llvm.prefetch``
+    call on the element's address; ``i`` must lie in the array — the callers clamp it)."""
+    import llvmlite.ir as llir
+    from numba.core import cgutils, types
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def prefetch(typingctx: Any, arr: Any, i: Any) -> Any:
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            aty = signature.args[0]
+            ary = context.make_array(aty)(context, builder, args[0])
+            ptr = cgutils.get_item_pointer(context, builder, aty, ary, [args[1]], wraparound=False)
+            i8p, i32 = llir.IntType(8).as_pointer(), llir.IntType(32)
+            fnty = llir.FunctionType(llir.VoidType(), [i8p, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+            # (address, read = 0, locality 3 = keep in all levels, data cache = 1)
+            builder.call(
+                fn,
+                [
+                    builder.bitcast(ptr, i8p),
+                    llir.Constant(i32, 0),
+                    llir.Constant(i32, 3),
+                    llir.Constant(i32, 1),
+                ],
+            )
+            return context.get_dummy_value()
+
+        return types.void(arr, i), codegen
+
+    return prefetch
+
+
+def _prefetch_span(arr: np.ndarray, start: int, n: int) -> None:
+    """:func:`_prefetch` of the 64-byte lines of ``arr[start : start + n]`` (a float32 1-D array: 16
+    values a line), the indices clamped into the array; inlined."""
+    last = arr.shape[0] - 1
+    for q in range(0, n + 15, 16):
+        _prefetch(arr, min(max(start + q, 0), last))
+
+
 def _reflect_row(i: int, n: int) -> int:
     """Index ``i`` of a row (or column) of ``n`` reflected at the borders as OpenCV's BORDER_REFLECT_101
     (−1 → 1, n → n − 2), for |i| < n − 1; inlined in :func:`_blur_row`."""
@@ -946,6 +1024,12 @@ def _expose_drawn(
             # inside the field (≤ 7 values past a row's end spill into the next row — checked, for a
             # field whose last row would be read: the renderer's pad of 64 never gets there).
             nb_i = (oy + r) * noise_w + ox + a
+            if r + 1 < r1:
+                # The next row's noise and the buffer row its vertical pass adds (in the cache by
+                # then: measured −25 % of the kernel on a cold cache, the same values).
+                _prefetch_span(noise_flat, nb_i + noise_w, b - a + 1)
+                if r + 3 < H:
+                    _prefetch_span(buf, (r + 3) * W + a - 2, b - a + 5)
             padded_noise = nb_i + m8 <= noise_flat.shape[0]
             nb = np.uint64(nb_i)
             if ks == 5 and a >= 2 and a - 2 + (m8 + 4 + 7) // 8 * 8 <= W and padded_noise:
@@ -1215,11 +1299,123 @@ def _draw_leg_compiled(
     return 1, row_start, Kg, r0, r1, c0, c1
 
 
+def _draw_frame_compiled(
+    color: np.ndarray,
+    inv_depth: np.ndarray,
+    background: np.ndarray,
+    old_rows: np.ndarray,
+    old_len: np.ndarray,
+    old_K: np.ndarray,
+    old_boxes: np.ndarray,
+    segs: np.ndarray,
+    prm: np.ndarray,
+    prev_boxes: np.ndarray,
+    start: int,
+    plate_pos: int,
+    plate_box: np.ndarray,
+    V: np.ndarray,
+    px: np.ndarray,
+    kinv: np.ndarray,
+    albedo: np.ndarray,
+    light: float,
+    iz_abc: np.ndarray,
+) -> tuple[int, int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A frame's drawing on an undistorted camera in one compiled call (numba; six legs and a plate
+    cost ≈ 15 µs each in Python round trips and argument unboxing when drawn one call each): the
+    reset of what the last frame drew, then the legs ``segs[start:]`` in their (far to near) order
+    with the plate drawn before leg ``plate_pos`` — each leg :func:`_draw_leg_compiled`, the plate
+    :func:`_plate_draw` — the same calls, in the same order, on the same inputs as one call each, so
+    the same pixels. Stops early where a leg or the plate needs the Python path.
+
+    Args:
+        color, inv_depth: (H·W,) float32 drawing buffer (DN) and z-buffer (1/m), updated.
+        background: (H·W,) float32 the unblurred background (the reset's source).
+        old_rows, old_len, old_K: the last frame's leg grids, as :func:`_reset_rows` takes them
+            (reset first: the buffer to ``background``, the z-buffer to 0). old_boxes: (b, 4) int64 its
+            other boxes (r0, r1, c0, c1, half-open), reset likewise.
+        segs: (n, 2, 3) float64 the legs' axis end points in drawing order, camera frame, m.
+        prm: (20,) float64 the leg parameters (:func:`_draw_leg_compiled`).
+        prev_boxes: (p, 4) int64 the boxes (inclusive) drawn before in this frame by the Python paths.
+        start: the first leg to draw. plate_pos: the plate is drawn before leg ``plate_pos`` (== n:
+            after the last; −1: no plate, or already drawn).
+        plate_box: (4,) int64 the plate's box (v0, v1, u0, u1, inclusive). V, px, kinv, albedo, light,
+            iz_abc: :func:`_plate_draw`'s arguments.
+
+    Returns:
+        (stop, why, boxes (k, 4) int64 inclusive, grid (k,) int64, rows (r,) intp, lens (g,) int64,
+        Ks (g,) int64): the boxes drawn by this call in drawing order, ``grid[j]`` the index of box j's
+        leg grid (−1: the plate) in ``lens``/``Ks``, the grids' row starts one after the other in
+        ``rows``. ``why`` 0: done (stop = n); 1: leg ``stop`` hugs the near plane (the caller draws it
+        by the general path, then continues from stop + 1); 2: the plate has a sharp corner (the
+        caller draws it by the dense path, then continues from ``stop`` without the plate).
+    """
+    # The reset (Renderer._restore's, boxes first then grids: disjoint writes of the same values).
+    W = np.int64(prm[13])
+    for b in range(old_boxes.shape[0]):
+        for r in range(old_boxes[b, 0], old_boxes[b, 1]):
+            base = np.uint64(r * W)  # unsigned: see _leg_pixels
+            for c in range(old_boxes[b, 2], old_boxes[b, 3]):
+                p = base + np.uint64(c)
+                color[p] = background[p]
+                inv_depth[p] = 0.0
+    _reset_rows_jit(color, background, inv_depth, old_rows, old_len, old_K)
+    n = segs.shape[0]
+    p0 = prev_boxes.shape[0]
+    boxes = np.empty((p0 + n + 1, 4), np.int64)
+    for b in range(p0):
+        for c in range(4):
+            boxes[b, c] = prev_boxes[b, c]
+    nb = p0
+    grid = np.empty(n + 1, np.int64)
+    H = np.int64(prm[12])
+    rows = np.empty(max(n, 1) * H, np.intp)
+    lens = np.empty(n, np.int64)
+    Ks = np.empty(n, np.int64)
+    n_rows, n_grids = 0, 0
+    stop, why = n, 0
+    i = start
+    while True:
+        if i == plate_pos:
+            if not _plate_draw_jit(
+                color, inv_depth, W, plate_box[2], plate_box[0], V, px, kinv, albedo, light, iz_abc
+            ):
+                stop, why = i, 2
+                break
+            for c in range(4):
+                boxes[nb, c] = plate_box[c]
+            grid[nb - p0] = -1
+            nb += 1
+        if i >= n:
+            break
+        status, row_start, K, r0, r1, c0, c1 = _draw_leg_jit(
+            color, inv_depth, segs[i, 0], segs[i, 1], prm, boxes[:nb]
+        )
+        if status == 2:
+            stop, why = i, 1
+            break
+        if status == 1:
+            boxes[nb, 0], boxes[nb, 1], boxes[nb, 2], boxes[nb, 3] = r0, r1, c0, c1
+            grid[nb - p0] = n_grids
+            nb += 1
+            m = row_start.shape[0]
+            for t in range(m):
+                rows[n_rows + t] = row_start[t]
+            lens[n_grids], Ks[n_grids] = m, K
+            n_rows += m
+            n_grids += 1
+        i += 1
+    return stop, why, boxes[p0:nb], grid[: nb - p0], rows[:n_rows], lens[:n_grids], Ks[:n_grids]
+
+
 _KERNELS: dict[str, Any] = {}
-# The compiled :func:`_span_rows` and :func:`_leg_pixels` as :func:`_draw_leg_compiled` calls them (set by
-# _kernel before it compiles that kernel).
+# The compiled :func:`_span_rows` and :func:`_leg_pixels` as :func:`_draw_leg_compiled` calls them, and
+# the compiled :func:`_draw_leg_compiled`, :func:`_plate_draw` and :func:`_reset_rows` as
+# :func:`_draw_frame_compiled` calls them (set by _kernel before it compiles that kernel).
 _span_rows_jit: Any = None
 _leg_pixels_jit: Any = None
+_draw_leg_jit: Any = None
+_plate_draw_jit: Any = None
+_reset_rows_jit: Any = None
 _WARM = False
 
 
@@ -1289,7 +1485,26 @@ def _warm_kernels() -> None:
     )
     prm = np.zeros(20)
     prm[0], prm[2], prm[4], prm[5], prm[8], prm[12], prm[13] = 0.01, 1.0, 1.0, 1.0, 1.0, 2.0, 2.0
-    _kernel("draw_leg")(color, np.zeros(4, f32), np.zeros(3), np.ones(3), prm, np.zeros((0, 4), np.int64))
+    no_box = np.zeros((0, 4), i64)
+    _kernel("frame")(
+        color,
+        np.zeros(4, f32),
+        np.zeros(4, f32),
+        *_NO_GRIDS,
+        no_box,
+        np.array([[[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]]),
+        prm,
+        no_box,
+        0,
+        -1,
+        np.zeros(4, i64),
+        square,
+        square[:, :2] * 4.0,
+        kinv,
+        np.ones((2, 2), f32),
+        1.0,
+        np.ones(3, f32),
+    )
     # OpenCV's first perspective warp in a process costs ≈ 5 ms (its set-up): here, not in a first frame.
     cv2.warpPerspective(
         np.ones((8, 8), f32), np.eye(3), (4, 4), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
@@ -1301,10 +1516,12 @@ def _kernel(name: str) -> Any:
     """The compiled kernel ``name``, compiled (or loaded from numba's on-disk cache) on first use.
 
     The 8 kernels: ``leg``: :func:`_leg_pixels`, ``span``: :func:`_span_rows`, ``plate``:
-    :func:`_plate_pixels`, ``reset``: :func:`_reset_rows`, ``draw_leg``: :func:`_draw_leg_compiled`,
+    :func:`_plate_pixels`, ``reset``: :func:`_reset_rows`, ``frame``: :func:`_draw_frame_compiled`,
     ``plate_draw``: :func:`_plate_draw`, ``expose``: :func:`_expose_drawn`, ``blur``:
-    :func:`_blur_box_kernel`; and the helpers they inline or call, :func:`_box_coverage_1`,
-    :func:`_plane_line_1`, :func:`_plate_lines_1`, :func:`_blur_row`, :func:`_blur5_expose_padded`. numba is imported
+    :func:`_blur_box_kernel`; and the helpers they inline or call, :func:`_draw_leg_compiled` (called
+    by ``frame``), :func:`_box_coverage_1`, :func:`_box_coverage_consts`, :func:`_box_coverage_pre`,
+    :func:`_plane_line_1`, :func:`_plate_lines_1`, :func:`_blur_row`, :func:`_blur5_expose_padded`,
+    :func:`_prefetch_span` and the intrinsic :func:`_prefetch`. numba is imported
     here (~0.4 s, only a rendered camera needs it); every one goes through
     :func:`jointfree.numba_kernels.njit_cached` (``cache=True``, and without the cache — one
     :class:`~jointfree.numba_kernels.NumbaCacheWarning` — when no cache directory is writable).
@@ -1321,13 +1538,16 @@ def _kernel(name: str) -> Any:
 
         from jointfree.numba_kernels import njit_cached
 
-        global _box_coverage_1
+        global _box_coverage_1, _box_coverage_consts, _box_coverage_pre
         if not isinstance(_box_coverage_1, numba.core.registry.CPUDispatcher):
             # The kernels call it: compiled too, and inlined (the kernels resolve it at compile time).
             _box_coverage_1 = njit_cached(inline="always", error_model="numpy")(_box_coverage_1)
+            _box_coverage_consts = njit_cached(inline="always", error_model="numpy")(_box_coverage_consts)
+            _box_coverage_pre = njit_cached(inline="always", error_model="numpy")(_box_coverage_pre)
         # error_model="numpy": no ZeroDivisionError check per division (every divisor here is bounded
         # away from 0), so the loops stay branch-free.
         global _plane_line_1, _span_rows_jit, _leg_pixels_jit, _plate_lines_1, _blur_row
+        global _draw_leg_jit, _plate_draw_jit, _reset_rows_jit
         if not isinstance(_plane_line_1, numba.core.registry.CPUDispatcher):
             _plane_line_1 = njit_cached(inline="always", error_model="numpy")(_plane_line_1)
         global _reflect_row
@@ -1338,21 +1558,29 @@ def _kernel(name: str) -> Any:
             _blur5_vertical = njit_cached(inline="always", error_model="numpy")(_blur5_vertical)
         if not isinstance(_blur_row, numba.core.registry.CPUDispatcher):
             _blur_row = njit_cached(inline="always", error_model="numpy")(_blur_row)
+        global _prefetch, _prefetch_span
+        if not isinstance(_prefetch_span, numba.core.registry.CPUDispatcher):
+            _prefetch = _prefetch_intrinsic()
+            _prefetch_span = njit_cached(inline="always", error_model="numpy")(_prefetch_span)
         global _blur5_expose_padded
         if not isinstance(_blur5_expose_padded, numba.core.registry.CPUDispatcher):
             _blur5_expose_padded = njit_cached(inline="always", error_model="numpy")(_blur5_expose_padded)
         if not isinstance(_plate_lines_1, numba.core.registry.CPUDispatcher):
             _plate_lines_1 = njit_cached(error_model="numpy")(_plate_lines_1)
-        if name == "draw_leg":
+        if name == "frame":
             # It calls these: compiled first (numba resolves a callee's global at compile time).
             _span_rows_jit = _kernel("span")
             _leg_pixels_jit = _kernel("leg")
+            if _draw_leg_jit is None:
+                _draw_leg_jit = njit_cached(error_model="numpy")(_draw_leg_compiled)
+            _plate_draw_jit = _kernel("plate_draw")
+            _reset_rows_jit = _kernel("reset")
         kernels: dict[str, Any] = {
             "leg": _leg_pixels,
             "span": _span_rows,
             "plate": _plate_pixels,
             "reset": _reset_rows,
-            "draw_leg": _draw_leg_compiled,
+            "frame": _draw_frame_compiled,
             "plate_draw": _plate_draw,
             "expose": _expose_drawn,
             "blur": _blur_box_kernel,
@@ -1360,6 +1588,25 @@ def _kernel(name: str) -> Any:
         fn = njit_cached(error_model="numpy")(kernels[name])
         _KERNELS[name] = fn
     return fn
+
+
+class _Plate(NamedTuple):
+    """The plate's set-up for a frame (:meth:`Renderer._plate_setup`), its composite's arguments.
+
+    Attributes:
+        box: (4,) int64 v0, v1, u0, u1 (inclusive). V: (m, 3) float64 the outline, camera frame, m; px:
+            (m, 2) float64 its image. albedo: (th, tw) float32 the warped print over the box, DN.
+        light: the shading factor (a float32 value). iz_abc: (3,) float32 and abc: float64 a, b, c of
+            1/z = a·u + b·v + c, image pixels.
+    """
+
+    box: np.ndarray
+    V: np.ndarray
+    px: np.ndarray
+    albedo: np.ndarray
+    light: float
+    iz_abc: np.ndarray
+    abc: tuple[float, float, float]
 
 
 class Renderer:
@@ -1487,6 +1734,16 @@ class Renderer:
         # How far the lens blur reaches past a drawn pixel, grown (see _draw_scene), px.
         self._reach = int(np.ceil(4.0 * sigma)) + 1 if sigma > 0 else 0
         self._leg_prm: np.ndarray | None = None  # the parameters of the compiled leg kernel, made once
+        # The frame kernel's leg grids of this frame ((row starts, rows per grid, width per grid) per
+        # call) and the indices in _touched of their boxes (see _draw_fast).
+        self._frame_grids: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._grid_boxes: list[int] = []
+        # The frame kernel's plate arguments when there is no plate (the types it is compiled for).
+        f32 = np.float32
+        self._no_plate = _Plate(
+            np.zeros(4, np.int64), np.zeros((3, 3)), np.zeros((3, 2)), np.zeros((1, 1), f32), 1.0,
+            np.zeros(3, f32), (0.0, 0.0, 0.0),
+        )  # fmt: skip
         self._cam_T_base_fixed: np.ndarray | None = None  # eye-to-hand: cam_T_base, made once
         _warm_kernels()
         pat = setup.pattern
@@ -1810,11 +2067,9 @@ class Renderer:
         leg_pixels(*args)
         return True
 
-    def _draw_leg_fast(
-        self, P0: np.ndarray, P1: np.ndarray, color: np.ndarray, inv_depth: np.ndarray
-    ) -> None:
-        """:meth:`_draw_leg` on an undistorted camera in one compiled call (:func:`_draw_leg_compiled`: its
-        set-up, the spans and the pixels), the general path only where an end hugs the near plane."""
+    def _leg_params(self) -> np.ndarray:
+        """The compiled leg kernel's parameters (20,) float64 (see :func:`_draw_leg_compiled`), made once;
+        the band's minimum slope read per frame (the tests change it)."""
         if self._leg_prm is None:
             o = self.options
             self._leg_prm = np.array(
@@ -1831,16 +2086,71 @@ class Renderer:
                     0.0,
                 ]
             )
-        self._leg_prm[19] = _BAND_MIN_SLOPE  # read per call: the tests change it
-        prev = self._touched_array()
-        status, row_start, K, r0, r1, c0, c1 = _kernel("draw_leg")(
-            color, inv_depth, P0, P1, self._leg_prm, prev
-        )
-        if status == 1:
-            self._touched.append((r0, r1, c0, c1))
-            self._grids[len(self._touched) - 1] = (row_start, K)  # the pixels drawn (see _restore)
-        elif status == 2:
-            self._draw_leg(P0, P1, color, inv_depth)
+        self._leg_prm[19] = _BAND_MIN_SLOPE
+        return self._leg_prm
+
+    def _draw_fast(
+        self,
+        seg: np.ndarray,
+        order: list[int],
+        cam_T_pattern: np.ndarray,
+        color: np.ndarray,
+        inv_depth: np.ndarray,
+    ) -> None:
+        """The frame on an undistorted camera, mostly in one compiled call (:func:`_draw_frame_compiled`):
+        the reset of what the last frame drew, then the legs ``seg`` (n, 2, 3) (camera frame) and the
+        plate (index −1) in ``order`` — the plate's print warped first (it reads no buffer) — with the
+        general paths, in the same order, where a leg hugs the near plane or the plate outline has a
+        sharp corner. Records the boxes in ``_touched`` and the leg grids in ``_frame_grids``."""
+        old_boxes = np.array(self._dirty, dtype=np.int64).reshape(-1, 4)
+        old_grids = self._dirty_grids
+        self._dirty = []
+        self._dirty_grids = _NO_GRIDS
+        legs = [i for i in order if i >= 0]
+        plate_pos = order.index(-1)  # the legs drawn before the plate
+        plate = self._draw_plate(cam_T_pattern, color, inv_depth, defer=True)
+        if plate is None:
+            plate_pos = -1
+            plate = self._no_plate
+        segs = seg[legs]  # (n, 2, 3) float64, C order: drawing order
+        prm = self._leg_params()
+        bg = self._background_raw.reshape(-1)
+        start = 0
+        while True:
+            stop, why, boxes, grid, rows, lens, Ks = _kernel("frame")(
+                color,
+                inv_depth,
+                bg,
+                *old_grids,
+                old_boxes,
+                segs,
+                prm,
+                self._touched_array(),
+                start,
+                plate_pos,
+                plate.box,
+                plate.V,
+                plate.px,
+                self._k_inv_arr,
+                plate.albedo,
+                plate.light,
+                plate.iz_abc,
+            )
+            old_grids, old_boxes = _NO_GRIDS, old_boxes[:0]  # reset once
+            n0 = len(self._touched)
+            self._touched.extend(boxes.tolist())
+            if len(lens):
+                self._frame_grids.append((rows, lens, Ks))
+                self._grid_boxes.extend(n0 + j for j, g in enumerate(grid.tolist()) if g >= 0)
+            if why == 0:
+                return
+            if why == 1:  # an end hugs the near plane: the general path
+                self._draw_leg(segs[stop, 0], segs[stop, 1], color, inv_depth)
+                start = stop + 1
+            else:  # a sharp corner: the dense outline coverage
+                self._touched.append(tuple(plate.box.tolist()))
+                self._draw_plate_prepared(plate, color, inv_depth, banded=False)
+                plate_pos, start = -1, stop
 
     def _touched_array(self) -> np.ndarray:
         """The boxes drawn so far in this frame (``_touched``) as an (m, 4) int64 C-contiguous array — a
@@ -2040,22 +2350,18 @@ class Renderer:
             self._tex_cache[key] = tex
         return tex, k
 
-    def _draw_plate_undistorted(
-        self,
-        Rm: np.ndarray,
-        O: np.ndarray,
-        V: np.ndarray,
-        color: np.ndarray,
-        inv_depth: np.ndarray,
-        NO: float | None = None,
-    ) -> None:
-        """The plate on an undistorted camera, dense over its bounding box: the coverage of its outline
-        from the signed distance to its nearest edge (affine per edge), the print by one
-        ``cv2.warpPerspective`` of the cached prefiltered texture (the plane → image map is a
-        homography), the exact depth of the plane (1/z affine in the pixel). ``V`` (m, 3): the outline
-        in the camera frame; ``NO``: N·O (the plate normal's dot product with its origin), when the
-        caller has it. (``cv2.fillConvexPoly`` with LINE_AA was tried for the outline: it grows
-        the polygon by about half a pixel, 45 DN steps along the outline against the exact path.)"""
+    def _plate_setup(
+        self, Rm: np.ndarray, O: np.ndarray, V: np.ndarray, NO: float | None = None
+    ) -> _Plate | None:
+        """The plate on an undistorted camera, dense over its bounding box, up to its composite (which
+        :meth:`_draw_plate_prepared` does; nothing here reads or writes a buffer): its box, the print by
+        one ``cv2.warpPerspective`` of the cached prefiltered texture (the plane → image map is a
+        homography), its shading, the exact depth of the plane (1/z affine in the pixel); the coverage
+        of its outline (from the signed distance to its nearest edge, affine per edge) is the
+        composite's. ``V`` (m, 3): the outline in the camera frame; ``NO``: N·O (the plate normal's dot
+        product with its origin), when the caller has it. None: the box is outside the image.
+        (``cv2.fillConvexPoly`` with LINE_AA was tried for the outline: it grows the polygon by about
+        half a pixel, 45 DN steps along the outline against the exact path.)"""
         H, W = self.shape
         h = V @ self.model.K.T  # the pinhole projection (all z > 0: checked by the caller)
         px = h[:, :2] / h[:, 2:]
@@ -2068,9 +2374,8 @@ class Renderer:
         v0 = max(math.floor(lo_v) - 1, 0)
         v1 = min(math.ceil(hi_v) + 1, H - 1)
         if u1 < u0 or v1 < v0:
-            return
+            return None
         tw, th = u1 - u0 + 1, v1 - v0 + 1
-        self._touched.append((v0, v1, u0, u1))
         N = Rm[:, 2]
         if NO is None:
             NO = float(N @ O)
@@ -2123,17 +2428,34 @@ class Renderer:
         light = float(ndl * np.float32(1.0 - amb) + np.float32(amb))
         # 1/z = N·r / N·O, affine in the pixel.
         a, b, c = self._affine_px(N, 1.0 / NO)
-        if not self._reference_kernels:
-            # The edge lines, the coverage and the composite in one compiled pass (no band, no fill:
-            # see _plate_draw); a sharp corner takes the dense path below.
-            iz_abc = np.array([a, b, c], dtype=np.float32)
-            if _kernel("plate_draw")(
+        box = np.array([v0, v1, u0, u1], dtype=np.int64)
+        return _Plate(box, V, px, albedo, light, np.array([a, b, c], dtype=np.float32), (a, b, c))
+
+    def _draw_plate_prepared(
+        self, plate: _Plate, color: np.ndarray, inv_depth: np.ndarray, banded: bool = True
+    ) -> None:
+        """The composite of the plate set up by :meth:`_plate_setup` (its box already in ``_touched``):
+        compiled, the edge lines, the outline's coverage and the composite in one pass
+        (:func:`_plate_draw`; ``banded`` False: known to fail, a sharp corner), else the dense
+        coverage (:meth:`_plate_coverage`) and the compiled composite; the numpy/OpenCV path for the
+        reference renderer."""
+        H, W = self.shape
+        v0, v1, u0, u1 = (int(x) for x in plate.box)
+        V, px, albedo, light, iz_abc = plate.V, plate.px, plate.albedo, plate.light, plate.iz_abc
+        a, b, c = plate.abc
+        # The edge lines, the coverage and the composite in one compiled pass (no band, no fill: see
+        # _plate_draw); a sharp corner takes the dense path below.
+        if (
+            not self._reference_kernels
+            and banded
+            and _kernel("plate_draw")(
                 color, inv_depth, W, u0, v0, V, px, self._k_inv_arr, albedo, light, iz_abc
-            ):
-                return
+            )
+        ):
+            return
+        th, tw = albedo.shape
         cov = self._plate_coverage(V, px, u0, v0, th, tw)
         if not self._reference_kernels:
-            iz_abc = np.array([a, b, c], dtype=np.float32)
             _kernel("plate")(color, inv_depth, W, u0, v0, cov, albedo, light, iz_abc)
             return
         ct = color.reshape(H, W)[v0 : v1 + 1, u0 : u1 + 1]
@@ -2217,17 +2539,26 @@ class Renderer:
                 sharp = True  # a corner narrower than 30°, or a degenerate edge
         return lines, sharp
 
-    def _draw_plate(self, cam_T_pattern: np.ndarray, color: np.ndarray, inv_depth: np.ndarray) -> None:
+    def _draw_plate(
+        self, cam_T_pattern: np.ndarray, color: np.ndarray, inv_depth: np.ndarray, defer: bool = False
+    ) -> _Plate | None:
+        """The plate at ``cam_T_pattern``; ``defer``: set up only (:meth:`_plate_setup`, its box not
+        recorded), for the frame kernel to draw → its set-up, or None (nothing to draw, or drawn)."""
         Rm, O = cam_T_pattern[:3, :3], cam_T_pattern[:3, 3]
         N = Rm[:, 2]  # plate normal (into the plate, away from the printed face)
         NO = float(N @ O)
         if NO <= 0:
-            return  # seen from behind or edge-on
+            return None  # seen from behind or edge-on
         V = self._outline3 @ Rm.T + O  # (m, 3) camera frame
         if min(V[:, 2].tolist()) <= 1e-3:  # (np.any's Python-level set-up costs µs)
-            return
+            return None
         # A lens with distortion renders on its undistorted canvas (see _make_canvas): never here.
-        self._draw_plate_undistorted(Rm, O, V, color, inv_depth, NO)
+        plate = self._plate_setup(Rm, O, V, NO)
+        if plate is None or defer:
+            return plate
+        self._touched.append(tuple(plate.box.tolist()))
+        self._draw_plate_prepared(plate, color, inv_depth)
+        return None
 
     def _draw_occluder(
         self, P0: np.ndarray, P1: np.ndarray, fraction: float, color: np.ndarray, inv_depth: np.ndarray
@@ -2430,12 +2761,20 @@ class Renderer:
             return img, (r0, r1, c0, c1)
         # The drawing buffer and the z-buffer persist between frames: only what the last frame drew is
         # reset — the boxes of its plate, cards and general-path legs, the grids of its fast-path legs
-        # (every write lies in one of them).
-        img = self._restore(depth=True)
+        # (every write lies in one of them); by the frame kernel on the fast path (see _draw_fast).
+        fast = not self._reference_kernels and not self.model.has_distortion
+        if fast:
+            if self._radiance is None:
+                self._radiance = self._background_raw.copy()
+            img = self._radiance
+        else:
+            img = self._restore(depth=True)
         color = img.reshape(-1)
         inv_depth = self._inv_depth
         self._touched = []
         self._grids = {}
+        self._frame_grids = []
+        self._grid_boxes = []
         if self.setup.mount == "eye_to_hand":
             # A fixed camera: its pose in the base frame once (setup.cam_T_base's value, every frame).
             if self._cam_T_base_fixed is None:
@@ -2452,35 +2791,54 @@ class Renderer:
             ((z0 + z1) / 2.0, i) for i, (z0, z1) in enumerate(seg[:, :, 2].tolist())
         ]
         items.append((float(cam_T_pattern[2, 3]), -1))
-        fast_legs = not self._reference_kernels and not self.model.has_distortion
-        for _, i in sorted(items, reverse=True):
-            if i < 0:
-                self._draw_plate(cam_T_pattern, color, inv_depth)
-            elif fast_legs:
-                self._draw_leg_fast(seg[i, 0], seg[i, 1], color, inv_depth)
-            else:
-                self._draw_leg(seg[i, 0], seg[i, 1], color, inv_depth)
+        order = [i for _, i in sorted(items, reverse=True)]
+        if fast:
+            self._draw_fast(seg, order, cam_T_pattern, color, inv_depth)
+        else:
+            for i in order:
+                if i < 0:
+                    self._draw_plate(cam_T_pattern, color, inv_depth)
+                else:
+                    self._draw_leg(seg[i, 0], seg[i, 1], color, inv_depth)
         for i, frac in (occluded_legs or {}).items():
             if 0 <= i < len(seg) and frac > 0:
                 self._draw_occluder(seg[i, 0], seg[i, 1], min(float(frac), 1.2), color, inv_depth)
-        self._dirty = [
-            (r0, r1 + 1, c0, c1 + 1)
-            for i, (r0, r1, c0, c1) in enumerate(self._touched)
-            if i not in self._grids
-        ]
-        if self._grids:
-            grids = list(self._grids.values())
-            self._dirty_grids = (
-                np.concatenate([rs for rs, _ in grids]),
-                np.array([len(rs) for rs, _ in grids], dtype=np.int64),
-                np.array([K for _, K in grids], dtype=np.int64),
-            )
+        self._record_dirty()
         if not self._touched:
             return img, None
         rows_0, rows_1, cols_0, cols_1 = zip(*self._touched)  # Python ints: no array for 7 boxes
         r0, r1 = max(int(min(rows_0)) - reach, 0), min(int(max(rows_1)) + reach + 1, H)
         c0, c1 = max(int(min(cols_0)) - reach, 0), min(int(max(cols_1)) + reach + 1, W)
         return img, (r0, r1, c0, c1)
+
+    def _record_dirty(self) -> None:
+        """What this frame drew, for the next frame's reset and this frame's exposure: ``_dirty`` the
+        boxes (half-open) of the plate, the cards and the general-path legs, ``_dirty_grids`` the
+        fast-path legs' grids (those of the frame kernel, then of the per-leg path)."""
+        grid_boxes = set(self._grid_boxes) | self._grids.keys() if self._grids else self._grid_boxes
+        self._dirty = [
+            (r0, r1 + 1, c0, c1 + 1)
+            for i, (r0, r1, c0, c1) in enumerate(self._touched)
+            if i not in grid_boxes
+        ]
+        parts = list(self._frame_grids)
+        if self._grids:
+            grids = list(self._grids.values())
+            parts.append(
+                (
+                    np.concatenate([rs for rs, _ in grids]),
+                    np.array([len(rs) for rs, _ in grids], dtype=np.int64),
+                    np.array([K for _, K in grids], dtype=np.int64),
+                )
+            )
+        if len(parts) == 1:
+            self._dirty_grids = parts[0]
+        elif parts:
+            self._dirty_grids = (
+                np.concatenate([p[0] for p in parts]),
+                np.concatenate([p[1] for p in parts]),
+                np.concatenate([p[2] for p in parts]),
+            )
 
     def render_radiance(
         self,
