@@ -854,7 +854,9 @@ class RenderedLegVision:
         from jointfree.numba_kernels import as_f64
 
         self._as_f64 = as_f64
-        self.last_result: Any = None  # the last frame's EdgeTrackResult (leg checks applied), for logs
+        # last_result (a property): the last frame's EdgeTrackResult, or what makes it when read.
+        self._pending_result: Any = None
+        self._last_result: Any = None
         # A distance-leg robot's per-frame geometry (leg segments, camera and plate transforms, the
         # plate's hull) is one compiled call with numpy's arithmetic (edge_tracker.leg_frame_geometry):
         # its arguments, once. Other robots (their own leg_segments) keep _segments_and_plate.
@@ -875,6 +877,14 @@ class RenderedLegVision:
                     plate_hull_order(self.plate_pattern),
                 ),
             )
+        # What leg_frame_geometry calls, with its arguments, once (its wrapper cost ~4 µs a frame).
+        from jointfree.vision.edge_tracker import _cv2_hull_sign, _FrameLegFrame, _kernel, _polygon_arrays
+
+        self._polygon_arrays = _polygon_arrays
+        self._frame_type = _FrameLegFrame  # what track_leg_frame returns
+        self._geometry_call: tuple[Any, tuple[Any, ...]] | None = None
+        if self._geometry is not None:
+            self._geometry_call = (_kernel("frame_geometry"), (*self._geometry[1], _cv2_hull_sign()))
 
     def _model_edges(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Model limb normals (n, 2, 3), their normalized image extents (n, 2, 2, 2) and the leg axis
@@ -926,28 +936,51 @@ class RenderedLegVision:
         plate_cam = self.plate_pattern @ cam_T_pattern[:3, :3].T + cam_T_pattern[:3, 3]
         return seg_cam, plate_cam
 
+    @property
+    def last_result(self) -> Any:
+        """The last frame's EdgeTrackResult (leg checks applied), for logs; None before the first.
+        After a frame of the one compiled call it is made when first read (views of that frame's own
+        outputs, which nothing writes again: the same object and values whenever it is read)."""
+        pending = self._pending_result
+        if pending is not None:  # the LegFrame of the last frame
+            self._last_result = pending.result
+            self._pending_result = None
+        return self._last_result
+
+    @last_result.setter
+    def last_result(self, value: Any) -> None:
+        self._pending_result = None
+        self._last_result = value
+
     def __call__(self, frame: Any) -> Any:
-        leg_lines, measurable_edges, predict_edges, Measurement = self._per_frame_functions
-        if frame.image is None:
+        # (Every name and attribute read here is paid each frame, on a cold interpreter after the
+        # compiled call: the one-call path reads only what it needs.)
+        image = frame.image
+        if image is None:
             from jointfree.errors import CameraError
 
             raise CameraError("the camera delivered a frame without an image")
-        law = self.law_ref[0] if self.law_ref else None
-        T_est = getattr(law, "_T_est", None)
-        T = T_est if T_est is not None else self.T_guess
-        n = self.robot.n_legs
+        law_ref = self.law_ref
+        T = getattr(law_ref[0], "_T_est", None) if law_ref else None
+        if T is None:
+            T = self.T_guess
         tracker = self.tracker
-        if tracker.frame_kernel_applies(frame.image):
+        one_call = tracker.frame_kernel_applies(image)
+        if one_call:
             # The whole frame in one compiled call (prediction, visibility, tracking, leg checks,
             # features) unless an edge is to be re-acquired (then the prediction only: below).
             occluders = None
-            if self._geometry is not None:
-                geometry, args = self._geometry
-                seg_cam, plate_cam, occluders = geometry(T, *args)
+            if self._geometry_call is not None:
+                # leg_frame_geometry (self._geometry), its kernel and constants taken once.
+                geometry_kernel, geometry_args = self._geometry_call
+                seg_cam, plate_cam, hulls, starts, planes, ok = geometry_kernel(
+                    self._as_f64(T), *geometry_args
+                )
+                occluders = (hulls, starts, planes) if ok else self._polygon_arrays([plate_cam])
             else:
                 seg_cam, plate_cam = self._segments_and_plate(T)
             lf = tracker.track_leg_frame(
-                frame.image,
+                image,
                 seg_cam,
                 self.radius_m,
                 [plate_cam],
@@ -956,11 +989,31 @@ class RenderedLegVision:
                 self.legs.lonely_jump_px,
                 occluders,
             )
-            if lf.result is not None:
+            if type(lf) is self._frame_type:
+                # Its outputs themselves: only the views the Measurement needs; the result object
+                # (lf.result) made when last_result is read.
+                status, _, layout, out_f, out_b, _ = lf._outputs
+                if status == 0:
+                    edges, valid, u, h, self.last = layout.features(out_f, out_b)
+                    self.last_valid = valid
+                    self._pending_result = lf
+                    return self._per_frame_functions[3](  # Measurement
+                        timestamp_s=frame.timestamp_s,
+                        edges=edges,
+                        edge_valid=valid,
+                        directions=u,
+                        moments=h,
+                        quality={
+                            "edges_valid": float(np.count_nonzero(valid)),
+                            "edges_total": float(valid.size),
+                        },
+                    )
+                pred, extents, fresh, mask = layout.prediction(out_f, out_b)
+            elif lf.result is not None:  # another LegFrame (e.g. a stand-in's): its fields
                 assert lf.next_prediction is not None
-                valid = lf.result.valid.reshape(n, 2)
+                valid = lf.result.valid.reshape(self.robot.n_legs, 2)
                 self.last, self.last_valid, self.last_result = lf.next_prediction, valid, lf.result
-                return Measurement(
+                return self._per_frame_functions[3](  # Measurement
                     timestamp_s=frame.timestamp_s,
                     edges=lf.edges,
                     edge_valid=valid,
@@ -968,10 +1021,13 @@ class RenderedLegVision:
                     moments=lf.moments,
                     quality={"edges_valid": float(np.count_nonzero(valid)), "edges_total": float(valid.size)},
                 )
-            pred, extents, fresh, mask = lf.predicted, lf.extents, lf.fresh, lf.site_mask
+            else:
+                pred, extents, fresh, mask = lf.predicted, lf.extents, lf.fresh, lf.site_mask
             flat_pred = pred.reshape(-1, 3)
             flat_ext = extents.reshape(-1, 2, 2)
-        else:
+        leg_lines, measurable_edges, predict_edges, Measurement = self._per_frame_functions
+        n = self.robot.n_legs
+        if not one_call:
             model_n, extents, seg_cam = self._model_edges(T)
             if self.last is not None and self.last_valid is not None:
                 # The last measurement (oriented like the model) where valid, the model elsewhere.

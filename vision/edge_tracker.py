@@ -239,6 +239,71 @@ class LegFrame:
     next_prediction: np.ndarray | None = None
 
 
+class _FrameLegFrame(LegFrame):
+    """The LegFrame of :meth:`EdgeTracker.track_leg_frame`: its fields, views of the frame's own outputs
+    (fresh arrays nothing writes again), are made when one is first read, and then behave as the plain
+    fields do (the same objects at every read; settable). The loop's vision reads none of them — it
+    takes ``_outputs`` (status, params, layout, out_f, out_b, out_i) and makes only the views its
+    Measurement needs (measured: the Python after the compiled call 40 → 24 µs a frame)."""
+
+    def __init__(  # not the dataclass's: the fields are made by _made()
+        self,
+        status: int,
+        params: EdgeTrackerParams,
+        layout: _FrameLayout,
+        out_f: np.ndarray,
+        out_b: np.ndarray,
+        out_i: np.ndarray,
+    ) -> None:
+        self._outputs = (status, params, layout, out_f, out_b, out_i)
+        self._fields: dict[str, Any] | None = None
+
+    def _made(self) -> dict[str, Any]:
+        """The fields, made on the first call: the prediction always, the rest when tracked."""
+        fields = self._fields
+        if fields is None:
+            status, p, lay, out_f, out_b, out_i = self._outputs
+            pred, ext, fresh, mask = lay.prediction(out_f, out_b)
+            fields = {"predicted": pred, "extents": ext, "fresh": fresh, "site_mask": mask}
+            fields.update(result=None, edges=None, directions=None, moments=None, next_prediction=None)
+            if status == 0:
+                edges, _, u, h, next_prediction = lay.features(out_f, out_b)
+                fields.update(
+                    result=lay.result(p, out_f, out_b, out_i),
+                    edges=edges,
+                    directions=u,
+                    moments=h,
+                    next_prediction=next_prediction,
+                )
+            self._fields = fields
+        return fields
+
+
+def _made_field(name: str) -> property:
+    def get(self: _FrameLegFrame) -> Any:
+        return self._made()[name]
+
+    def put(self: _FrameLegFrame, value: Any) -> None:
+        self._made()[name] = value
+
+    return property(get, put, doc=f"LegFrame.{name}, made when first read.")
+
+
+for _name in (
+    "predicted",
+    "extents",
+    "fresh",
+    "site_mask",
+    "result",
+    "edges",
+    "directions",
+    "moments",
+    "next_prediction",
+):
+    setattr(_FrameLegFrame, _name, _made_field(_name))
+del _name
+
+
 class _FrameLayout:
     """Where ``edge_kernels.loop_frame`` writes each result in its float64, bool and int64 outputs
     (slices, in the kernel's order), for n legs and K sites per edge."""
@@ -271,6 +336,59 @@ class _FrameLayout:
         self.f, self.size_f = self._slices(sizes_f)
         self.b, self.size_b = self._slices(sizes_b)
         self.i, self.size_i = self._slices(sizes_i)
+        # Per-frame constants of EdgeTracker._run_leg_frame: sizes, shapes, the flag's index.
+        self.m, self.M, self.mK, self.m1 = m, M, (m, K), (m,)
+        self.chose = self.i["chose"].start
+
+    def prediction(
+        self, out_f: np.ndarray, out_b: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Views of one frame's outputs: predicted (n, 2, 3), extents (n, 2, 2, 2), fresh (n, 2),
+        site_mask (m, K) (:class:`LegFrame`)."""
+        n, f, b = self.n, self.f, self.b
+        return (
+            out_f[f["pred"]].reshape(n, 2, 3),
+            out_f[f["ext"]].reshape(n, 2, 2, 2),
+            out_b[b["fresh"]].reshape(n, 2),
+            out_b[b["mask"]].reshape(self.m, self.K),
+        )
+
+    def features(
+        self, out_f: np.ndarray, out_b: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Views of one tracked frame's outputs: the Measurement's edges (n, 2, 3), edge_valid (n, 2),
+        directions (n, 3), moments (n, 3), and the next prediction (n, 2, 3)."""
+        n, f = self.n, self.f
+        return (
+            out_f[f["edges"]].reshape(n, 2, 3),
+            out_b[self.b["valid"]].reshape(n, 2),
+            out_f[f["u"]].reshape(n, 3),
+            out_f[f["h"]].reshape(n, 3),
+            out_f[f["next"]].reshape(n, 2, 3),
+        )
+
+    def result(
+        self, p: EdgeTrackerParams, out_f: np.ndarray, out_b: np.ndarray, out_i: np.ndarray
+    ) -> _FrameTrackResult:
+        """One tracked frame's EdgeTrackResult (views of its outputs; reasons worded when read,
+        tuning ``p``)."""
+        f, b, i = self.f, self.b, self.i
+        m, K = self.m, self.K
+        res = _FrameTrackResult(
+            normals=out_f[f["normals"]].reshape(m, 3),
+            valid=out_b[b["valid"]],
+            n_sites=out_i[i["n_sites"]],
+            n_inliers=out_i[i["n_in"]],
+            inlier_ratio=out_f[f["ratio"]],
+            residual_px=out_f[f["residual_px"]],
+            jump_px=out_f[f["jump"]],
+            reason=[],
+            inlier_mask=out_b[b["inlier"]].reshape(m, K, 1),
+            candidates_px=out_f[f["cand_px"]].reshape(m, K, 1, 2),
+        )
+        # The reasons, from this frame's own arrays (fresh outputs, never written again), when read.
+        res._reason_args = (p, self, out_f, out_b, out_i)
+        return res
 
     @staticmethod
     def _slices(sizes: list[tuple[str, int]]) -> tuple[dict[str, slice], int]:
@@ -387,6 +505,8 @@ def _kernel(name: str) -> Any:
     return getattr(_kernels(), name)
 
 
+_I64_CHAR = np.dtype(np.int64).char  # the kernels' int64 arrays ("l" on Linux)
+
 #: how many :meth:`EdgeTracker._draws` calls' worth of fresh draws one generator call makes
 _DRAW_BATCH = 8
 
@@ -458,7 +578,10 @@ class EdgeTracker:
         self._limits_of: tuple[EdgeTrackerParams, np.ndarray] | None = None  # (params, their limits)
         self._sites_memo: tuple[Any, tuple[np.ndarray, ...]] | None = None  # see :meth:`_sites`
         self._frame_layout: _FrameLayout | None = None  # see :meth:`track_leg_frame`
-        self._drawn_back: np.ndarray | None = None  # draws taken and given back (see :meth:`_draws`)
+        self._loop_frame_kernel: Any = None  # edge_kernels.loop_frame, once it is first used
+        # Draws made and not yet used: _draw_buf from _draw_at on (see :meth:`_draws`).
+        self._draw_buf: np.ndarray | None = None
+        self._draw_at = 0
 
     def _set_steps(self, search_px: int) -> None:
         h = self.params.step_px
@@ -587,20 +710,25 @@ class EdgeTracker:
         handed back by :meth:`_give_back` first, then fresh ones — the same stream either way
         (``Generator.random`` draws one double after another). Fresh ones are drawn
         :data:`_DRAW_BATCH` calls' worth at a time (one generator call instead of eight: ~3 µs a frame
-        of the loop's vision); those not yet used wait with the ones given back."""
+        of the loop's vision); those not yet used wait in ``_draw_buf`` from ``_draw_at`` on (a moving
+        index: slicing the rest off every call cost ~1 µs more). The arrays returned are views of a
+        buffer never written again (a new one is made when it runs out)."""
         need = m * cols
-        back = self._drawn_back
-        if back is None or back.size < need:
+        buf, at = self._draw_buf, self._draw_at
+        if buf is None or buf.size - at < need:
             fresh = self._rng.random(need * _DRAW_BATCH)
-            back = fresh if back is None else np.concatenate([back, fresh])
-        self._drawn_back = back[need:] if back.size > need else None
-        return back[:need].reshape(m, cols)
+            buf = fresh if buf is None or at >= buf.size else np.concatenate([buf[at:], fresh])
+            self._draw_buf, at = buf, 0
+        self._draw_at = at + need
+        return buf[at : at + need].reshape(m, cols)
 
     def _give_back(self, drawn: np.ndarray) -> None:
         """Return unused draws of :meth:`_draws` (the last ones taken): the next call takes them."""
-        back = self._drawn_back
         flat = drawn.reshape(-1)
-        self._drawn_back = flat if back is None else np.concatenate([flat, back])
+        buf, at = self._draw_buf, self._draw_at
+        rest = buf[at:] if buf is not None and at < buf.size else None
+        self._draw_buf = flat.copy() if rest is None else np.concatenate([flat, rest])
+        self._draw_at = 0
 
     def _kernels_apply(self) -> bool:
         """Whether :meth:`track` runs the compiled kernels: the default tuning (one candidate per
@@ -1190,32 +1318,65 @@ class EdgeTracker:
 
         Only for a camera without distortion and the default search (see :meth:`_kernels_apply`) on
         a C-contiguous uint8 image of the camera's size: :meth:`frame_kernel_applies`."""
+        hulls_starts_planes = occluder_arrays or _polygon_arrays(occluders_cam)
+        status, lay, out_f, out_b, out_i = self._run_leg_frame(
+            image, segments_cam, radius_m, last, last_valid, lonely_jump_px, hulls_starts_planes
+        )
+        # Its fields are made when first read (the loop's vision reads the outputs themselves).
+        return _FrameLegFrame(status, self.params, lay, out_f, out_b, out_i)
+
+    def _run_leg_frame(
+        self,
+        image: np.ndarray,
+        segments_cam: Any,
+        radius_m: Any,
+        last: np.ndarray | None,
+        last_valid: np.ndarray | None,
+        lonely_jump_px: float,
+        occluder_arrays: tuple[np.ndarray, np.ndarray, np.ndarray],
+    ) -> tuple[int, _FrameLayout, np.ndarray, np.ndarray, np.ndarray]:
+        """The compiled call of :meth:`track_leg_frame` (arguments as there; ``occluder_arrays`` as
+        :func:`_polygon_arrays` makes them) and the state it learns: (status, layout, out_f, out_b,
+        out_i) — this frame's own fresh outputs (never written again), read through the layout's
+        :meth:`_FrameLayout.prediction`, :meth:`~_FrameLayout.features` and
+        :meth:`~_FrameLayout.result`. status 0: tracked (the polarities, blurs and frame count are
+        updated); otherwise only the prediction was made and the RANSAC draws are given back."""
         segments_cam = as_f64(segments_cam).reshape(-1, 2, 3)
         n = segments_cam.shape[0]
         radius_m = _radii(radius_m, n)
         p = self.params
         K = p.sites_per_edge
-        m = 2 * n
         lay = self._frame_layout
         if lay is None or lay.n != n or lay.K != K:
             lay = self._frame_layout = _FrameLayout(n, K)
+        m = lay.m
         has_last = last is not None and last_valid is not None
-        if self._polarity is None or self._polarity.shape != (m, K) or not p.learn_polarity:
-            self._polarity = np.zeros((m, K))
+        polarity = self._polarity
+        if polarity is None or polarity.shape != lay.mK or not p.learn_polarity:
+            polarity = self._polarity = np.zeros((m, K))
         chosen = self._blur_edge
-        fresh_blur = chosen is None or chosen.shape != (m,)
-        chosen_arr = np.full(m, -1, np.int64) if fresh_blur else np.asarray(chosen, dtype=np.int64)
+        fresh_blur = chosen is None or chosen.shape != lay.m1
+        chosen_arr: np.ndarray
+        if chosen is None or fresh_blur:
+            chosen_arr = np.full(m, -1, np.int64)
+        elif chosen.dtype.char == _I64_CHAR:  # most frames: the last frame's own int64 output
+            chosen_arr = chosen  # (np.asarray(…, dtype) would cost ~1 µs a frame to say so)
+        else:
+            chosen_arr = np.asarray(chosen, dtype=np.int64)
         # The RANSAC draws of this frame, as track() would draw them; given back when the frame is
         # left to track()/reacquire(), which then draw them.
         rand = self._draws(m, 2 * p.ransac_hypotheses)
-        hulls, starts, planes = occluder_arrays or _polygon_arrays(occluders_cam)
+        hulls, starts, planes = occluder_arrays
         out_f = np.empty(lay.size_f)
         out_b = np.empty(lay.size_b, np.bool_)
         out_i = np.empty(lay.size_i, np.int64)
         iprm = self._frame_iprm
-        self._frame_fprm[9] = float(lonely_jump_px)
+        self._frame_fprm[9] = lonely_jump_px
         iprm[6] = 1 if (fresh_blur or self._blur_age >= _BLUR_REFRESH) else 0
-        status = _kernel("loop_frame")(  # positional, in the kernel's order (see _track_kernels)
+        kernel = self._loop_frame_kernel
+        if kernel is None:
+            kernel = self._loop_frame_kernel = _kernel("loop_frame")
+        status: int = kernel(  # positional, in the kernel's order (see _track_kernels)
             image,
             segments_cam,
             radius_m,
@@ -1235,53 +1396,24 @@ class EdgeTracker:
             _OFFS32,
             self._step_UT_kernel,
             self._grid,
-            as_f64(self._polarity).reshape(m * K),
+            as_f64(polarity).reshape(lay.M),
             chosen_arr,
             rand,
             out_f,
             out_b,
             out_i,
         )
-        f, b, i = lay.f, lay.b, lay.i
-        pred = out_f[f["pred"]].reshape(n, 2, 3)
-        ext = out_f[f["ext"]].reshape(n, 2, 2, 2)
-        fresh = out_b[b["fresh"]].reshape(n, 2)
-        mask = out_b[b["mask"]].reshape(m, K)
         if status != 0:
             self._give_back(rand)
-            return LegFrame(pred, ext, fresh, mask)
+            return status, lay, out_f, out_b, out_i
         self._frame += 1
-        if out_i[i["chose"]][0]:
-            self._blur_edge, self._blur_age = out_i[i["b_edge"]], 0
+        if out_i[lay.chose]:
+            self._blur_edge, self._blur_age = out_i[lay.i["b_edge"]], 0
         else:
             self._blur_age += 1
         if p.learn_polarity:
-            self._polarity = out_f[f["polarity"]].reshape(m, K)
-        res = _FrameTrackResult(
-            normals=out_f[f["normals"]].reshape(m, 3),
-            valid=out_b[b["valid"]],
-            n_sites=out_i[i["n_sites"]],
-            n_inliers=out_i[i["n_in"]],
-            inlier_ratio=out_f[f["ratio"]],
-            residual_px=out_f[f["residual_px"]],
-            jump_px=out_f[f["jump"]],
-            reason=[],
-            inlier_mask=out_b[b["inlier"]].reshape(m, K, 1),
-            candidates_px=out_f[f["cand_px"]].reshape(m, K, 1, 2),
-        )
-        # The reasons, from this frame's own arrays (fresh outputs, never written again), when read.
-        res._reason_args = (p, lay, out_f, out_b, out_i)
-        return LegFrame(
-            pred,
-            ext,
-            fresh,
-            mask,
-            result=res,
-            edges=out_f[f["edges"]].reshape(n, 2, 3),
-            directions=out_f[f["u"]].reshape(n, 3),
-            moments=out_f[f["h"]].reshape(n, 3),
-            next_prediction=out_f[f["next"]].reshape(n, 2, 3),
-        )
+            self._polarity = out_f[lay.f["polarity"]].reshape(m, K)
+        return status, lay, out_f, out_b, out_i
 
     def frame_kernel_applies(self, image: Any) -> bool:
         """Whether :meth:`track_leg_frame` can track ``image``: the compiled path (:meth:`_kernels_apply`)
@@ -1289,7 +1421,7 @@ class EdgeTracker:
         cam = self.camera
         return (
             type(image) is np.ndarray
-            and image.dtype == np.uint8
+            and image.dtype.char == "B"  # uint8 (a char compare: ``== np.uint8`` costs ~0.3 µs a frame)
             and image.shape == (cam.height, cam.width)
             and image.flags.carray
             and self._kernels_apply()
