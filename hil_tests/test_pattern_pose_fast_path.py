@@ -417,3 +417,28 @@ def test_the_prediction_kernel_equals_the_numpy_lines() -> None:
         np.empty((5, 2), np.float32),
     )
     assert kernel(*args)[2] == pattern_pose._NOT_FINITE
+
+
+def test_a_read_only_or_strided_frame_is_tracked_alike_without_a_second_compile(hexapod_frames) -> None:  # type: ignore[no-untyped-def]
+    """Frames from np.frombuffer (read-only) or a crop's view (strided) are copied once, not compiled for:
+    the tracker's kernels keep one signature each and find the same corners."""
+    _camera, pattern, frames = hexapod_frames
+    plain, odd = ChessboardTracker(pattern.cols, pattern.rows), ChessboardTracker(pattern.cols, pattern.rows)
+    for k, (img, t) in enumerate(frames[:6]):
+        want = plain.detect(img, t)
+        if k % 2:
+            other = np.frombuffer(img.tobytes(), np.uint8).reshape(img.shape)  # read-only
+            assert not other.flags.writeable
+        else:
+            wide = np.zeros((img.shape[0], 2 * img.shape[1]), np.uint8)
+            wide[:, ::2] = img
+            other = wide[:, ::2]  # a strided view
+            assert not other.flags.c_contiguous
+        got = odd.detect(other, t)
+        assert (want is None) == (got is None)
+        if want is not None:
+            assert np.array_equal(want, got)
+    assert plain.refine_hits >= 3
+    assert all(len(k.signatures) == 1 for k in pattern_pose._KERNELS.values()), {
+        name: len(k.signatures) for name, k in pattern_pose._KERNELS.items()
+    }

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import platform
 
 import numpy as np
 import pytest
@@ -115,6 +116,27 @@ RECORDED = [
 ]
 
 
+#: What the digests were recorded with: OpenCV's warp/remap, numpy's BLAS and numba's code generation
+#: may round differently elsewhere (another SIMD path), so elsewhere the test is skipped — the
+#: in-process comparisons below hold on every machine.
+RECORDED_WITH = {"numpy": "2.4.6", "opencv": "5.1.0", "numba": "0.68.1", "cpu": "Intel(R) Xeon(R) Processor"}
+
+
+def _recorded_environment_differs() -> str:
+    import cv2
+    import numba
+
+    from jointfree.bench import machine_description
+
+    here = {"numpy": np.__version__, "opencv": cv2.__version__, "numba": numba.__version__}
+    diff = [
+        f"{k} {here[k]} (recorded with {v})" for k, v in RECORDED_WITH.items() if k in here and here[k] != v
+    ]
+    if not machine_description().startswith(RECORDED_WITH["cpu"]) or platform.machine() != "x86_64":
+        diff.append(f"CPU {machine_description()} (recorded on {RECORDED_WITH['cpu']})")
+    return "; ".join(diff)
+
+
 @pytest.mark.parametrize(("name", "camera", "n", "options", "dense", "want_u8", "want_rad"), RECORDED)
 def test_frames_of_a_moving_robot_are_those_recorded_before_the_one_call_path(
     name: str,
@@ -126,6 +148,8 @@ def test_frames_of_a_moving_robot_are_those_recorded_before_the_one_call_path(
     want_rad: str,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
+    if why := _recorded_environment_differs():
+        pytest.skip(f"digests recorded elsewhere: {why}")
     if dense:
         monkeypatch.setattr(camera_render, "_BAND_MIN_SLOPE", 2.0)  # no limb qualifies: dense everywhere
     robot, setup = _setup(name, camera)
@@ -209,3 +233,29 @@ def test_a_plate_with_a_sharp_corner_is_drawn_in_order_by_the_dense_path() -> No
     for T, seg in zip(poses, segments):
         np.testing.assert_array_equal(fast.render(T, seg, rng_f), ref.render(T, seg, rng_r))
     assert len(dense_calls) == len(poses)  # every frame's plate took the dense path
+
+
+def test_a_frame_that_fails_half_drawn_leaves_nothing_behind() -> None:
+    """An exception in the middle of a frame (here the plate's set-up, after the reset of the last
+    frame was scheduled) must not leave its half-drawn legs or the last frame's drawing in the buffer:
+    the next frame is the one a fresh renderer draws, and an unchanged scene is drawn again, not
+    taken from the at-rest cache."""
+    robot, setup = _setup("gough_stewart", "default")
+    poses = _walk(robot, 3, seed=8)
+    hit, fresh = (_renderer(robot, setup, RenderOptions()) for _ in range(2))
+    hit.render(poses[0], robot.leg_segments(poses[0]), np.random.default_rng(1))
+    real_plate = hit._draw_plate
+
+    def failing(*a: object, **k: object) -> object:
+        raise RuntimeError("plate set-up failed")
+
+    hit._draw_plate = failing  # type: ignore[method-assign]
+    with pytest.raises(RuntimeError, match="plate set-up failed"):
+        hit.render(poses[1], robot.leg_segments(poses[1]), np.random.default_rng(2))
+    hit._draw_plate = real_plate  # type: ignore[method-assign]
+    for T in (poses[1], poses[2]):
+        seg = robot.leg_segments(T)
+        np.testing.assert_array_equal(
+            hit.render(T, seg, np.random.default_rng(3)), fresh.render(T, seg, np.random.default_rng(3))
+        )
+        np.testing.assert_array_equal(hit.render_radiance(T, seg), fresh.render_radiance(T, seg))

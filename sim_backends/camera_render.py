@@ -2728,7 +2728,14 @@ class Renderer:
         if self._last_scene is not None and self._last_scene[0] == key:
             return self._last_scene[1]
         self._lens_cache = None
-        drawn = self._draw_scene(base_T_platform, segments_base, occluded_legs)
+        self._last_scene = None
+        try:
+            drawn = self._draw_scene(base_T_platform, segments_base, occluded_legs)
+        except BaseException:
+            # Half a frame may be drawn and not recorded: the next frame resets the whole buffer.
+            H, W = self.shape
+            self._dirty, self._dirty_grids = [(0, H, 0, W)], _NO_GRIDS
+            raise
         self._last_scene = (key, drawn)
         return drawn
 

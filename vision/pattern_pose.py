@@ -172,6 +172,10 @@ def _grey(image: Any) -> np.ndarray:
         raise CameraError(f"pattern detection: expected a grey H×W image, got shape {img.shape}")
     if img.dtype != np.uint8:
         img = np.clip(img, 0, 255).astype(np.uint8)
+    if not (img.flags.writeable and img.flags.c_contiguous):
+        # The compiled board checks take one array layout: a read-only or strided frame (np.frombuffer,
+        # a crop) would compile a second variant mid-run (seconds). A copy only for such frames.
+        img = np.array(img, order="C") if not img.flags.writeable else np.ascontiguousarray(img)
     return img
 
 
