@@ -854,8 +854,8 @@ class RenderedLegVision:
         from jointfree.numba_kernels import as_f64
 
         self._as_f64 = as_f64
-        # last_result (a property): the last frame's EdgeTrackResult, or what makes it when read.
-        self._pending_result: Any = None
+        # last_result (a property): the last frame's EdgeTrackResult, or the LegFrame that makes it when
+        # read (one attribute, never cleared by a read: a reader on another thread cannot lose a frame).
         self._last_result: Any = None
         # A distance-leg robot's per-frame geometry (leg segments, camera and plate transforms, the
         # plate's hull) is one compiled call with numpy's arithmetic (edge_tracker.leg_frame_geometry):
@@ -941,15 +941,12 @@ class RenderedLegVision:
         """The last frame's EdgeTrackResult (leg checks applied), for logs; None before the first.
         After a frame of the one compiled call it is made when first read (views of that frame's own
         outputs, which nothing writes again: the same object and values whenever it is read)."""
-        pending = self._pending_result
-        if pending is not None:  # the LegFrame of the last frame
-            self._last_result = pending.result
-            self._pending_result = None
-        return self._last_result
+        last = self._last_result
+        # (The LegFrame keeps what it made: the same object at every read.)
+        return last.result if type(last) is self._frame_type else last
 
     @last_result.setter
     def last_result(self, value: Any) -> None:
-        self._pending_result = None
         self._last_result = value
 
     def __call__(self, frame: Any) -> Any:
@@ -989,14 +986,15 @@ class RenderedLegVision:
                 self.legs.lonely_jump_px,
                 occluders,
             )
-            if type(lf) is self._frame_type:
+            if type(lf) is self._frame_type and lf._fields is None:
                 # Its outputs themselves: only the views the Measurement needs; the result object
-                # (lf.result) made when last_result is read.
+                # (lf.result) made when last_result is read. (A LegFrame whose fields someone read or
+                # set — a wrapper of track_leg_frame — takes the plain branch below: its edits count.)
                 status, _, layout, out_f, out_b, _ = lf._outputs
                 if status == 0:
                     edges, valid, u, h, self.last = layout.features(out_f, out_b)
                     self.last_valid = valid
-                    self._pending_result = lf
+                    self._last_result = lf
                     return self._per_frame_functions[3](  # Measurement
                         timestamp_s=frame.timestamp_s,
                         edges=edges,

@@ -155,7 +155,7 @@ def test_vision_reading_outputs_is_bit_identical_to_the_plain_legframe_branch(
         for law in laws:
             law._T_est = T_est if k % 3 else None
         ma, mb = fast(frame), plain(frame)
-        lazy = fast._pending_result is not None
+        lazy = type(fast._last_result) is not type(plain._last_result)  # a LegFrame, not a result
         lazy_frames += lazy
         for name in ("timestamp_s", "cam_T_pattern", "quality", "reprojection_error_px"):
             assert getattr(ma, name) == getattr(mb, name), (k, name)
@@ -163,7 +163,7 @@ def test_vision_reading_outputs_is_bit_identical_to_the_plain_legframe_branch(
             a, b = getattr(ma, name), getattr(mb, name)
             assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), (k, name)
         a, b = fast.last_result, plain.last_result
-        assert fast.last_result is a and fast._pending_result is None  # made once, on the first read
+        assert fast.last_result is a  # made once, on the first read
         assert type(a) is type(b) and a.reason == b.reason, k
         for name in ("normals", "valid", "n_sites", "n_inliers", "inlier_ratio", "residual_px", "jump_px"):
             assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), (k, name)
@@ -179,3 +179,35 @@ def test_vision_reading_outputs_is_bit_identical_to_the_plain_legframe_branch(
     fast(frames[1][1])
     fast.last_result = None
     assert fast.last_result is None
+
+
+def test_a_wrapper_that_edits_the_legframe_is_honoured(hexapod: Any, frames: Any) -> None:
+    """A wrapper of track_leg_frame that reads or sets the returned LegFrame's fields: the vision takes
+    its fields (the plain branch), so an edit shows in the Measurement; ``result = None`` leaves the
+    frame to the tracker's own path, as for a stand-in. And last_result, read late or twice, is the
+    last frame's."""
+    robot, setup = hexapod
+    law = types.SimpleNamespace(_T_est=None)
+    vision = RenderedLegVision(robot, setup, [law], frames[0][0])
+    track_leg_frame = vision.tracker.track_leg_frame
+    edit: dict[str, Any] = {}
+
+    def wrapped(*a: Any) -> et.LegFrame:
+        lf = track_leg_frame(*a)
+        for name, value in edit.items():
+            setattr(lf, name, value(lf) if callable(value) else value)
+        return lf
+
+    vision.tracker.track_leg_frame = wrapped  # type: ignore[method-assign]
+    m0 = vision(frames[0][1])
+    assert m0.edge_valid.any()
+    edit["directions"] = lambda lf: np.full_like(lf.directions, 7.0)
+    m1 = vision(frames[1][1])
+    assert np.all(m1.directions == 7.0)
+    first = vision.last_result
+    assert first is vision.last_result  # the same object when read again
+    edit.clear()
+    edit["result"] = None  # leave this frame to the tracker's own path
+    m2 = vision(frames[2][1])
+    assert m2.edges.shape == m1.edges.shape
+    assert vision.last_result is not first  # the newest frame's result
