@@ -22,7 +22,7 @@ import pytest
 
 from jointfree.control.runner import RenderedLegVision, default_start_target
 from jointfree.robots import load_robot
-from jointfree.sim_backends.sim_camera import make_sim_camera
+from jointfree.sim_backends.sim_camera import frames_at_poses
 from jointfree.vision import edge_tracker as et
 from jointfree.vision.camera_setup import load_camera_setup
 
@@ -38,23 +38,11 @@ def hexapod() -> Any:
 @pytest.fixture(scope="module")
 def frames(hexapod: Any) -> list[tuple[np.ndarray, Any]]:
     """(true pose, rendered frame) along a sweep that moves legs behind the plate and loses edges."""
-    from jointfree.clock import VirtualClock
-
     robot, setup = hexapod
     start, target = default_start_target(robot)
     alphas = list(np.linspace(1.3, -0.5, 10)) + list(np.linspace(-0.5, 1.3, 4))
     poses = [robot.pose(target + a * (start - target)) for a in alphas]
-    clock = VirtualClock()
-    state = {"T": poses[0]}
-    cam = make_sim_camera(
-        robot, lambda: (clock.now(), state["T"]), clock, setup=setup, mode="rendered", fps=30.0
-    )
-    out = []
-    for k, T in enumerate(poses):
-        clock.set(k / 30.0)
-        state["T"] = T
-        out.append((T, cam.read(0.0)))
-    return out
+    return list(zip(poses, frames_at_poses(robot, setup, poses, mode="rendered", fps=30.0)))
 
 
 def test_draws_are_the_stream_in_order_and_never_change_once_handed_out(hexapod: Any) -> None:

@@ -77,32 +77,10 @@ def _sim_frames(
     robot: Any, setup: Any, poses: Sequence[np.ndarray], *, mode: str, seed: int = 1
 ) -> list[Any]:
     """Frames of the simulated camera (``mode`` rendered/geometric/both) at ``poses``, one per 1/FPS."""
-    from jointfree.clock import VirtualClock
     from jointfree.sim_backends.camera_geometric import GeometricNoise
-    from jointfree.sim_backends.sim_camera import make_sim_camera
+    from jointfree.sim_backends.sim_camera import frames_at_poses
 
-    clock = VirtualClock()
-    state = {"T": poses[0]}
-    cam = make_sim_camera(
-        robot,
-        lambda: (clock.now(), state["T"]),
-        clock,
-        setup=setup,
-        mode=mode,
-        fps=FPS,
-        seed=seed,
-        noise=GeometricNoise(),
-    )
-    frames = []
-    for k, T in enumerate(poses):
-        if k:
-            clock.set(k / FPS)
-        state["T"] = T
-        frame = cam.read(0.0)
-        if frame is None:
-            raise RuntimeError(f"the simulated camera delivered no frame {k}")
-        frames.append(frame)
-    return frames
+    return frames_at_poses(robot, setup, poses, fps=FPS, mode=mode, seed=seed, noise=GeometricNoise())
 
 
 @contextlib.contextmanager

@@ -38,7 +38,7 @@ import socket
 import struct
 import threading
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -544,6 +544,33 @@ def make_sim_camera(
     except (TypeError, ValueError) as exc:
         raise ConfigError(setup.source, "sim", str(exc)) from None
     return SimCamera(robot, setup, truth, clock, cfg)
+
+
+def frames_at_poses(
+    robot: ParallelRobot,
+    setup: CameraSetup,
+    poses: Sequence[np.ndarray],
+    *,
+    fps: float = 30.0,
+    **overrides: Any,
+) -> list[Frame]:
+    """The frames a :class:`SimCamera` for ``robot`` and ``setup`` delivers when the robot stands at each
+    pose of ``poses`` (base_T_platform, 4×4) in turn, one per 1/``fps`` s on a virtual clock (frame k
+    captured at k/fps s): for tests and benchmarks that need a sequence of frames without a plant.
+    ``overrides``: the ``[sim]`` keys, as :func:`make_sim_camera` takes them (``mode="rendered"``,
+    ``seed``, ``noise``, …). Raises RuntimeError if a frame is not delivered (a drop rate > 0)."""
+    clock = VirtualClock()
+    state = {"T": poses[0]}
+    cam = make_sim_camera(robot, lambda: (clock.now(), state["T"]), clock, setup=setup, fps=fps, **overrides)
+    frames = []
+    for k, T in enumerate(poses):
+        clock.set(k / fps)
+        state["T"] = T
+        frame = cam.read(0.0)
+        if frame is None:
+            raise RuntimeError(f"the simulated camera delivered no frame {k}")
+        frames.append(frame)
+    return frames
 
 
 # -- serving frames to another process (``jointfree sim serve``) -------------------------------

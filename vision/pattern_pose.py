@@ -438,6 +438,21 @@ def _packed_ring_tables(rows: int, cols: int) -> tuple[np.ndarray, np.ndarray]:
 _OK, _NOT_FINITE, _TOO_FAR, _SQUARES, _RING = 0, 1, 2, 3, 4
 
 
+def _median_sorting(a: np.ndarray) -> float:
+    """The median of the finite float64 values ``a`` (m ≥ 1,) as numpy's (the mean of the middle two
+    for an even m), ``a`` sorted in place by insertion — a few tens of values, and numba's np.sort
+    costs seconds of compile. Compiled and inlined into the kernels (:func:`_kernel`)."""
+    m = a.shape[0]
+    for k in range(1, m):
+        x = a[k]
+        q = k
+        while q > 0 and a[q - 1] > x:
+            a[q] = a[q - 1]
+            q -= 1
+        a[q] = x
+    return a[m // 2] if m % 2 else (a[m // 2 - 1] + a[m // 2]) / 2.0
+
+
 def _prediction_jit(
     prev: np.ndarray,
     motion: np.ndarray,
@@ -457,7 +472,7 @@ def _prediction_jit(
     window :func:`_subpix_half`, code): ``_OK``; ``_TOO_FAR`` the squares too small to check (spacing
     < 4 px) or the window leaving the ``width`` × ``height`` image; ``_NOT_FINITE`` a corner not finite
     or a grid under 2 × 2 (the caller then runs the numpy lines, which decide — or raise — as before).
-    The medians by insertion sort (a few tens of values; numba's np.sort costs seconds of compile)."""
+    The medians by :func:`_median_sorting`."""
     n = rows * cols
     finite = rows >= 2 and cols >= 2
     for k in range(n):
@@ -481,15 +496,9 @@ def _prediction_jit(
                 b = a + 1 if axis == 0 else a + cols
                 dx = pred[b, 0] - pred[a, 0]
                 dy = pred[b, 1] - pred[a, 1]
-                x = np.sqrt(dx * dx + dy * dy)
-                # insertion into the sorted prefix
-                q = k
-                while q > 0 and dist[q - 1] > x:
-                    dist[q] = dist[q - 1]
-                    q -= 1
-                dist[q] = x
+                dist[k] = np.sqrt(dx * dx + dy * dy)
                 k += 1
-        med = dist[m // 2] if m % 2 else (dist[m // 2 - 1] + dist[m // 2]) / 2.0
+        med = _median_sorting(dist)
         if axis == 0 or med < spacing:  # min(along, across): the first unless the second is smaller
             spacing = med
     half = int(min(max(np.floor(0.4 * spacing), 2.0), 11.0))
@@ -587,16 +596,7 @@ def _board_checks_jit(
                         nb, cnt = nb + v[i, j + 1], cnt + 1.0
                     par = 1.0 if (i + j) % 2 == 0 else -1.0
                     signed[i * C + j] = (v[i, j] - nb / cnt) * par
-            # Sorted by insertion (a few tens of values; numba's np.sort costs seconds of compile).
-            srt = signed.copy()
-            for k in range(1, m):
-                x = srt[k]
-                q = k
-                while q > 0 and srt[q - 1] > x:
-                    srt[q] = srt[q - 1]
-                    q -= 1
-                srt[q] = x
-            med = srt[m // 2] if m % 2 else (srt[m // 2 - 1] + srt[m // 2]) / 2.0
+            med = _median_sorting(signed.copy())
             sq_phase = 1.0 if med > 0 else -1.0 if med < 0 else 0.0
             good = 0
             for k in range(m):
@@ -737,15 +737,7 @@ def _residuals_jit(
     n_bad = 0
     if reject:
         r = np.sqrt(r2)
-        srt = r.copy()
-        for i in range(1, k):
-            x = srt[i]
-            q = i
-            while q > 0 and srt[q - 1] > x:
-                srt[q] = srt[q - 1]
-                q -= 1
-            srt[q] = x
-        med = srt[k // 2] if k % 2 else (srt[k // 2 - 1] + srt[k // 2]) / 2.0
+        med = _median_sorting(r.copy())
         t = 3.0 * 1.4826 * med
         limit = t if t > 0.5 else 0.5  # max(0.5, t)
         for i in range(k):
@@ -808,8 +800,14 @@ def _kernel(name: str) -> Any:
     path needs it)."""
     fn = _KERNELS.get(name)
     if fn is None:
+        import numba
+
         from jointfree.numba_kernels import njit_cached
 
+        global _median_sorting
+        if not isinstance(_median_sorting, numba.core.registry.CPUDispatcher):
+            # The kernels call it: compiled too, and inlined (they resolve it at compile time).
+            _median_sorting = njit_cached(inline="always", error_model="numpy")(_median_sorting)
         fn = njit_cached(error_model="numpy")(_KERNEL_SOURCES[name])
         _KERNELS[name] = fn
     return fn
