@@ -1021,21 +1021,29 @@ class ChessboardTracker:
         criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, _TRACK_SUBPIX_EPS_PX)
         got = cv2.cornerSubPix(img, pred32, (half, half), (-1, -1), criteria)
         pts = got.reshape(-1, 2).astype(np.float64)
+        verdict, _, _ = self._board_checks(2, img, pts, pred, self._phase, self.max_step * spacing)
+        return pts if verdict == _OK else None
+
+    def _board_checks(
+        self, mode: int, img: np.ndarray, pts: np.ndarray, pred: np.ndarray, phase: float, max_step_px: float
+    ) -> tuple[int, float, float]:
+        """:func:`_board_checks_jit` in ``mode`` on this board (its size, contrast and ring tables):
+        ``img`` (H, W) uint8, ``pts`` and ``pred`` (cols·rows, 2) float64 px → (code, phase, fraction)."""
         ring, corner_light = self._ring_tables
-        verdict, _, _ = _kernel("checks")(
-            2,
+        out: tuple[int, float, float] = _kernel("checks")(
+            mode,
             np.ascontiguousarray(img),
             pts,
             pred,
             self.rows,
             self.cols,
-            self._phase,
+            phase,
             0.5 * self.min_contrast_dn,
-            self.max_step * spacing,
+            max_step_px,
             ring,
             corner_light,
         )
-        return pts if verdict == _OK else None
+        return out
 
     def _ring_and_corners_agree(self, img: np.ndarray, pts: np.ndarray, phase: float) -> bool:
         """The ring and per-corner checks of step 1 (see the class) for corners ``pts`` (cols·rows, 2)
@@ -1043,21 +1051,8 @@ class ChessboardTracker:
         (:func:`_board_checks_jit`, mode 1); ``_reference_checks``: the numpy method it replaced."""
         if self._reference_checks:
             return self._ring_and_corners_agree_reference(img, pts, phase)
-        ring, corner_light = self._ring_tables
         pts = as_f64(pts)  # the kernel's one layout (a read-only array would compile another variant)
-        verdict, _, _ = _kernel("checks")(
-            1,
-            np.ascontiguousarray(img),
-            pts,
-            pts,
-            self.rows,
-            self.cols,
-            float(phase),
-            0.5 * self.min_contrast_dn,
-            0.0,
-            ring,
-            corner_light,
-        )
+        verdict, _, _ = self._board_checks(1, img, pts, pts, float(phase), 0.0)
         return bool(verdict == _OK)
 
     def _ring_and_corners_agree_reference(self, img: np.ndarray, pts: np.ndarray, phase: float) -> bool:
@@ -1125,21 +1120,8 @@ class ChessboardTracker:
         Compiled (:func:`_board_checks_jit`, mode 0); ``_reference_checks``: the numpy method it replaced."""
         if self._reference_checks:
             return self._squares_reference(img, pts)
-        ring, corner_light = self._ring_tables
         pts = as_f64(pts)  # the kernel's one layout (a read-only array would compile another variant)
-        _, phase, good = _kernel("checks")(
-            0,
-            np.ascontiguousarray(img),
-            pts,
-            pts,
-            self.rows,
-            self.cols,
-            0.0,
-            0.5 * self.min_contrast_dn,
-            0.0,
-            ring,
-            corner_light,
-        )
+        _, phase, good = self._board_checks(0, img, pts, pts, 0.0, 0.0)
         return float(phase), float(good)
 
     def _squares_reference(self, img: np.ndarray, pts: np.ndarray) -> tuple[float, float]:
